@@ -1,0 +1,161 @@
+"""The ``fitngp`` command line.
+
+Only the standard library is imported here: each subcommand's module is imported when that
+subcommand runs, so ``fitngp --help`` answers at once (no torch, OpenCV or vendor SDK).
+Exit codes: 0 done, 1 the job failed (the message says why), 2 bad usage or bad input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# subcommand → "module:function"; the function takes the parsed args and returns an exit code
+HANDLERS = {
+    "run": "fitngp.cell.commands:cmd_run",
+    "calibrate": "fitngp.cell.commands:cmd_calibrate",
+    "sim": "fitngp.cell.sim_commands:cmd_sim",
+    "field": "fitngp.fitting.field.commands:cmd_field",
+    "fit": "fitngp.fitting.fit_commands:cmd_fit",
+    "bench": "fitngp.bench.commands:cmd_bench",
+    "config": "fitngp.commands:cmd_config",
+}
+
+
+def _add_config(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", metavar="FILE", default=None,
+                   help="cell configuration YAML (default: config/sim.yaml, the simulated cell)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="fitngp",
+        description="Find the 6-DoF poses of known objects on a table with a wrist camera "
+                    "(scan, radiance field, Fit-NGP fit). With no subcommand: the operator UI.")
+    _add_config(parser)
+    parser.add_argument("--version", action="version", version="fitngp 0.1.0")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    p = sub.add_parser("run", help="run the cell: the operator UI, or the whole job headless")
+    _add_config(p)
+    p.add_argument("--headless", action="store_true", help="no UI: print progress and results")
+    p.add_argument("--sim", action="store_true", help="use the simulated arm and camera")
+    p.add_argument("--scene", metavar="NAME", help="simulated scene name or scene YAML (with --sim)")
+    p.add_argument("--resume", metavar="RUN_DIR", help="continue a run that stopped")
+    p.add_argument("--out", metavar="RUNS_DIR", help="folder for run folders (default: cell.runs_dir)")
+    p.add_argument("--budget", metavar="SECONDS", type=float, help="field training budget")
+
+    p = sub.add_parser("calibrate", help="camera intrinsics and eye-in-hand calibration (wizard)")
+    _add_config(p)
+    p.add_argument("--headless", action="store_true", help="no UI: run every step and print the report")
+    p.add_argument("--sim", action="store_true", help="use the simulated cell")
+    p.add_argument("--out", metavar="DIR", help="folder for the result (default: calibration.out)")
+
+    p = sub.add_parser("sim", help="the simulated cell: render datasets with ground truth")
+    _add_config(p)
+    ss = p.add_subparsers(dest="sim_command", metavar="SIM_COMMAND")
+    r = ss.add_parser("render", help="render a scan of a scene: images, poses as believed, ground truth")
+    _add_config(r)
+    r.add_argument("--scene", metavar="NAME", help="scene name or scene YAML")
+    r.add_argument("--views", metavar="N", type=int, help="number of views (default: the scan's)")
+    r.add_argument("--width", type=int, help="image width (default: camera.width)")
+    r.add_argument("--height", type=int, help="image height (default: camera.height)")
+    r.add_argument("--out", metavar="DIR", required=True, help="output dataset folder")
+    r = ss.add_parser("scenes", help="list the built-in scenes")
+    _add_config(r)
+    r = ss.add_parser("parts", help="write the procedural parts as mesh files")
+    _add_config(r)
+    r.add_argument("--out", metavar="DIR", required=True)
+
+    p = sub.add_parser("field", help="the radiance field: train, render, export a mesh")
+    _add_config(p)
+    fs = p.add_subparsers(dest="field_command", metavar="FIELD_COMMAND")
+    r = fs.add_parser("train", help="train a field on a posed-image dataset")
+    _add_config(r)
+    r.add_argument("dataset", metavar="DATASET")
+    r.add_argument("--out", metavar="DIR", required=True)
+    r.add_argument("--budget", metavar="SECONDS", type=float, help="wall-clock budget (default: field.budget_s)")
+    r.add_argument("--resume", action="store_true", help="continue from the checkpoint in --out")
+    r = fs.add_parser("render", help="render colour and depth from a trained field")
+    _add_config(r)
+    r.add_argument("field_dir", metavar="FIELD_DIR")
+    r.add_argument("--dataset", metavar="DATASET", help="render this dataset's views (default: the training set)")
+    r.add_argument("--out", metavar="DIR", required=True)
+    r = fs.add_parser("export-mesh", help="marching-cubes mesh (PLY) of a trained field")
+    _add_config(r)
+    r.add_argument("field_dir", metavar="FIELD_DIR")
+    r.add_argument("--out", metavar="FILE", required=True)
+    r.add_argument("--voxel", type=float, default=0.0005, help="voxel size, m")
+
+    p = sub.add_parser("fit", help="fit object models to a posed-image dataset")
+    _add_config(p)
+    p.add_argument("dataset", metavar="DATASET")
+    p.add_argument("--objects", metavar="OBJECTS.yaml", help="object catalogue (default: objects.catalogue)")
+    p.add_argument("--out", metavar="DIR", required=True)
+    p.add_argument("--field", metavar="DIR", help="use this trained field instead of training one")
+    p.add_argument("--truth", metavar="TRUTH.json", help="ground truth: print the errors")
+    p.add_argument("--budget", metavar="SECONDS", type=float, help="field training budget")
+
+    p = sub.add_parser("bench", help="benchmarks: the paper's tables, speed")
+    _add_config(p)
+    p.add_argument("suite", choices=("paper", "field", "fit", "speed"))
+    p.add_argument("--quick", action="store_true", help="a CI-sized smoke run")
+    p.add_argument("--out", metavar="DIR", default="docs/bench", help="where results go")
+
+    p = sub.add_parser("config", help="check a config file, or show every key with its default")
+    _add_config(p)
+    p.add_argument("--show", action="store_true", help="print every section and key with defaults and docs")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    command = args.command or "run"
+    if args.command is None:
+        args = parser.parse_args(["run", *(argv if argv is not None else sys.argv[1:])])
+    target = HANDLERS[command]
+    module_name, func_name = target.split(":")
+    try:
+        module = importlib.import_module(module_name)
+        handler = getattr(module, func_name)
+    except (ModuleNotFoundError, AttributeError) as e:
+        missing = getattr(e, "name", "") or ""
+        if isinstance(e, AttributeError) or missing == module_name or module_name.startswith(missing + "."):
+            print(f"fitngp {command}: not built yet", file=sys.stderr)
+            return 2
+        raise
+    return _run(handler, args)
+
+
+def _run(handler, args) -> int:
+    from fitngp.errors import InputError, JobFailed
+    from fitngp.options import ConfigError
+
+    try:
+        return int(handler(args) or 0)
+    except (ConfigError, InputError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except JobFailed as e:
+        print(f"failed: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    except Exception as e:  # driver faults and data errors from deeper layers
+        from fitngp.dataset import DatasetError
+        from fitngp.drivers.base import DriverFault
+
+        if isinstance(e, DatasetError):
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        if isinstance(e, DriverFault):
+            print(f"failed: {e}", file=sys.stderr)
+            return 1
+        raise
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,17 @@
+"""``fitngp config``: validate a config file or show every key with its default."""
+
+from __future__ import annotations
+
+
+def cmd_config(args) -> int:
+    from fitngp.config import _SECTION_TYPES, load_config
+    from fitngp.options import describe
+
+    cfg = load_config(args.config)
+    if args.show:
+        for name, cls in _SECTION_TYPES.items():
+            print(f"{name}:  # {cls.__doc__.strip().splitlines()[0]}")
+            print(describe(cls, 2))
+    else:
+        print(f"{cfg.source}: ok")
+    return 0

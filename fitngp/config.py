@@ -1,0 +1,126 @@
+"""The whole configuration: one typed section per component, composed shallowly.
+
+A config file is a YAML mapping with the sections below; every section is optional and falls
+back to its documented defaults. ``extends: other.yaml`` (relative to the file) loads that file
+first and overrides it key by key within each section, so presets stay small.
+
+    fitngp --config config/sim.yaml ...
+
+An unknown key, a wrong type, a missing file or a value out of range raises ONE
+:class:`fitngp.options.ConfigError` naming the file, the line, the key and what is allowed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from dataclasses import field as _field
+from pathlib import Path
+from typing import Any
+
+from fitngp.calibration.config import BoardConfig, CalibrationConfig
+from fitngp.cell.config import CellConfig, ScanConfig
+from fitngp.drivers.config import ArmConfig, CameraConfig, GripperConfig
+from fitngp.fitting.config import FieldConfig, FitConfig, ObjectsConfig
+from fitngp.options import ConfigError, YamlDoc, build, load_yaml
+from fitngp.sim.config import SimConfig
+
+PROJECT_ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_CONFIG = PROJECT_ROOT / "config" / "sim.yaml"
+
+
+@dataclass(frozen=True)
+class Config:
+    """Everything a run needs. ``source`` is the file it came from (for messages and runs)."""
+
+    cell: CellConfig = _field(default_factory=CellConfig)
+    arm: ArmConfig = _field(default_factory=ArmConfig)
+    camera: CameraConfig = _field(default_factory=CameraConfig)
+    gripper: GripperConfig = _field(default_factory=GripperConfig)
+    scan: ScanConfig = _field(default_factory=ScanConfig)
+    field: FieldConfig = _field(default_factory=FieldConfig)
+    fit: FitConfig = _field(default_factory=FitConfig)
+    objects: ObjectsConfig = _field(default_factory=ObjectsConfig)
+    sim: SimConfig = _field(default_factory=SimConfig)
+    board: BoardConfig = _field(default_factory=BoardConfig)
+    calibration: CalibrationConfig = _field(default_factory=CalibrationConfig)
+    source: str = ""
+
+    def resolve(self, path: str | Path) -> Path:
+        """A path from the config: absolute, or relative to the project root (as shipped)."""
+        p = Path(path)
+        if p.is_absolute() or p.exists():
+            return p
+        return PROJECT_ROOT / p
+
+
+_SECTION_TYPES = {
+    "cell": CellConfig, "arm": ArmConfig, "camera": CameraConfig, "gripper": GripperConfig,
+    "scan": ScanConfig, "field": FieldConfig, "fit": FitConfig, "objects": ObjectsConfig,
+    "sim": SimConfig, "board": BoardConfig, "calibration": CalibrationConfig,
+}
+
+
+def _merge(base: dict, over: dict) -> dict:
+    out = dict(base)
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _merge(out[k], v)
+        else:
+            out[k] = v
+    return out
+
+
+def _load_layers(path: Path, seen: tuple[Path, ...] = ()) -> list[YamlDoc]:
+    doc = load_yaml(path)
+    layers: list[YamlDoc] = []
+    parent = doc.data.pop("extends", None)
+    if parent is not None:
+        if not isinstance(parent, str):
+            raise ConfigError(path, doc.line(("extends",)), "extends", "expected a file name (string)")
+        ppath = (path.parent / parent).resolve()
+        if ppath in seen:
+            raise ConfigError(path, doc.line(("extends",)), "extends", f"{parent} extends itself in a loop")
+        if not ppath.is_file():
+            raise ConfigError(path, doc.line(("extends",)), "extends", f"{ppath} does not exist")
+        layers = _load_layers(ppath, (*seen, ppath))
+    layers.append(doc)
+    return layers
+
+
+def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> Config:
+    """Load, validate and compose a config file (default ``config/sim.yaml``)."""
+    path = Path(path) if path is not None else DEFAULT_CONFIG
+    layers = _load_layers(path)
+    sections: dict[str, Any] = {}
+    for doc in layers:
+        for key, value in doc.data.items():
+            if key not in _SECTION_TYPES:
+                raise ConfigError(doc.file, doc.line((key,)), key,
+                                  f"unknown section; allowed sections: {', '.join(_SECTION_TYPES)}, extends")
+            if value is None:
+                value = {}
+            if not isinstance(value, dict):
+                raise ConfigError(doc.file, doc.line((key,)), key, "a section must be a mapping of keys")
+            # validate each layer on its own so errors point at the right file and line
+            build(_SECTION_TYPES[key], _merge(sections.get(key, {}), value), doc, (key,))
+            sections[key] = _merge(sections.get(key, {}), value)
+    for key, value in (overrides or {}).items():
+        sections[key] = _merge(sections.get(key, {}), value)
+    built = {k: build(t, sections.get(k), None, (k,)) for k, t in _SECTION_TYPES.items()}
+    return Config(**built, source=str(path))
+
+
+def with_overrides(config: Config, **sections: dict[str, Any]) -> Config:
+    """A copy of ``config`` with some keys of some sections replaced (validated)."""
+    changes = {}
+    for name, values in sections.items():
+        current = getattr(config, name)
+        merged = _merge(_asdict_shallow(current), values)
+        changes[name] = build(_SECTION_TYPES[name], merged, None, (name,))
+    return replace(config, **changes)
+
+
+def _asdict_shallow(obj: Any) -> dict:
+    from dataclasses import asdict
+
+    return asdict(obj)

@@ -1,0 +1,70 @@
+"""Driver configs: one frozen dataclass per driver, each field documented under it."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+from fitngp.options import option
+
+# UR5e joint limits and safe default motion limits (rad, rad/s, rad/s², rad/s³).
+UR5E_JOINT_LIMITS = (6.2832, 6.2832, 3.1416, 6.2832, 6.2832, 6.2832)
+
+
+@dataclass(frozen=True)
+class ArmConfig:
+    """The robot arm."""
+
+    driver: Literal["sim", "ur"] = option("sim", "which Arm implementation: 'sim' (simulated UR5e) or 'ur' (ur_rtde)")
+    model: Literal["ur5e"] = option("ur5e", "kinematic model (DH table) of the arm")
+    host: str = option("192.168.1.10", "robot controller address (ur driver)")
+    connect_timeout_s: float = option(2.0, "seconds to probe the RTDE port before connecting", gt=0, le=60)
+    stale_after_s: float = option(0.1, "receive data older than this is a stale-connection fault", gt=0, le=5)
+    frequency_hz: float = option(500.0, "RTDE control/receive frequency (500 Hz e-Series, 125 Hz CB3)",
+                                 gt=0, le=500)
+    joint_lower: tuple[float, float, float, float, float, float] = option(
+        (-6.2832, -6.2832, -3.1416, -6.2832, -6.2832, -6.2832), "lower joint limits, rad")
+    joint_upper: tuple[float, float, float, float, float, float] = option(
+        UR5E_JOINT_LIMITS, "upper joint limits, rad")
+    max_velocity: float = option(1.0, "joint speed limit for planned motion, rad/s", gt=0, le=3.14)
+    max_acceleration: float = option(2.0, "joint acceleration limit, rad/s²", gt=0, le=40)
+    max_jerk: float = option(20.0, "joint jerk limit, rad/s³", gt=0, le=2000)
+    home: tuple[float, float, float, float, float, float] = option(
+        (0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0), "joint configuration the cell starts from, rad")
+    tcp_offset: tuple[float, float, float, float, float, float] = option(
+        (0.0, 0.0, 0.0, 0.0, 0.0, 0.0), "TCP offset set on the controller [x y z rx ry rz], m and axis-angle")
+    payload_kg: float = option(0.3, "payload mass (camera + mount), kg", ge=0, le=5)
+
+    def check(self) -> None:
+        for i, (lo, hi) in enumerate(zip(self.joint_lower, self.joint_upper)):
+            if lo >= hi:
+                raise ValueError(f"joint_lower: joint {i}: lower limit {lo} must be below upper {hi}")
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """The wrist camera."""
+
+    driver: Literal["sim", "oak"] = option("sim", "which Camera implementation: 'sim' or 'oak' (depthai)")
+    device_id: str = option("", "OAK device id (MXID) or empty for the first device found")
+    width: int = option(640, "image width, px", ge=16, le=8192)
+    height: int = option(480, "image height, px", ge=16, le=8192)
+    exposure_us: int = option(8000, "locked exposure time for a scan, µs", ge=1, le=33000)
+    iso: int = option(400, "locked sensor sensitivity", ge=100, le=1600)
+    capture_timeout_s: float = option(2.0, "a capture that takes longer is a CameraTimeout", gt=0, le=60)
+    tcp_T_cam: tuple[float, float, float, float, float, float, float] = option(
+        (0.0, -0.06, 0.04, 0.0, 0.0, 0.0, 1.0),
+        "nominal hand-eye: camera pose in the TCP frame [x y z qx qy qz qw], m (replaced by calibration)")
+    hand_eye_file: str = option("", "calibrated hand-eye YAML (fitngp calibrate); empty uses tcp_T_cam")
+
+
+@dataclass(frozen=True)
+class GripperConfig:
+    """The gripper (optional)."""
+
+    driver: Literal["none", "sim", "robotiq"] = option("none", "gripper implementation, or 'none'")
+    port: str = option("/dev/ttyUSB0", "serial port of the USB-RS485 adapter")
+    baudrate: int = option(115200, "serial baud rate", choices=(9600, 19200, 38400, 57600, 115200))
+    slave_id: int = option(9, "Modbus slave id (Robotiq default 9)", ge=1, le=247)
+    timeout_s: float = option(0.5, "read/write timeout, s", gt=0, le=10)
+    open_before_scan: bool = option(True, "open the fingers before a scan so they stay out of view")
