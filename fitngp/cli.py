@@ -14,7 +14,7 @@ import sys
 # subcommand → "module:function"; the function takes the parsed args and returns an exit code
 HANDLERS = {
     "run": "fitngp.cell.commands:cmd_run",
-    "calibrate": "fitngp.cell.commands:cmd_calibrate",
+    "calibrate": "fitngp.cell.calibrate:cmd_calibrate",
     "sim": "fitngp.cell.sim_commands:cmd_sim",
     "field": "fitngp.fitting.field.commands:cmd_field",
     "fit": "fitngp.fitting.fit_commands:cmd_fit",
