@@ -1,0 +1,446 @@
+"""The cell: drivers + state machine + pipeline + run folders + fault policy, one object.
+
+The operator UI, the headless runner and the demo all drive the same :class:`Cell`. Blocking
+calls (:meth:`Cell.connect`, :meth:`Cell.run_job`, :meth:`Cell.resume`,
+:meth:`Cell.run_calibration`) run in a worker thread; :meth:`Cell.stop`, :meth:`Cell.pause`
+and :meth:`Cell.abort` are immediate and thread-safe (the UI thread, a signal handler).
+
+Fault policy (HARDWARE.md): a typed driver fault (protective stop, e-stop, lost or stale
+connection, camera timeout) stops the arm, persists the run's status (every captured frame is
+already on disk: the scan writes incrementally), and moves the machine to ``fault`` with the
+cause and a hint. :meth:`Cell.resume` checks the arm first — a protective stop or an e-stop is
+never cleared by software, so resume refuses until the operator has cleared it — reconnects what
+was lost, then re-enters the interrupted stage, which re-reads the arm's actual joints and
+re-plans; nothing is replayed.
+
+Stop: ``arm.stop()`` first, then the machine's ``Stop`` event; the running stage sees
+``should_stop()`` at its next check (or its move fails because the arm stopped) and returns;
+the cell stays ``stopped`` and :meth:`resume` continues from what is on disk.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+import traceback
+from pathlib import Path
+from typing import Any
+
+from fitngp.cell.machine import (
+    ACTIVE,
+    STAGE_STATE,
+    STATE_STAGE,
+    Abort,
+    CellMachine,
+    Connect,
+    Fault,
+    Pause,
+    Resume,
+    Stage,
+    StageFinished,
+    Start,
+    State,
+    Stop,
+    Transition,
+    TransitionError,
+)
+from fitngp.cell.pipeline import Pipeline, StageContext
+from fitngp.cell.progress import Channel, LogLine, Progress
+from fitngp.cell.runs import JOB_STAGES, RunFolder
+from fitngp.drivers.base import ArmStatus, DriverFault
+
+log = logging.getLogger(__name__)
+
+_WAITING = (State.PAUSED, State.FAULT, State.STOPPED)
+
+
+class Cell:
+    """The robot cell. See the module docstring for the threading model and the fault policy."""
+
+    def __init__(self, config: Any, *, arm: Any, camera: Any, gripper: Any = None, channel: Channel | None = None,
+                 runs_dir: Path | None = None, pipeline: Pipeline | None = None, sim_world: Any = None):
+        self.config = config
+        self.arm = arm
+        self.camera = camera
+        self.gripper = gripper
+        self.channel = channel or Channel()
+        self.machine = CellMachine()
+        self.pipeline = pipeline or Pipeline()
+        self.sim_world = sim_world if sim_world is not None else getattr(arm, "world", None)
+        self.runs_dir = Path(runs_dir) if runs_dir is not None else Path(config.cell.runs_dir)
+        self.run: RunFolder | None = None
+        self.results: list[dict] = []
+        self.last_image: Path | None = None
+        self.last_error: str | None = None
+        self._lock = threading.RLock()
+        self._stop_ev = threading.Event()
+        self._pause_ev = threading.Event()
+        self._abort_ev = threading.Event()
+        self._busy = threading.Lock()  # one blocking job at a time
+        self._last_logged: dict[str, float] = {}
+        self.machine.subscribe(self.channel.publish)
+        self._unsub = self.channel.subscribe(self._on_message)
+
+    # --- construction -----------------------------------------------------------------------
+
+    @classmethod
+    def from_config(cls, config: Any, sim: bool = False, scene: str | None = None, **kw: Any) -> Cell:
+        """The cell on the configured drivers (``sim=True``: the simulated arm and camera)."""
+        from fitngp.config import with_overrides
+
+        if sim:
+            config = with_overrides(config, arm={"driver": "sim"}, camera={"driver": "sim"})
+            if config.gripper.driver != "none":
+                config = with_overrides(config, gripper={"driver": "sim"})
+        if scene:
+            config = with_overrides(config, sim={"scene": scene})
+        from fitngp.cell.drivers import build_drivers
+
+        arm, camera, gripper = build_drivers(config)
+        return cls(config, arm=arm, camera=camera, gripper=gripper, **kw)
+
+    # --- properties -------------------------------------------------------------------------
+
+    @property
+    def state(self) -> State:
+        return self.machine.state
+
+    @property
+    def run_dir(self) -> Path | None:
+        return self.run.root if self.run is not None else None
+
+    # --- blocking commands (worker thread) ---------------------------------------------------
+
+    def connect(self) -> None:
+        """Connect the devices (IDLE → CONNECTING → READY, or FAULT with the cause)."""
+        with self._job():
+            with self._lock:
+                self.machine.handle(Connect())
+                self._clear_requests()
+            self._drive()
+
+    def run_job(self, stage: Stage = Stage.SCAN, resume_dir: Path | None = None) -> State:
+        """Run the job from ``stage`` until DONE, FAULT, STOPPED or PAUSED; returns the final state.
+
+        Without ``resume_dir`` a new run folder is created. With it, the job continues in that
+        folder: at its first unfinished stage when ``stage`` is SCAN (the default), else it reruns
+        ``stage`` and everything after it on the saved data.
+        """
+        with self._job():
+            if resume_dir is not None:
+                run = RunFolder.open(resume_dir)
+                if stage is Stage.SCAN or stage not in JOB_STAGES:
+                    nxt = run.next_stage()
+                    stage = nxt if nxt is not None else Stage.FIT
+                run.reset_from(stage)
+            else:
+                if stage is not Stage.SCAN and stage in JOB_STAGES and self.run is not None:
+                    run = self.run  # rerun a later stage of the current run
+                    run.reset_from(stage)
+                else:
+                    run = None
+            with self._lock:
+                if not self.machine.allowed(Start(stage)):  # refuse before anything happens
+                    raise TransitionError(self.state, Start(stage))
+                if run is None:
+                    run = RunFolder.create(self.runs_dir, self.config)
+                self.run = run
+                self.machine.handle(Start(stage))
+                self.results = []
+                self._clear_requests()
+            self.run.set(state=self.state.value)
+            self.channel.log(f"run folder {self.run.root}")
+            self._log({"kind": "job", "start": stage.value, "resumed": resume_dir is not None})
+            return self._drive()
+
+    def resume(self) -> State:
+        """Continue a paused, faulted or stopped job: check the devices (a protective stop or an
+        e-stop must be cleared by the operator first), reconnect what was lost, then re-enter the
+        interrupted stage, which re-reads the arm's joints and re-plans."""
+        with self._job():
+            with self._lock:
+                if not self.machine.allowed(Resume()):
+                    raise TransitionError(self.state, Resume())
+            refusal = self._devices_ready()
+            if refusal is not None:
+                self.channel.log(f"cannot resume: {refusal}", "error")
+                self._log({"kind": "resume_refused", "reason": refusal})
+                return self.state
+            with self._lock:
+                self._clear_requests()
+                self.machine.handle(Resume())
+            self._log({"kind": "resume", "state": self.state.value})
+            return self._drive()
+
+    def run_calibration(self) -> State:
+        """Run the calibration flow (READY → CALIBRATING → READY, or FAULT/STOPPED/PAUSED)."""
+        with self._job():
+            with self._lock:
+                if not self.machine.allowed(Start(Stage.CALIBRATE)):
+                    raise TransitionError(self.state, Start(Stage.CALIBRATE))
+                if self.run is None:
+                    self.run = RunFolder.create(self.runs_dir, self.config)
+                self._clear_requests()
+                self.machine.handle(Start(Stage.CALIBRATE))
+            return self._drive()
+
+    # --- immediate commands (any thread) ----------------------------------------------------
+
+    def stop(self) -> None:
+        """Stop the arm now, then tell the machine; the running stage ends at its next check."""
+        try:
+            self.arm.stop()  # first, before any bookkeeping; never raises by contract
+        except Exception:  # a driver breaking its contract must not keep the stop from the machine
+            log.exception("arm.stop() raised")
+        with self._lock:
+            self._stop_ev.set()
+            self.machine.handle(Stop())
+        if self.run is not None:
+            self._safe_mark_run()
+
+    def pause(self) -> None:
+        """Ask the running stage to pause at its next safe point (between views / training steps)."""
+        with self._lock:
+            if not self.machine.allowed(Pause()):
+                raise TransitionError(self.state, Pause())
+            self._pause_ev.set()
+        self.channel.log("pause requested: the stage pauses at its next safe point")
+
+    def abort(self) -> None:
+        """End the job, keep what is on disk. A running stage is asked to end (and the arm stops)."""
+        with self._lock:
+            if not self.machine.allowed(Abort()):
+                raise TransitionError(self.state, Abort())
+            if self.state in ACTIVE:
+                self._abort_ev.set()
+                running = True
+            else:
+                self.machine.handle(Abort())
+                running = False
+        if running:
+            try:
+                self.arm.stop()
+            except Exception:
+                log.exception("arm.stop() raised")
+        self.channel.log("job aborted; the run folder keeps what was done")
+
+    def close(self) -> None:
+        """Stop the arm and release every device (safe to call twice)."""
+        if self.state in ACTIVE:
+            self.stop()
+        for dev in (self.arm, self.camera, self.gripper):
+            if dev is None:
+                continue
+            try:
+                dev.close()
+            except Exception:
+                log.exception("closing %r failed", dev)
+        self._unsub()
+
+    # --- internals --------------------------------------------------------------------------
+
+    class _JobGuard:
+        def __init__(self, cell: Cell):
+            self.cell = cell
+
+        def __enter__(self) -> None:
+            if not self.cell._busy.acquire(blocking=False):
+                raise TransitionError(self.cell.state, "another job is running")
+
+        def __exit__(self, *exc: object) -> None:
+            self.cell._busy.release()
+
+    def _job(self) -> Cell._JobGuard:
+        return Cell._JobGuard(self)
+
+    def _clear_requests(self) -> None:
+        self._stop_ev.clear()
+        self._pause_ev.clear()
+        self._abort_ev.clear()
+
+    def _should_stop(self) -> bool:
+        return self._stop_ev.is_set() or self._pause_ev.is_set() or self._abort_ev.is_set()
+
+    def _devices_ready(self) -> str | None:
+        """None when the devices can continue; else why not. Reconnects lost connections."""
+        try:
+            status = self.arm.status()
+        except Exception as e:  # status() must not raise; treat as lost
+            status = ArmStatus.DISCONNECTED
+            log.warning("arm.status() raised: %s", e)
+        if status is ArmStatus.PROTECTIVE_STOP:
+            return "the arm is still in a protective stop: clear it on the teach pendant, then resume"
+        if status is ArmStatus.EMERGENCY_STOP:
+            return "the emergency stop is still pressed: release it, power the arm on, then resume"
+        wanted = self.machine.resume_to
+        if wanted is State.CONNECTING:
+            return None  # the connect stage itself reconnects
+        for name, dev in (("arm", self.arm), ("camera", self.camera), ("gripper", self.gripper)):
+            if dev is None:
+                continue
+            needs = not getattr(dev, "is_connected", True) or (name == "arm" and status is ArmStatus.DISCONNECTED)
+            if needs:
+                try:
+                    self.channel.log(f"reconnecting the {name}")
+                    if name == "arm" and getattr(dev, "is_connected", False):
+                        dev.close()
+                    dev.connect()
+                except DriverFault as e:
+                    return f"the {name} does not answer: {e}"
+        return None
+
+    def _drive(self) -> State:
+        """Run stages while the machine is in a stage state; return the state it rests in."""
+        while True:
+            with self._lock:
+                state = self.machine.state
+                if state not in ACTIVE and state is not State.CONNECTING:
+                    break
+                stage = STATE_STAGE[state]
+            self._run_stage(stage)
+        final = self.machine.state
+        if final is State.DONE:
+            self._load_results()
+        if self.run is not None:
+            self._safe_mark_run()
+        return final
+
+    def _run_stage(self, stage: Stage) -> None:
+        run = self.run
+        if run is not None and stage in JOB_STAGES and run.is_done(stage):
+            with self._lock:
+                if not self._stop_ev.is_set():
+                    self._finish(stage)
+            return
+        fn = self.pipeline[stage]
+        ctx = StageContext(self.config, run, self.arm, self.camera, self.gripper, self.channel, stage,
+                           should_stop=self._should_stop, sim_world=self.sim_world)
+        self.channel.reset_stage(stage.value)
+        if run is not None and stage in JOB_STAGES:
+            run.mark(stage, "running")
+        t0 = time.time()
+        try:
+            complete = bool(fn(ctx))
+        except DriverFault as e:
+            self._on_fault(stage, e)
+            return
+        except Exception as e:
+            if self._stop_ev.is_set() or self._abort_ev.is_set():  # a consequence of our own stop
+                log.info("stage %s ended after a stop: %s", stage.value, e)
+                complete = False
+            else:
+                self._on_error(stage, e)
+                return
+        elapsed = time.time() - t0
+        with self._lock:
+            if complete and run is not None and stage in JOB_STAGES:
+                run.mark(stage, "done", seconds=round(elapsed, 2))
+            elif run is not None and stage in JOB_STAGES:
+                run.mark(stage, "interrupted", seconds=round(elapsed, 2))
+            if self._stop_ev.is_set():
+                return  # already STOPPED (stop() moved the machine); resume continues
+            if self._abort_ev.is_set():
+                self.machine.handle(Abort())
+                return
+            if complete:
+                self._finish(stage)
+                if self._pause_ev.is_set() and self.machine.allowed(Pause()):
+                    self.machine.handle(Pause())  # pause before the next stage starts
+                return
+            if self._pause_ev.is_set():
+                self.machine.handle(Pause())
+                return
+            # returned early with no request: treat as a fault, never as success
+            self.machine.handle(Fault(f"the {stage.value} stage ended before finishing", "see log.jsonl; resume "
+                                      "continues from what is on disk", "error"))
+
+    def _finish(self, stage: Stage) -> None:
+        self.machine.handle(StageFinished(stage))
+
+    def _on_fault(self, stage: Stage, e: DriverFault) -> None:
+        try:
+            self.arm.stop()
+        except Exception:
+            log.exception("arm.stop() raised")
+        cause = str(e).split(" — ")[0]
+        hint = getattr(e, "hint", "") or ""
+        kind = type(e).__name__
+        with self._lock:
+            if self.run is not None and stage in JOB_STAGES:
+                self.run.mark(stage, "fault", fault=kind, cause=cause)
+            if self._stop_ev.is_set():
+                self.channel.log(f"{stage.value}: {kind} after the stop: {cause}", "warning")
+                return
+            if self._abort_ev.is_set():
+                self.machine.handle(Abort())
+                return
+            self.last_error = f"{kind}: {cause}"
+            self.channel.log(f"FAULT during {stage.value}: {kind}: {cause}. {hint}", "error")
+            self.machine.handle(Fault(cause, hint, kind))
+
+    def _on_error(self, stage: Stage, e: Exception) -> None:
+        try:
+            self.arm.stop()
+        except Exception:
+            log.exception("arm.stop() raised")
+        tb = traceback.format_exc()
+        kind = type(e).__name__
+        with self._lock:
+            self.last_error = f"{kind}: {e}"
+            if self.run is not None:
+                if stage in JOB_STAGES:
+                    self.run.mark(stage, "fault", fault=kind, cause=str(e))
+                self._log({"kind": "error", "stage": stage.value, "error": f"{kind}: {e}", "traceback": tb})
+            self.channel.log(f"the {stage.value} stage failed: {kind}: {e}", "error")
+            self.machine.handle(Fault(f"{stage.value} failed: {kind}: {e}", "see the run's log.jsonl; fix the "
+                                      "cause, then resume (the stage reruns on the saved data)", "error"))
+
+    def _load_results(self) -> None:
+        import json
+
+        if self.run is not None and self.run.poses_path.is_file():
+            self.results = list(json.loads(self.run.poses_path.read_text(encoding="utf-8")).get("objects", []))
+
+    def _safe_mark_run(self) -> None:
+        try:
+            fault = self.machine.last_fault
+            self.run.set(state=self.state.value,
+                         resume_to=self.machine.resume_to.value if self.machine.resume_to else None,
+                         fault=None if fault is None else {"cause": fault.cause, "hint": fault.hint,
+                                                           "kind": fault.kind})
+        except Exception:
+            log.exception("could not update run.json")
+
+    def _log(self, record: dict) -> None:
+        if self.run is not None:
+            try:
+                self.run.log(record)
+            except OSError:
+                log.exception("could not write the run log")
+
+    def _on_message(self, msg: object) -> None:
+        """Every channel message into the run's structured log (progress throttled to 1/s per stage)."""
+        if isinstance(msg, Progress):
+            if msg.image:
+                self.last_image = Path(msg.image)
+            now = time.time()
+            if msg.n and msg.k < msg.n and now - self._last_logged.get(msg.stage, 0.0) < 1.0:
+                return
+            self._last_logged[msg.stage] = now
+            self._log({"kind": "progress", "stage": msg.stage, "k": msg.k, "n": msg.n, "message": msg.message,
+                       "eta_s": msg.eta_s, "metrics": msg.metrics, "image": msg.image})
+        elif isinstance(msg, LogLine):
+            self._log({"kind": "log", "level": msg.level, "message": msg.message})
+        elif isinstance(msg, Transition):
+            ev = msg.event
+            rec: dict[str, Any] = {"kind": "transition", "before": msg.before.value, "event": type(ev).__name__,
+                                   "after": msg.after.value}
+            if isinstance(ev, Fault):
+                rec.update(cause=ev.cause, hint=ev.hint, fault=ev.kind)
+            elif isinstance(ev, (Start, StageFinished)):
+                rec["stage"] = ev.stage.value
+            self._log(rec)
+
+
+__all__ = ["Cell", "State", "Stage", "STAGE_STATE", "TransitionError"]

@@ -1,0 +1,55 @@
+"""``fitngp run``: the operator UI on the configured cell, or the whole job headless.
+
+    fitngp run --headless --sim [--scene NAME] [--resume RUN] [--out RUNS_DIR] [--budget SECONDS]
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+
+def _load(args):
+    from fitngp.cell.runs import RunFolder
+    from fitngp.config import load_config, with_overrides
+
+    resume = Path(args.resume) if getattr(args, "resume", None) else None
+    if resume is not None:
+        run = RunFolder.open(resume)
+        # the run's own config, unless the user names another one
+        config = load_config(args.config) if args.config else run.load_config()
+        if config.arm.driver == "sim" or getattr(args, "sim", False):
+            # an injected sim fault is the rehearsal the operator just went through: do not replay it
+            config = with_overrides(config, sim={"faults": {"protective_stop_at_view": -1, "disconnect_at_view": -1,
+                                                            "stall_at_view": -1, "camera_timeout_at_view": -1}})
+    else:
+        config = load_config(args.config)
+    if getattr(args, "budget", None):
+        config = with_overrides(config, field={"budget_s": float(args.budget)})
+    if getattr(args, "out", None):
+        config = with_overrides(config, cell={"runs_dir": str(args.out)})
+    return config, resume
+
+
+def cmd_run(args) -> int:
+    from fitngp.cell.cell import Cell
+
+    config, resume = _load(args)
+    runs_dir = Path(config.cell.runs_dir) if resume is None else resume.parent
+    if not getattr(args, "headless", False):
+        try:
+            from fitngp.tui.app import run_app
+        except ImportError:
+            print("the operator UI is not built yet; use `fitngp run --headless` (add --sim for the simulated cell)",
+                  file=sys.stderr)
+            return 2
+        cell = Cell.from_config(config, sim=bool(args.sim), scene=args.scene, runs_dir=runs_dir)
+        try:
+            return int(run_app(config, cell) or 0)
+        finally:
+            cell.close()
+
+    from fitngp.cell.headless import run_headless
+
+    cell = Cell.from_config(config, sim=bool(args.sim), scene=args.scene, runs_dir=runs_dir)
+    return run_headless(cell, resume_dir=resume)

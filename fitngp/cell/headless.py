@@ -1,0 +1,182 @@
+"""The headless runner: the whole job on a :class:`~fitngp.cell.cell.Cell`, with rich progress bars.
+
+The job runs in a worker thread; the main thread only watches, so Ctrl-C (KeyboardInterrupt,
+delivered to the main thread) reaches :meth:`Cell.stop` at once: the arm stops first, the stage
+ends at its next safe point and the run folder stays resumable (``fitngp run --resume RUN``).
+"""
+
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+from typing import Any
+
+from fitngp.cell.cell import Cell
+from fitngp.cell.machine import Fault, Stage, State, Transition
+from fitngp.cell.progress import LogLine, Progress
+
+EXIT_DONE, EXIT_FAILED, EXIT_INTERRUPTED = 0, 1, 130
+
+
+class _Display:
+    """Channel listener: one rich progress bar per stage, log lines and transitions above them."""
+
+    def __init__(self, console: Any = None):
+        from rich.console import Console
+        from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+        from rich.progress import Progress as RichProgress
+
+        self.console = console or Console(stderr=False, highlight=False)
+        self.bars = RichProgress(TextColumn("[bold]{task.fields[stage]:<9}"), BarColumn(),
+                                 MofNCompleteColumn(), TimeElapsedColumn(), TextColumn("eta"),
+                                 TimeRemainingColumn(), TextColumn("{task.fields[info]}"),
+                                 console=self.console, transient=False)
+        self.tasks: dict[str, Any] = {}
+        self._lock = threading.Lock()
+
+    def __call__(self, msg: object) -> None:
+        with self._lock:
+            if isinstance(msg, Progress):
+                self._progress(msg)
+            elif isinstance(msg, LogLine):
+                style = {"warning": "yellow", "error": "bold red"}.get(msg.level, "")
+                self.console.print(f"[{style}]{msg.message}[/]" if style else msg.message, markup=bool(style),
+                                   highlight=False)
+            elif isinstance(msg, Transition):
+                ev = msg.event
+                extra = f": {ev.kind}: {ev.cause} — {ev.hint}" if isinstance(ev, Fault) else ""
+                self.console.print(f"[dim]cell: {msg.before.value} → {msg.after.value}{extra}[/]")
+
+    def _progress(self, p: Progress) -> None:
+        info = "  ".join(_fmt_metric(k, v) for k, v in p.metrics.items() if isinstance(v, (int, float)))
+        if p.message:
+            info = f"{p.message}  {info}".strip()
+        task = self.tasks.get(p.stage)
+        if task is None:
+            task = self.bars.add_task(p.stage, total=p.n or None, stage=p.stage, info=info)
+            self.tasks[p.stage] = task
+        self.bars.update(task, completed=p.k, total=p.n or None, info=info)
+
+    def __enter__(self) -> _Display:
+        self.bars.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.bars.stop()
+
+
+def _fmt_metric(k: str, v: float) -> str:
+    if k == "psnr":
+        return f"PSNR {v:.2f} dB"
+    if k == "loss":
+        return f"loss {v:.4g}"
+    if isinstance(v, float):
+        return f"{k} {v:.4g}"
+    return f"{k} {v}"
+
+
+def _in_worker(fn: Any, *args: Any) -> tuple[threading.Thread, dict]:
+    box: dict[str, Any] = {}
+
+    def target() -> None:
+        try:
+            box["result"] = fn(*args)
+        except BaseException as e:  # handed to the main thread
+            box["error"] = e
+
+    t = threading.Thread(target=target, name="fitngp-cell", daemon=True)
+    t.start()
+    return t, box
+
+
+def _wait(cell: Cell, t: threading.Thread, console: Any) -> bool:
+    """Join the worker; Ctrl-C stops the arm. Returns True if the operator interrupted."""
+    interrupted = False
+    while t.is_alive():
+        try:
+            t.join(0.2)
+        except KeyboardInterrupt:
+            if not interrupted:
+                console.print("[bold yellow]Ctrl-C: stopping the arm; the run folder stays resumable[/]")
+                cell.stop()
+                interrupted = True
+            else:
+                console.print("[yellow]still stopping: waiting for the stage to reach a safe point[/]")
+    return interrupted
+
+
+def run_headless(cell: Cell, resume_dir: Path | None = None, stage: Stage = Stage.SCAN, console: Any = None) -> int:
+    """Connect, run the job, print the results (and errors vs the truth in sim). Returns the exit code."""
+    display = _Display(console)
+    con = display.console
+    unsub = cell.channel.subscribe(display)
+    interrupted = False
+    try:
+        with display:
+            t, box = _in_worker(cell.connect)
+            interrupted = _wait(cell, t, con)
+            if "error" in box:
+                raise box["error"]
+            if cell.state is not State.READY:
+                return _finish(cell, con, interrupted)
+            t, box = _in_worker(cell.run_job, stage, resume_dir)
+            interrupted = _wait(cell, t, con) or interrupted
+            if "error" in box:
+                raise box["error"]
+        return _finish(cell, con, interrupted)
+    finally:
+        unsub()
+        cell.close()
+
+
+def _finish(cell: Cell, con: Any, interrupted: bool) -> int:
+    state = cell.state
+    where = f" (run folder {cell.run_dir})" if cell.run_dir else ""
+    if state is State.DONE:
+        print_results(cell.results, con)
+        con.print(f"done{where}: poses.json, overlays/ and report.md are written")
+        return EXIT_DONE
+    resume = f"  resume with: fitngp run --headless --resume {cell.run_dir}" if cell.run_dir else ""
+    if state is State.FAULT:
+        f = cell.machine.last_fault
+        con.print(f"[bold red]FAULT[/]{where}: {f.kind}: {f.cause}" if f else f"[bold red]FAULT[/]{where}")
+        if f and f.hint:
+            con.print(f"what to do: {f.hint}")
+        if resume:
+            con.print(resume)
+        return EXIT_FAILED
+    con.print(f"the job ended {state.value}{where}")
+    if resume:
+        con.print(resume)
+    return EXIT_INTERRUPTED if interrupted or state is State.STOPPED else EXIT_FAILED
+
+
+def print_results(objects: list[dict], con: Any) -> None:
+    """A table of the fitted objects; with errors vs the truth where poses.json has them."""
+    from rich.table import Table
+
+    if not objects:
+        con.print("no objects found")
+        return
+    has_err = any("error" in o for o in objects)
+    table = Table(title="fitted objects (base frame)")
+    for col in ("name", "model", "x mm", "y mm", "z mm", "fitness", "margin"):
+        table.add_column(col, justify="right" if col not in ("name", "model") else "left")
+    if has_err:
+        table.add_column("err mm", justify="right")
+        table.add_column("err deg", justify="right")
+    worst_t = worst_r = 0.0
+    for o in objects:
+        pos = o.get("position_m") or [row[3] for row in o["base_T_obj"][:3]]
+        row = [str(o.get("name", "")), str(o.get("model", "")), *(f"{1000 * v:.1f}" for v in pos),
+               f"{o.get('fitness', float('nan')):.3f}", f"{o.get('margin', float('nan')):.3f}"]
+        if has_err:
+            e = o.get("error") or {}
+            te, re_ = e.get("translation_mm"), e.get("rotation_deg")
+            row += ["-" if te is None else f"{te:.2f}", "-" if re_ is None else f"{re_:.2f}"]
+            worst_t = max(worst_t, te or 0.0)
+            worst_r = max(worst_r, re_ or 0.0)
+        table.add_row(*row)
+    con.print(table)
+    if has_err:
+        con.print(f"worst error vs ground truth: {worst_t:.2f} mm, {worst_r:.2f}° (symmetry-aware)")

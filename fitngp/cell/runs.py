@@ -1,0 +1,213 @@
+"""Run folders: one folder per job, everything a stage needs from the previous one.
+
+::
+
+    runs/20261213-193512/
+      config.yaml        the config used (all sections, every key), reloaded by --resume
+      run.json           stage status (done / interrupted / fault), the last fault, the state
+      log.jsonl          structured log: one JSON object per line (transitions, progress, log lines)
+      scan/              the dataset (transforms.json + images/), written incrementally
+      field/             the field checkpoint and its training report
+      proposals.json     where the objects are (the propose stage's output)
+      poses.json         the fitted poses (DESIGN.md), with "error" where the truth is known
+      overlays/          model silhouettes over captured views
+      report.md          the numbers and the images
+
+Every file except the log is written atomically (:mod:`fitngp.io`); the log is appended one
+line at a time and flushed, so a crash loses at most a partial last line, which the reader skips.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from fitngp.cell.machine import Stage
+from fitngp.io import atomic_write_json, atomic_write_text
+
+JOB_STAGES = (Stage.SCAN, Stage.FIELD, Stage.PROPOSE, Stage.FIT)
+"""The stages a job runs, in order, each reading what the previous one wrote."""
+
+RUN_FILE = "run.json"
+
+
+def config_to_dict(config: Any) -> dict[str, Any]:
+    """A Config as plain YAML-able data (tuples become lists; ``source`` is left out)."""
+
+    def plain(v: Any) -> Any:
+        if dataclasses.is_dataclass(v):
+            return {f.name: plain(getattr(v, f.name)) for f in dataclasses.fields(v)}
+        if isinstance(v, (list, tuple)):
+            return [plain(x) for x in v]
+        if isinstance(v, dict):
+            return {k: plain(x) for k, x in v.items()}
+        return v
+
+    d = plain(config)
+    d.pop("source", None)
+    return d
+
+
+class RunFolder:
+    """One run's folder and its bookkeeping (``run.json``). Thread-safe."""
+
+    def __init__(self, root: str | Path):
+        self.root = Path(root)
+        self._lock = threading.Lock()
+        self._log_lock = threading.Lock()
+        self.meta: dict[str, Any] = {}
+        if (self.root / RUN_FILE).is_file():
+            self.meta = json.loads((self.root / RUN_FILE).read_text(encoding="utf-8"))
+        self.meta.setdefault("stages", {})
+
+    # --- creating and opening ---------------------------------------------------------------
+
+    @classmethod
+    def create(cls, runs_dir: str | Path, config: Any, name: str | None = None) -> RunFolder:
+        """A new ``runs_dir/<timestamp>/`` (a suffix keeps two runs in one second apart)."""
+        runs_dir = Path(runs_dir)
+        runs_dir.mkdir(parents=True, exist_ok=True)
+        stamp = name or time.strftime("%Y%m%d-%H%M%S")
+        root, i = runs_dir / stamp, 1
+        while True:
+            try:
+                root.mkdir()
+                break
+            except FileExistsError:
+                i += 1
+                root = runs_dir / f"{stamp}-{i}"
+        run = cls(root)
+        run.write_config(config)
+        run.meta.update({"created": time.time(), "cell": getattr(getattr(config, "cell", None), "name", ""),
+                         "config_source": getattr(config, "source", ""), "stages": {}})
+        run.save()
+        return run
+
+    @classmethod
+    def open(cls, root: str | Path) -> RunFolder:
+        """An existing run folder; raises InputError if it is not one."""
+        from fitngp.errors import InputError
+
+        root = Path(root)
+        if not (root / RUN_FILE).is_file():
+            raise InputError(f"{root}: not a run folder (no {RUN_FILE}); pass a folder under runs/")
+        return cls(root)
+
+    def write_config(self, config: Any) -> None:
+        text = "# the config this run used (fitngp run --resume reloads it)\n"
+        text += yaml.safe_dump(config_to_dict(config), sort_keys=False)
+        atomic_write_text(self.config_path, text)
+
+    def load_config(self, overrides: dict[str, Any] | None = None) -> Any:
+        from fitngp.config import load_config
+
+        return load_config(self.config_path, overrides)
+
+    # --- paths ------------------------------------------------------------------------------
+
+    @property
+    def config_path(self) -> Path:
+        return self.root / "config.yaml"
+
+    @property
+    def scan_dir(self) -> Path:
+        return self.root / "scan"
+
+    @property
+    def field_dir(self) -> Path:
+        return self.root / "field"
+
+    @property
+    def proposals_path(self) -> Path:
+        return self.root / "proposals.json"
+
+    @property
+    def poses_path(self) -> Path:
+        return self.root / "poses.json"
+
+    @property
+    def overlays_dir(self) -> Path:
+        return self.root / "overlays"
+
+    @property
+    def report_path(self) -> Path:
+        return self.root / "report.md"
+
+    @property
+    def log_path(self) -> Path:
+        return self.root / "log.jsonl"
+
+    # --- stage bookkeeping ------------------------------------------------------------------
+
+    def save(self) -> None:
+        with self._lock:
+            atomic_write_json(self.root / RUN_FILE, self.meta)
+
+    def stage_status(self, stage: Stage) -> str | None:
+        return self.meta["stages"].get(stage.value, {}).get("status")
+
+    def is_done(self, stage: Stage) -> bool:
+        return self.stage_status(stage) == "done"
+
+    def mark(self, stage: Stage, status: str, **info: Any) -> None:
+        """Record a stage's status (``running``, ``done``, ``interrupted``, ``fault``)."""
+        entry = dict(self.meta["stages"].get(stage.value, {}))
+        entry.update(info, status=status, time=time.time())
+        self.meta["stages"][stage.value] = entry
+        self.save()
+
+    def reset_from(self, stage: Stage) -> None:
+        """Forget that ``stage`` and every later one finished (to rerun them on saved data)."""
+        later = JOB_STAGES[JOB_STAGES.index(stage):] if stage in JOB_STAGES else ()
+        for s in later:
+            if s.value in self.meta["stages"]:
+                self.meta["stages"][s.value]["status"] = "pending"
+        self.save()
+
+    def next_stage(self) -> Stage | None:
+        """The first job stage not done yet (None: the run is complete)."""
+        for s in JOB_STAGES:
+            if not self.is_done(s):
+                return s
+        return None
+
+    def set(self, **info: Any) -> None:
+        self.meta.update(info)
+        self.save()
+
+    # --- the structured log -----------------------------------------------------------------
+
+    def log(self, record: dict[str, Any]) -> None:
+        line = json.dumps({"t": time.time(), **record}, default=str)
+        with self._log_lock:
+            with open(self.log_path, "a", encoding="utf-8") as f:
+                f.write(line + "\n")
+                f.flush()
+                os.fsync(f.fileno())
+
+    def read_log(self) -> list[dict[str, Any]]:
+        out = []
+        if self.log_path.is_file():
+            for line in self.log_path.read_text(encoding="utf-8").splitlines():
+                try:
+                    out.append(json.loads(line))
+                except json.JSONDecodeError:  # a crash mid-line
+                    continue
+        return out
+
+    def __repr__(self) -> str:
+        return f"RunFolder({str(self.root)!r})"
+
+
+def latest_run(runs_dir: str | Path) -> Path | None:
+    """The newest run folder under ``runs_dir`` (None if there is none)."""
+    runs = sorted((p for p in Path(runs_dir).glob("*") if (p / RUN_FILE).is_file()),
+                  key=lambda p: p.stat().st_mtime)
+    return runs[-1] if runs else None
