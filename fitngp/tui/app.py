@@ -1,0 +1,166 @@
+"""The operator's terminal app: ``make_app(config, cell)`` builds it, ``run_app`` runs it.
+
+Attributes down, messages up: the cell's progress channel publishes from worker threads, and
+the app forwards each item with ``post_message`` (thread-safe) to the screens. Every blocking
+cell call (connect, run_job, resume, run_calibration) runs in a ``@work(thread=True)`` worker so
+the UI never freezes; pause, abort and STOP are immediate calls on the UI thread. STOP (space,
+escape) is an App binding with ``priority=True``: it reaches ``cell.stop()`` in every state and
+on every screen, before any widget sees the key.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+from textual import work
+from textual.app import App
+from textual.binding import Binding
+from textual.screen import Screen
+
+from fitngp.cell.machine import ACTIVE, State, TransitionError
+from fitngp.cell.progress import LogLine
+from fitngp.tui.messages import CellUpdate, JobEnded
+from fitngp.tui.operator import OperatorScreen
+from fitngp.tui.results import ResultsScreen
+
+log = logging.getLogger(__name__)
+
+
+class FitngpApp(App):
+    """The operator UI on one cell (real or simulated)."""
+
+    CSS_PATH = "fitngp.tcss"
+    TITLE = "fitngp"
+    ENABLE_COMMAND_PALETTE = False
+    BINDINGS = [
+        # every screen also lists widgets.STOP_BINDING first, which puts this one first in the footer
+        Binding("space,escape", "stop", "STOP", key_display="space/esc", priority=True),
+        Binding("ctrl+q", "quit", "Quit", priority=True),
+    ]
+
+    def __init__(self, config: Any, cell: Any, image_renderer: str = "auto") -> None:
+        super().__init__()
+        self.config = config
+        self.cell = cell
+        self.image_renderer = image_renderer
+        self.operator = OperatorScreen()
+        self._unsubscribe = None
+
+    def get_default_screen(self) -> Screen:
+        return self.operator
+
+    def on_mount(self) -> None:
+        self._unsubscribe = self.cell.channel.subscribe(self._from_cell)
+
+    def on_unmount(self) -> None:
+        if self._unsubscribe is not None:
+            self._unsubscribe()
+
+    def _from_cell(self, item: object) -> None:
+        """Called on whichever thread published: post_message is the thread-safe way in."""
+        self.post_message(CellUpdate(item))
+
+    def on_cell_update(self, message: CellUpdate) -> None:
+        self.operator.cell_update(message.item)
+        screen = self.screen
+        if screen is not self.operator and hasattr(screen, "cell_update"):
+            screen.cell_update(message.item)
+
+    def note(self, message: str, level: str = "info") -> None:
+        """A line in the operator's log from the UI itself."""
+        self.operator.cell_update(LogLine(message, level))
+
+    # -- cell calls -----------------------------------------------------------------------------
+
+    def cell_call(self, name: str, *args: Any) -> None:
+        """Run the blocking ``cell.<name>(*args)`` in a worker thread; JobEnded reports back."""
+        self._cell_worker(name, args)
+
+    @work(thread=True, group="cell", exit_on_error=False)
+    def _cell_worker(self, name: str, args: tuple) -> None:
+        try:
+            state = getattr(self.cell, name)(*args)
+        except TransitionError as e:
+            self.post_message(JobEnded(name, None, str(e)))
+            return
+        except Exception as e:  # noqa: BLE001 - the cell reports device faults as states; this is a bug or a crash
+            log.exception("cell.%s failed", name)
+            self.post_message(JobEnded(name, None, f"{name} failed: {type(e).__name__}: {e}"))
+            return
+        self.post_message(JobEnded(name, state))
+
+    def cell_now(self, name: str) -> None:
+        """An immediate, thread-safe cell call on the UI thread (pause, abort)."""
+        try:
+            getattr(self.cell, name)()
+        except TransitionError as e:
+            self.note(str(e), "warning")
+
+    def on_job_ended(self, message: JobEnded) -> None:
+        if message.error:
+            self.note(message.error, "warning" if message.state is None and "not allowed" in message.error
+                      else "error")
+            self.notify(message.error, severity="warning", timeout=4)
+        self.operator.refresh_state()
+        if message.state is State.DONE and message.what in ("run_job", "resume"):
+            self.show_results()
+        screen = self.screen
+        if screen is not self.operator and hasattr(screen, "job_ended"):
+            screen.job_ended(message)
+
+    # -- keys -------------------------------------------------------------------------------------
+
+    def action_stop(self) -> None:
+        """STOP: the arm first, everything else after."""
+        try:
+            self.cell.stop()
+        except Exception as e:  # noqa: BLE001 - never let a failed stop go unnoticed
+            log.exception("cell.stop failed")
+            self.note(f"STOP FAILED: {e} — use the pendant's e-stop", "error")
+            return
+        self.note("STOP: arm stopped", "warning")
+
+    async def action_quit(self) -> None:
+        if self.cell.machine.state in ACTIVE:
+            self.cell.stop()  # never leave the arm moving behind a closed UI
+        self.exit()
+
+    def show_results(self) -> None:
+        if isinstance(self.screen, ResultsScreen):
+            self.screen.refresh_results()
+        else:
+            self.push_screen(ResultsScreen())
+
+    def show_wizard(self) -> None:
+        from fitngp.tui.wizard import CalibrationWizard
+
+        if not isinstance(self.screen, CalibrationWizard):
+            self.push_screen(CalibrationWizard())
+
+
+def make_app(config: Any, cell: Any, image_renderer: str = "auto") -> FitngpApp:
+    """The app on ``cell`` (a :class:`fitngp.cell.cell.Cell`, real or simulated).
+
+    ``image_renderer``: ``auto`` (the terminal's best graphics protocol), ``halfcell`` or ``unicode``.
+    """
+    return FitngpApp(config, cell, image_renderer=image_renderer)
+
+
+def run_app(config: Any, cell: Any, image_renderer: str = "auto") -> int:
+    """Run the operator UI until the operator quits; stops and closes the cell on every path.
+
+    Returns an exit code: 0, or 1 when the cell ended in a fault.
+    """
+    # textual-image asks the terminal about graphics support on import: before Textual owns it
+    import textual_image.widget  # noqa: F401
+
+    app = make_app(config, cell, image_renderer=image_renderer)
+    try:
+        app.run()
+    finally:
+        try:
+            cell.stop()
+        finally:
+            cell.close()
+    return 1 if cell.machine.state is State.FAULT else 0

@@ -1,0 +1,116 @@
+"""The operator screen: devices, the cell's state, progress per stage, the latest image, the log."""
+
+from __future__ import annotations
+
+from rich.text import Text
+from textual.app import ComposeResult
+from textual.binding import Binding
+from textual.containers import Horizontal, Vertical
+from textual.screen import Screen
+from textual.widgets import Footer, Static
+
+from fitngp.cell.machine import Abort, Connect, Pause, Resume, Stage, Start, State, Transition
+from fitngp.cell.progress import LogLine, Progress
+from fitngp.tui.images import ImagePane
+from fitngp.tui.widgets import STATE_STYLE, STOP_BINDING, CellLog, FaultBanner, StageBars, device_lines
+
+# the machine event each key sends, so a key the state does not allow shows disabled in the footer
+ACTION_EVENTS = {"connect": Connect(), "start": Start(Stage.SCAN), "pause": Pause(), "resume": Resume(),
+                 "abort": Abort()}
+
+
+class OperatorScreen(Screen):
+    """The base screen. Keys here: c s p r a; STOP (space, escape) is the app's, on every screen."""
+
+    BINDINGS = [
+        STOP_BINDING,
+        Binding("c", "connect", "Connect"),
+        Binding("s", "start", "Start"),
+        Binding("p", "pause", "Pause"),
+        Binding("r", "resume", "Resume"),
+        Binding("a", "abort", "Abort"),
+        Binding("v", "results", "Results"),
+        Binding("k", "calibrate", "Calibrate"),
+    ]
+
+    def compose(self) -> ComposeResult:
+        yield Static(id="title")
+        yield FaultBanner(id="banner")
+        with Horizontal(id="main"):
+            with Vertical(id="left"):
+                yield Static(id="devices")
+                yield StageBars(tuple(self.app.config.cell.stages), id="stages")
+            yield ImagePane("latest image", renderer=self.app.image_renderer, id="latest")
+        yield CellLog(id="log")
+        yield Footer(compact=True)
+
+    def on_mount(self) -> None:
+        self.refresh_state()
+        self.refresh_devices()
+        # 2 Hz: status() reads the latest state the driver already holds; it never blocks
+        self.set_interval(0.5, self.refresh_devices)
+
+    # -- updates from the cell (called by the app on the UI thread) --------------------------
+
+    def cell_update(self, item: object) -> None:
+        if isinstance(item, Progress):
+            self.query_one(StageBars).show(item)
+            if item.image:
+                self.query_one("#latest", ImagePane).show(item.image)
+        elif isinstance(item, LogLine):
+            self.query_one(CellLog).add(item)
+        elif isinstance(item, Transition):
+            if item.before in (State.READY, State.DONE) and item.after not in (State.FAULT, State.STOPPED):
+                if item.after in (State.SCANNING, State.CALIBRATING):
+                    self.query_one(StageBars).reset()
+            self.refresh_state()
+            self.refresh_devices()
+
+    def refresh_state(self) -> None:
+        cell = self.app.cell
+        state = cell.machine.state
+        title = Text()
+        title.append(" fitngp ", style="bold reverse")
+        title.append(f"  {self.app.config.cell.name}  ")
+        title.append(f" {state.value.upper()} ", style=f"{STATE_STYLE.get(state, '')} reverse")
+        run_dir = getattr(cell, "run_dir", None)
+        if run_dir:
+            title.append(f"  run: {run_dir}", style="dim")
+        self.query_one("#title", Static).update(title)
+        self.query_one(FaultBanner).show(state, cell.machine.last_fault)
+        self.refresh_bindings()
+
+    def refresh_devices(self) -> None:
+        cell = self.app.cell
+        text = device_lines(getattr(cell, "arm", None), getattr(cell, "camera", None),
+                            getattr(cell, "gripper", None))
+        self.query_one("#devices", Static).update(text)
+
+    # -- keys ---------------------------------------------------------------------------------
+
+    def check_action(self, action: str, parameters: tuple[object, ...]) -> bool | None:
+        event = ACTION_EVENTS.get(action)
+        if event is None:
+            return True
+        return True if self.app.cell.machine.allowed(event) else None  # None: shown, disabled
+
+    def action_connect(self) -> None:
+        self.app.cell_call("connect")
+
+    def action_start(self) -> None:
+        self.app.cell_call("run_job")
+
+    def action_resume(self) -> None:
+        self.app.cell_call("resume")
+
+    def action_pause(self) -> None:
+        self.app.cell_now("pause")
+
+    def action_abort(self) -> None:
+        self.app.cell_now("abort")
+
+    def action_results(self) -> None:
+        self.app.show_results()
+
+    def action_calibrate(self) -> None:
+        self.app.show_wizard()

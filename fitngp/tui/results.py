@@ -1,0 +1,145 @@
+"""The results screen: a table of the fitted objects and the selected object's silhouette overlay."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+from rich.text import Text
+from textual.app import ComposeResult
+from textual.binding import Binding
+from textual.containers import Horizontal, Vertical
+from textual.screen import Screen
+from textual.widgets import DataTable, Footer, Static
+
+from fitngp.tui.images import ImagePane
+from fitngp.tui.widgets import STOP_BINDING
+
+MARGIN_LOW = 0.02
+"""Below this confidence margin the best pose barely beats the runner-up: the table says "check"."""
+
+COLUMNS = ("object", "model", "x mm", "y mm", "z mm", "rotation (rx ry rz °)", "fitness", "margin", "status")
+
+
+def rotation_text(obj: dict) -> str:
+    """The rotation as an axis-angle vector in degrees (the UR pendant's convention), from the quaternion."""
+    q = obj.get("quaternion_xyzw")
+    if q is None and "base_T_obj" in obj:
+        from scipy.spatial.transform import Rotation
+
+        q = Rotation.from_matrix(np.asarray(obj["base_T_obj"], float)[:3, :3]).as_quat()
+    if q is None:
+        return "—"
+    x, y, z, w = (float(v) for v in q)
+    if w < 0:
+        x, y, z, w = -x, -y, -z, -w
+    s = math.sqrt(x * x + y * y + z * z)
+    angle = 2.0 * math.atan2(s, w)
+    if s < 1e-12:
+        return "0 0 0"
+    k = math.degrees(angle) / s
+    return f"{x * k:.1f} {y * k:.1f} {z * k:.1f}"
+
+
+def status_text(obj: dict) -> Text:
+    """ok / check (low margin) / failed (an ``error`` string or no pose), plus the error vs truth where known."""
+    if obj.get("failed") or obj.get("status") == "failed" or obj.get("position_m") is None:
+        return Text(str(obj.get("reason", "failed")), style="bold red")
+    margin = obj.get("margin")
+    text = Text("ok", style="green") if margin is None or margin >= MARGIN_LOW else Text("check", style="yellow")
+    err = obj.get("error")
+    if isinstance(err, dict) and "translation_mm" in err:
+        text.append(f"  err {err['translation_mm']:.1f} mm / {err.get('rotation_deg', float('nan')):.1f}°",
+                    style="dim")
+    return text
+
+
+def _num(v: object, fmt: str) -> str:
+    try:
+        return format(float(v), fmt)
+    except (TypeError, ValueError):
+        return "—"
+
+
+def overlay_for(run_dir: Path | None, name: str) -> Path | None:
+    """The overlay image of object ``name`` in the run's ``overlays/`` (by name; else the first overlay)."""
+    if run_dir is None:
+        return None
+    folder = Path(run_dir) / "overlays"
+    if not folder.is_dir():
+        return None
+    pngs = sorted(folder.glob("*.png"))
+    exact = [p for p in pngs if p.stem == name]
+    named = exact or [p for p in pngs if name in p.stem]
+    pick = named or pngs
+    return pick[0] if pick else None
+
+
+def run_files(run_dir: Path | None) -> Text:
+    if run_dir is None:
+        return Text("no run folder", style="dim")
+    run_dir = Path(run_dir)
+    text = Text()
+    text.append("run folder: ", style="bold")
+    text.append(f"{run_dir}\n")
+    names = []
+    for name in ("poses.json", "report.md", "report.html", "report.json", "scan", "field", "overlays", "log.txt",
+                 "run.log", "config.yaml"):
+        if (run_dir / name).exists():
+            names.append(name + ("/" if (run_dir / name).is_dir() else ""))
+    text.append("  ".join(names) if names else "(empty)", style="dim")
+    return text
+
+
+class ResultsScreen(Screen):
+    """The objects of the last run, their poses (mm, degrees) and the selected one's overlay."""
+
+    BINDINGS = [STOP_BINDING, Binding("b", "back", "Back"), Binding("o", "back", "Operator", show=False)]
+
+    def compose(self) -> ComposeResult:
+        yield Static(" results ", id="results-title")
+        with Horizontal(id="results-main"):
+            with Vertical(id="results-left"):
+                yield DataTable(id="objects", cursor_type="row", zebra_stripes=True)
+                yield Static(id="files")
+            yield ImagePane("overlay", renderer=self.app.image_renderer, empty="no overlay image", id="overlay")
+        yield Footer(compact=True)
+
+    def on_mount(self) -> None:
+        self.refresh_results()
+
+    def refresh_results(self) -> None:
+        cell = self.app.cell
+        objects = list(getattr(cell, "results", None) or [])
+        table = self.query_one(DataTable)
+        table.clear(columns=True)
+        table.add_columns(*COLUMNS)
+        for i, obj in enumerate(objects):
+            pos = obj.get("position_m") or [None, None, None]
+            mm = [(_num(float(v) * 1000.0, ".1f") if v is not None else "—") for v in pos]
+            table.add_row(str(obj.get("name", f"#{i}")), str(obj.get("model", "")), *mm, rotation_text(obj),
+                          _num(obj.get("fitness"), ".3f"), _num(obj.get("margin"), ".3f"), status_text(obj),
+                          key=str(i))
+        n = len(objects)
+        title = f" results: {n} object{'s' if n != 1 else ''} "
+        self.query_one("#results-title", Static).update(Text(title, style="bold reverse"))
+        self.query_one("#files", Static).update(run_files(getattr(cell, "run_dir", None)))
+        self.show_overlay(0 if objects else None)
+        table.focus()
+
+    def show_overlay(self, index: int | None) -> None:
+        cell = self.app.cell
+        objects = list(getattr(cell, "results", None) or [])
+        pane = self.query_one("#overlay", ImagePane)
+        if index is None or not 0 <= index < len(objects):
+            pane.show(None)
+            return
+        pane.show(overlay_for(getattr(cell, "run_dir", None), str(objects[index].get("name", ""))))
+
+    def on_data_table_row_highlighted(self, event: DataTable.RowHighlighted) -> None:
+        if event.row_key is not None and event.row_key.value is not None:
+            self.show_overlay(int(event.row_key.value))
+
+    def action_back(self) -> None:
+        self.app.pop_screen()

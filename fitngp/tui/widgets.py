@@ -1,0 +1,228 @@
+"""The operator screen's parts: device status, stage progress, the fault banner, the log."""
+
+from __future__ import annotations
+
+import time
+
+from rich.text import Text
+from textual.app import ComposeResult
+from textual.binding import Binding
+from textual.containers import Horizontal, Vertical
+from textual.widgets import Label, ProgressBar, RichLog, Static
+
+from fitngp.cell.machine import Fault, State
+from fitngp.cell.progress import LogLine, Progress
+
+STOP_BINDING = Binding("space", "app.stop", "STOP", key_display="space/esc")
+"""First in every screen's BINDINGS so that STOP comes first in the footer: the App's priority
+binding for the same key replaces it in place (and is the one that acts)."""
+
+STAGE_TITLES = {"calibrate": "calibrate", "scan": "scan", "field": "field", "propose": "propose",
+                "fit": "fit", "report": "report"}
+"""Stage rows in the order shown; a stage not named here gets a row when it first reports."""
+
+STATE_STYLE = {
+    State.IDLE: "dim", State.CONNECTING: "yellow", State.READY: "green", State.CALIBRATING: "cyan",
+    State.SCANNING: "cyan", State.PAUSED: "yellow", State.RECONSTRUCTING: "cyan", State.PROPOSING: "cyan",
+    State.FITTING: "cyan", State.DONE: "bold green", State.FAULT: "bold red", State.STOPPED: "bold red",
+}
+
+
+def _connected(device: object | None) -> bool | None:
+    if device is None:
+        return None
+    try:
+        return bool(device.is_connected)
+    except Exception:  # noqa: BLE001 - a broken driver shows as disconnected
+        return False
+
+
+def device_lines(arm: object | None, camera: object | None, gripper: object | None) -> Text:
+    """One line per device: a coloured dot, its name and what it is doing."""
+    out = Text()
+    for name, dev in (("arm", arm), ("camera", camera), ("gripper", gripper)):
+        conn = _connected(dev)
+        if conn is None:
+            dot, style, what = "○", "dim", "not configured"
+        elif not conn:
+            dot, style, what = "●", "red", "disconnected"
+        else:
+            dot, style, what = "●", "green", "connected"
+        if name == "arm" and conn:
+            try:
+                status = dev.status()
+                what = getattr(status, "value", str(status)).replace("_", " ")
+                if what not in ("ok", "moving"):
+                    style = "red"
+            except Exception:  # noqa: BLE001 - status() never raises by contract; be safe anyway
+                what = "status unknown"
+        out.append(f"{dot} ", style=style)
+        out.append(f"{name:<8}")
+        out.append(f"{what}\n", style=style if style != "green" else "")
+    out.rstrip()
+    return out
+
+
+def format_eta(eta_s: float | None) -> str:
+    if eta_s is None:
+        return ""
+    eta_s = max(0.0, eta_s)
+    return f"ETA {int(eta_s // 60)}:{int(eta_s % 60):02d}" if eta_s >= 60 else f"ETA {eta_s:.0f}s"
+
+
+def progress_detail(p: Progress) -> str:
+    """What a stage is doing, in a few words: the view, the step and held-out PSNR, the object."""
+    m = p.metrics or {}
+    parts: list[str] = []
+    if p.stage == "scan":
+        if p.n:
+            parts.append(f"view {p.k}/{p.n}")
+        view = m.get("view_index", m.get("view"))
+        if view is not None and int(view) != p.k - 1:  # the plan's viewpoint, when not simply the k-th
+            parts.append(f"viewpoint #{view}")
+        if "elevation_deg" in m and "azimuth_deg" in m:
+            parts.append(f"el {float(m['elevation_deg']):.0f}° az {float(m['azimuth_deg']):.0f}°")
+    elif p.stage == "field":
+        if p.n:
+            parts.append(f"step {p.k}/{p.n}")
+        psnr = next((m[k] for k in ("heldout_psnr", "val_psnr", "psnr") if k in m), None)
+        if psnr is not None:
+            parts.append(f"held-out PSNR {float(psnr):.1f} dB")
+        if "loss" in m:
+            parts.append(f"loss {float(m['loss']):.4f}")
+    elif p.stage == "fit":
+        if p.n:
+            parts.append(f"object {p.k}/{p.n}")
+        if "object" in m:
+            parts.append(str(m["object"]))
+        if "fitness" in m:
+            parts.append(f"fitness {float(m['fitness']):.3f}")
+    elif p.n:
+        parts.append(f"{p.k}/{p.n}")
+    if p.message:
+        parts.append(p.message)
+    eta = format_eta(p.eta_s)
+    if eta:
+        parts.append(eta)
+    return " · ".join(parts)
+
+
+class StageRow(Vertical):
+    """One stage: its name, a bar and a line of detail."""
+
+    DEFAULT_CSS = """
+    StageRow { height: 2; }
+    StageRow > Horizontal { height: 1; }
+    StageRow .stage-name { width: 9; }
+    StageRow ProgressBar { width: 1fr; }
+    StageRow ProgressBar Bar { width: 1fr; }
+    StageRow .stage-detail { height: 1; color: $text-muted; padding-left: 9; }
+    """
+
+    def __init__(self, stage: str, **kw) -> None:
+        super().__init__(id=f"stage-{stage}", classes="stage-row", **kw)
+        self.stage = stage
+
+    def compose(self) -> ComposeResult:
+        with Horizontal():
+            yield Label(STAGE_TITLES.get(self.stage, self.stage), classes="stage-name")
+            # total=1 rather than None: an indeterminate bar animates (and breaks snapshots)
+            yield ProgressBar(total=1, show_eta=False, show_percentage=True)
+        yield Static("waiting", classes="stage-detail")
+
+    def show(self, p: Progress) -> None:
+        bar = self.query_one(ProgressBar)
+        if p.n:
+            bar.update(total=p.n, progress=p.k)
+        self.query_one(".stage-detail", Static).update(progress_detail(p) or "running")
+
+    def reset(self) -> None:
+        self.query_one(ProgressBar).update(total=1, progress=0)
+        self.query_one(".stage-detail", Static).update("waiting")
+
+
+class StageBars(Vertical):
+    """A progress row per stage."""
+
+    DEFAULT_CSS = "StageBars { height: auto; }"
+
+    def __init__(self, stages: tuple[str, ...], **kw) -> None:
+        super().__init__(**kw)
+        self.stages = tuple(s for s in stages if s not in ("report",))
+
+    def compose(self) -> ComposeResult:
+        for s in self.stages:
+            yield StageRow(s)
+
+    def row(self, stage: str) -> StageRow:
+        rows = self.query(f"#stage-{stage}")
+        if rows:
+            return rows.first(StageRow)
+        row = StageRow(stage)
+        self.mount(row)
+        return row
+
+    def show(self, p: Progress) -> None:
+        self.row(p.stage).show(p)
+
+    def reset(self) -> None:
+        for row in self.query(StageRow):
+            row.reset()
+
+
+def resume_hint(hint: str) -> str:
+    """The driver's hint ("clear it on the pendant, then resume") with the key that resumes."""
+    hint = hint.strip().rstrip(".") or "fix the cause"
+    for tail in (", then resume", " then resume", ", then retry", " then retry"):
+        if hint.endswith(tail):
+            return hint[: -len(tail)] + ", then press r to resume"
+    return hint + "; then press r to resume"
+
+
+def banner_text(state: State, fault: Fault | None) -> tuple[str, str] | None:
+    """(css class, text) of the banner for ``state``, or None when no banner is due."""
+    if state is State.FAULT:
+        cause = fault.cause if fault else "a device fault"
+        return ("fault", f"FAULT: {cause}\n{resume_hint(fault.hint if fault else '')}  (a aborts; what is saved stays)")
+    if state is State.STOPPED:
+        return ("stopped", "STOPPED by the operator: the arm is halted.\n"
+                           "Press r to resume (re-plans from where the arm is) or a to abort.")
+    if state is State.PAUSED:
+        return ("paused", "PAUSED at a safe point. Press r to resume or a to abort.")
+    return None
+
+
+class FaultBanner(Static):
+    """A banner saying what went wrong and what to do; hidden while all is well."""
+
+    DEFAULT_CSS = """
+    FaultBanner { display: none; height: auto; padding: 0 1; text-style: bold; }
+    FaultBanner.fault { display: block; background: $error; color: $text; }
+    FaultBanner.stopped { display: block; background: $error-darken-1; color: $text; }
+    FaultBanner.paused { display: block; background: $warning-darken-2; color: $text; }
+    """
+
+    def show(self, state: State, fault: Fault | None) -> None:
+        self.remove_class("fault", "stopped", "paused")
+        banner = banner_text(state, fault)
+        if banner is None:
+            self.update("")
+            return
+        self.add_class(banner[0])
+        self.update(banner[1])
+
+
+class CellLog(RichLog):
+    """The operator's log: time, level and message."""
+
+    DEFAULT_CSS = "CellLog { height: 1fr; min-height: 3; }"
+
+    def __init__(self, **kw) -> None:
+        super().__init__(wrap=True, markup=False, highlight=False, max_lines=2000, **kw)
+
+    def add(self, line: LogLine) -> None:
+        stamp = time.strftime("%H:%M:%S", time.localtime(line.time))
+        style = {"warning": "yellow", "error": "bold red"}.get(line.level, "")
+        text = Text(f"{stamp} ", style="dim")
+        text.append(line.message, style=style)
+        self.write(text)
