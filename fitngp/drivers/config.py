@@ -34,6 +34,18 @@ class ArmConfig:
     tcp_offset: tuple[float, float, float, float, float, float] = option(
         (0.0, 0.0, 0.0, 0.0, 0.0, 0.0), "TCP offset set on the controller [x y z rx ry rz], m and axis-angle")
     payload_kg: float = option(0.3, "payload mass (camera + mount), kg", ge=0, le=5)
+    payload_cog: tuple[float, float, float] = option(
+        (0.0, 0.0, 0.03), "payload centre of gravity from the tool flange [x y z], m (ur driver)")
+    dashboard_port: int = option(29999, "dashboard server port (ur driver)", ge=1, le=65535)
+    servo_lookahead_s: float = option(0.1, "servoJ lookahead time: smooths tracking, adds lag, s (ur driver)",
+                                      ge=0.03, le=0.2)
+    servo_gain: float = option(300.0, "servoJ proportional gain (ur driver)", ge=100, le=2000)
+    start_tolerance_rad: float = option(0.01, "a trajectory may start at most this far from the measured joints, rad",
+                                        gt=0, le=0.2)
+    goal_tolerance_rad: float = option(0.002, "a move is done when every joint is this close to the goal, rad",
+                                       gt=0, le=0.05)
+    settle_timeout_s: float = option(2.0, "after the last sample, the arm must reach the goal within this, s",
+                                     gt=0, le=30)
 
     def check(self) -> None:
         for i, (lo, hi) in enumerate(zip(self.joint_lower, self.joint_upper)):

@@ -1,0 +1,1 @@
+"""Driver contract tests (one module per role) and the fakes of vendor SDKs they use."""
