@@ -6,10 +6,9 @@ import asyncio
 import time
 
 import pytest
-from test_tui_fakecell import FakeCell
+from test_tui_fakecell import fake_cell as make_fake_cell
 
 from fitngp.cell.machine import State
-from fitngp.config import Config
 from fitngp.drivers.base import ArmStatus
 from fitngp.tui.app import make_app
 from fitngp.tui.results import ResultsScreen
@@ -28,7 +27,7 @@ async def wait_for(pilot, condition, timeout: float = 20.0, what: str = "") -> N
 
 @pytest.fixture
 def fake_cell(tmp_path):
-    return FakeCell(Config(), tmp_path)
+    return make_fake_cell(tmp_path)
 
 
 def test_full_job_by_keys_reaches_results(fake_cell):
@@ -49,7 +48,7 @@ def test_full_job_by_keys_reaches_results(fake_cell):
 
 @pytest.mark.parametrize("key", ["space", "escape"])
 def test_stop_key_halts_the_arm_mid_move_within_one_period(tmp_path, key):
-    cell = FakeCell(Config(), tmp_path, move_steps=100_000)  # one move of ~200 s: STOP must end it
+    cell = make_fake_cell(tmp_path, move_steps=100_000)  # one move of ~200 s: STOP must end it
 
     async def main():
         app = make_app(cell.config, cell, image_renderer="halfcell")
@@ -89,7 +88,11 @@ def test_stop_works_on_every_screen_and_state(fake_cell):
 
 
 def test_fault_mid_scan_shows_banner_and_resume_completes(tmp_path):
-    cell = FakeCell(Config(), tmp_path, views=6, fault_at_view=3)
+    cell = make_fake_cell(tmp_path, views=6)
+    cell.arm.protective_at_view = 3
+
+    def views_on_disk() -> int:
+        return len(list((cell.run_dir / "scan" / "images").glob("*.png")))
 
     async def main():
         app = make_app(cell.config, cell, image_renderer="halfcell")
@@ -101,13 +104,19 @@ def test_fault_mid_scan_shows_banner_and_resume_completes(tmp_path):
             await pilot.pause(0.05)
             banner = app.operator.query_one(FaultBanner)
             text = str(banner.render())
-            assert banner.display and "protective stop" in text and "press r to resume" in text
+            assert banner.has_class("fault") and "protective stop" in text and "press r to resume" in text
             assert "pendant" in text
-            assert cell.next_view == 3  # the views before the fault are kept
+            assert views_on_disk() == 3  # the views before the fault are kept
+            # r before the operator cleared the stop on the pendant: refused, still faulted
+            await pilot.press("r")
+            await wait_for(pilot, lambda: not app.workers, what="the refused resume")
+            await pilot.pause(0.05)
+            assert cell.machine.state is State.FAULT and banner.has_class("fault")
+            cell.arm.protective = False  # the operator clears it on the pendant
             await pilot.press("r")
             await wait_for(pilot, lambda: isinstance(app.screen, ResultsScreen), what="results after resume")
-            assert cell.next_view == 6
-            assert not app.operator.query_one(FaultBanner).has_class("fault")
+            assert views_on_disk() == 6
+            assert not banner.has_class("fault")
     asyncio.run(main())
 
 

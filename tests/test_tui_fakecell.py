@@ -1,8 +1,9 @@
-"""A small stand-in Cell with the real Cell's API, driving a real CellMachine and Channel.
+"""The real :class:`fitngp.cell.cell.Cell` on small fake drivers and fake stages, for the TUI tests.
 
-Used by the TUI tests for crafted, deterministic screens (snapshots) and for behaviour that must
-not depend on the pipeline's speed. The arm moves in a control loop of ``period`` seconds and
-checks its stop flag every period, like the simulated arm.
+The Cell's own machinery (threading, fault policy, stop / pause / abort / resume, run folders) is
+real; only the arm, camera and the stage functions are stand-ins, so a whole job takes a few
+hundred milliseconds and the screens can be driven deterministically. The arm moves in a control
+loop of ``period`` seconds and checks its stop flag every period, like the simulated arm.
 """
 
 from __future__ import annotations
@@ -15,32 +16,24 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from fitngp.cell.machine import (
-    STAGE_STATE,
-    Abort,
-    CellMachine,
-    Connect,
-    Fault,
-    Pause,
-    Resume,
-    Stage,
-    StageFinished,
-    Start,
-    State,
-    Stop,
-    TransitionError,
-)
-from fitngp.cell.progress import Channel
+from fitngp.cell.cell import Cell
+from fitngp.cell.machine import Stage, State
+from fitngp.cell.pipeline import Pipeline, StageContext
+from fitngp.config import Config
 from fitngp.drivers.base import ArmFault, ArmStatus, ProtectiveStop
 
 
 class FakeArm:
-    def __init__(self, period: float = 0.002):
+    """Moves ``move_steps`` control periods per view; a scheduled protective stop stays until cleared."""
+
+    def __init__(self, period: float = 0.002, move_steps: int = 10):
         self.period = period
+        self.move_steps = move_steps
         self.is_connected = False
         self.q = np.zeros(6)
         self.moving = False
-        self.fault: ArmStatus | None = None
+        self.protective = False
+        self.protective_at_view: int | None = None
         self.steps = 0
         self.stop_time: float | None = None
         self.last_step_time: float | None = None
@@ -53,13 +46,20 @@ class FakeArm:
         self.stop()
         self.is_connected = False
 
-    def execute(self, n_steps: int) -> None:
+    def joint_positions(self) -> np.ndarray:
+        return self.q.copy()
+
+    def move_to_view(self, view: int) -> None:
         self._stop.clear()
+        if view == self.protective_at_view:
+            self.protective_at_view = None
+            self.protective = True
+            raise ProtectiveStop(f"protective stop while moving to view {view}")
         self.moving = True
         try:
-            for _ in range(n_steps):
+            for _ in range(self.move_steps):
                 if self._stop.is_set():
-                    raise ArmFault("stopped by the operator")
+                    raise ArmFault("the move was stopped")
                 self.q = self.q + 1e-3
                 self.steps += 1
                 self.last_step_time = time.monotonic()
@@ -74,8 +74,8 @@ class FakeArm:
     def status(self) -> ArmStatus:
         if not self.is_connected:
             return ArmStatus.DISCONNECTED
-        if self.fault is not None:
-            return self.fault
+        if self.protective:
+            return ArmStatus.PROTECTIVE_STOP
         return ArmStatus.MOVING if self.moving else ArmStatus.OK
 
 
@@ -89,6 +89,9 @@ class FakeDevice:
     def close(self) -> None:
         self.is_connected = False
 
+    def activate(self) -> None:
+        pass
+
 
 def write_png(path: Path, seed: int, size: tuple[int, int] = (64, 48)) -> Path:
     w, h = size
@@ -99,129 +102,6 @@ def write_png(path: Path, seed: int, size: tuple[int, int] = (64, 48)) -> Path:
     return path
 
 
-class FakeCell:
-    """Scan → field → propose → fit in a few hundred milliseconds, with the real Cell's API."""
-
-    def __init__(self, config, runs_dir: Path, views: int = 6, field_steps: int = 4,
-                 objects: tuple[str, ...] = ("nut_1", "washer_1"), move_steps: int = 10,
-                 fault_at_view: int = -1, period: float = 0.002):
-        self.config = config
-        self.machine = CellMachine()
-        self.channel = Channel()
-        self.machine.subscribe(self.channel.publish)
-        self.arm = FakeArm(period)
-        self.camera = FakeDevice()
-        self.gripper = FakeDevice()
-        self.runs_dir = Path(runs_dir)
-        self.run_dir: Path | None = None
-        self.results: list[dict] = []
-        self.last_image: Path | None = None
-        self.views, self.field_steps, self.objects = views, field_steps, objects
-        self.move_steps, self.fault_at_view = move_steps, fault_at_view
-        self.next_view = 0
-        self.closed = False
-
-    # blocking -------------------------------------------------------------------------------
-    def connect(self) -> State:
-        self.machine.handle(Connect())
-        for d in (self.arm, self.camera, self.gripper):
-            d.connect()
-        return self.machine.handle(StageFinished(Stage.CONNECT))
-
-    def run_job(self, stage: Stage = Stage.SCAN, resume_dir=None) -> State:
-        self.machine.handle(Start(stage))
-        self.run_dir = self.runs_dir / "run-0001"
-        self.run_dir.mkdir(parents=True, exist_ok=True)
-        self.results, self.next_view = [], 0
-        self.channel.log(f"run folder {self.run_dir}")
-        return self._run_from(stage)
-
-    def resume(self) -> State:
-        self.arm.fault = None
-        state = self.machine.handle(Resume())
-        return self._run_from(next(s for s, st in STAGE_STATE.items() if st is state))
-
-    def run_calibration(self) -> State:
-        self.machine.handle(Start(Stage.CALIBRATE))
-        return self.machine.handle(StageFinished(Stage.CALIBRATE))
-
-    # immediate ------------------------------------------------------------------------------
-    def stop(self) -> None:
-        self.arm.stop()
-        self.machine.handle(Stop())
-
-    def pause(self) -> None:
-        self.machine.handle(Pause())
-
-    def abort(self) -> None:
-        self.machine.handle(Abort())
-
-    def close(self) -> None:
-        self.closed = True
-        for d in (self.arm, self.camera, self.gripper):
-            d.close()
-
-    # the job --------------------------------------------------------------------------------
-    def _run_from(self, stage: Stage) -> State:
-        order = [Stage.SCAN, Stage.FIELD, Stage.PROPOSE, Stage.FIT]
-        for s in order[order.index(stage):]:
-            if not getattr(self, f"_{s.value}")():
-                return self.machine.state
-            try:
-                self.machine.handle(StageFinished(s))
-            except TransitionError:
-                return self.machine.state
-        return self.machine.state
-
-    def _running(self, stage: Stage) -> bool:
-        return self.machine.state is STAGE_STATE[stage]
-
-    def _scan(self) -> bool:
-        while self.next_view < self.views:
-            if not self._running(Stage.SCAN):
-                return False
-            i = self.next_view
-            if i == self.fault_at_view:
-                self.fault_at_view = -1
-                self.arm.fault = ArmStatus.PROTECTIVE_STOP
-                self.channel.log(f"protective stop while moving to view {i}", "error")
-                self.machine.handle(Fault(f"protective stop while moving to view {i}", ProtectiveStop.hint,
-                                          "protective_stop"))
-                return False
-            try:
-                self.arm.execute(self.move_steps)
-            except ArmFault:
-                return False
-            path = write_png(self.run_dir / "scan" / "images" / f"frame_{i:04d}.png", i)
-            self.last_image = path
-            self.next_view += 1
-            self.channel.progress("scan", i + 1, self.views, image=str(path), view_index=i)
-        return True
-
-    def _field(self) -> bool:
-        for k in range(self.field_steps):
-            if not self._running(Stage.FIELD):
-                return False
-            time.sleep(0.005)
-            self.channel.progress("field", k + 1, self.field_steps, loss=0.1 / (k + 1), psnr=20.0 + k)
-        return True
-
-    def _propose(self) -> bool:
-        self.channel.progress("propose", 1, 1, message=f"{len(self.objects)} clusters")
-        return self._running(Stage.PROPOSE)
-
-    def _fit(self) -> bool:
-        for j, name in enumerate(self.objects):
-            if not self._running(Stage.FIT):
-                return False
-            write_png(self.run_dir / "overlays" / f"{name}.png", 10 + j)
-            self.results.append(fake_result(name, j))
-            self.channel.progress("fit", j + 1, len(self.objects), object=name)
-        (self.run_dir / "poses.json").write_text(json.dumps({"frame": "base", "units": "m",
-                                                              "objects": self.results}))
-        return True
-
-
 def fake_result(name: str, j: int) -> dict:
     return {"name": name, "model": name.rsplit("_", 1)[0],
             "base_T_obj": [[1, 0, 0, 0.4 + 0.05 * j], [0, 1, 0, -0.02 * j], [0, 0, 1, 0.004], [0, 0, 0, 1]],
@@ -230,10 +110,55 @@ def fake_result(name: str, j: int) -> dict:
             "error": {"translation_mm": 0.4 + j, "rotation_deg": 0.9 + j}}
 
 
-def test_fake_cell_runs_a_job(tmp_path):
-    from fitngp.config import Config
+def fake_pipeline(views: int = 6, field_steps: int = 4, objects: tuple[str, ...] = ("nut_1", "washer_1")) -> Pipeline:
+    def scan(ctx: StageContext) -> bool:
+        images = ctx.run.scan_dir / "images"
+        done = len(list(images.glob("*.png"))) if images.is_dir() else 0  # resume skips what is on disk
+        for i in range(done, views):
+            if ctx.should_stop():
+                return False
+            ctx.arm.move_to_view(i)
+            path = write_png(images / f"frame_{i:04d}.png", i)
+            ctx.progress(i + 1, views, image=str(path), view_index=i)
+        return True
 
-    cell = FakeCell(Config(), tmp_path)
-    assert cell.connect() is State.READY
+    def field(ctx: StageContext) -> bool:
+        for k in range(field_steps):
+            if ctx.should_stop():
+                return False
+            time.sleep(0.005)
+            ctx.progress(k + 1, field_steps, loss=0.1 / (k + 1), psnr=20.0 + k)
+        return True
+
+    def propose(ctx: StageContext) -> bool:
+        ctx.progress(1, 1, f"{len(objects)} clusters")
+        return True
+
+    def fit(ctx: StageContext) -> bool:
+        results = []
+        for j, name in enumerate(objects):
+            write_png(ctx.run.overlays_dir / f"{name}.png", 10 + j)
+            results.append(fake_result(name, j))
+            ctx.progress(j + 1, len(objects), object=name)
+        ctx.run.poses_path.write_text(json.dumps({"frame": "base", "units": "m", "objects": results}))
+        return True
+
+    p = Pipeline()
+    p.stages.update({Stage.SCAN: scan, Stage.FIELD: field, Stage.PROPOSE: propose, Stage.FIT: fit})
+    return p
+
+
+def fake_cell(runs_dir: Path, config: Config | None = None, *, period: float = 0.002, move_steps: int = 10,
+              **pipeline_kw) -> Cell:
+    """A real Cell on fake drivers and fake stages."""
+    config = config or Config()
+    return Cell(config, arm=FakeArm(period, move_steps), camera=FakeDevice(), gripper=FakeDevice(),
+                runs_dir=Path(runs_dir), pipeline=fake_pipeline(**pipeline_kw))
+
+
+def test_fake_cell_runs_a_job(tmp_path):
+    cell = fake_cell(tmp_path)
+    cell.connect()
+    assert cell.state is State.READY
     assert cell.run_job() is State.DONE
     assert len(cell.results) == 2 and (cell.run_dir / "poses.json").exists()
