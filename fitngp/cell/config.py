@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 from fitngp.options import option
 
@@ -32,7 +33,9 @@ class ScanConfig:
 
     centre: tuple[float, float, float] = option((0.45, 0.0, 0.0), "point every view looks at (base), m")
     radius: float = option(0.30, "camera distance from the centre, m", gt=0.05, le=2.0)
-    elevations_deg: tuple[float, ...] = option((35.0, 50.0, 65.0, 80.0), "elevation of each ring, deg")
+    elevations_deg: tuple[float, ...] = option(
+        (45.0, 57.0, 69.0, 81.0), "elevation of each ring, deg (at radius 0.3 a UR5e reaches every view down "
+        "to ~45° on one arm branch; lower rings lose the views over its own base)")
     views_per_ring: tuple[int, ...] = option((24, 22, 18, 14), "views on each ring (78 in all by default)")
     azimuth_span_deg: float = option(360.0, "azimuth range covered by the rings, deg", gt=0, le=360)
     settle_s: float = option(0.15, "time the arm rests before each capture, s", ge=0, le=5)
@@ -41,6 +44,18 @@ class ScanConfig:
     coverage_deg: float = option(0.0, "keep only views within this angle of the reference view (0 = all)",
                                  ge=0, le=180)
     seed: int = option(0, "seed for random view subsets", ge=0)
+    reference_view: int = option(-1, "view index the coverage angle is measured from (-1 = the highest view)",
+                                 ge=-1)
+    image_up: Literal["toward_base", "away_from_base", "zenith"] = option(
+        "toward_base", "image 'up' of every view: 'toward_base' (the wrist barely turns and, with the default "
+        "mount, the flange stays on the far side of the camera, which keeps low views over the base "
+        "reachable), 'away_from_base', or 'zenith' (level horizon: wrist 3 turns once per ring)")
+    azimuth_start_deg: float = option(0.0, "azimuth of each ring's first view (0 = base +x), deg", ge=-360, le=360)
+    capture_s: float = option(0.05, "time one capture takes at rest (exposure + transfer), s; "
+                                    "used for the scan-time estimate", ge=0, le=5)
+    ik_max_joint_step_rad: float = option(
+        1.2, "an IK solution further than this from the previous waypoint (any joint) is a wrist or "
+             "elbow flip and the view is skipped, rad", gt=0, le=6.3)
 
     def check(self) -> None:
         if len(self.elevations_deg) != len(self.views_per_ring):

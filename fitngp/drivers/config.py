@@ -30,7 +30,9 @@ class ArmConfig:
     max_acceleration: float = option(2.0, "joint acceleration limit, rad/s²", gt=0, le=40)
     max_jerk: float = option(20.0, "joint jerk limit, rad/s³", gt=0, le=2000)
     home: tuple[float, float, float, float, float, float] = option(
-        (0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0), "joint configuration the cell starts from, rad")
+        (2.8771, -1.5027, 1.8866, -1.9548, -1.5708, 2.8771),
+        "joint configuration the cell starts from, rad (default: elbow up in front of the arm, the camera "
+        "0.3 m above the scan centre (0.45, 0, 0) looking down; every scan's IK chain starts here)")
     tcp_offset: tuple[float, float, float, float, float, float] = option(
         (0.0, 0.0, 0.0, 0.0, 0.0, 0.0), "TCP offset set on the controller [x y z rx ry rz], m and axis-angle")
     payload_kg: float = option(0.3, "payload mass (camera + mount), kg", ge=0, le=5)
