@@ -11,6 +11,7 @@ on every screen, before any widget sees the key.
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from typing import Any
 
 from textual import work
@@ -39,11 +40,14 @@ class FitngpApp(App):
         Binding("ctrl+q", "quit", "Quit", priority=True),
     ]
 
-    def __init__(self, config: Any, cell: Any, image_renderer: str = "auto") -> None:
+    def __init__(self, config: Any, cell: Any, image_renderer: str = "auto",
+                 calibration_flow: Callable[[Any], Any] | None = None) -> None:
         super().__init__()
         self.config = config
         self.cell = cell
         self.image_renderer = image_renderer
+        self.calibration_flow = calibration_flow
+        """Builds the wizard's flow from the cell (default: fitngp.cell.calibrate.wizard_flow)."""
         self.operator = OperatorScreen()
         self._unsubscribe = None
 
@@ -139,12 +143,14 @@ class FitngpApp(App):
             self.push_screen(CalibrationWizard())
 
 
-def make_app(config: Any, cell: Any, image_renderer: str = "auto") -> FitngpApp:
+def make_app(config: Any, cell: Any, image_renderer: str = "auto",
+             calibration_flow: Callable[[Any], Any] | None = None) -> FitngpApp:
     """The app on ``cell`` (a :class:`fitngp.cell.cell.Cell`, real or simulated).
 
-    ``image_renderer``: ``auto`` (the terminal's best graphics protocol), ``halfcell`` or ``unicode``.
+    ``image_renderer``: ``auto`` (the terminal's best graphics protocol), ``halfcell`` or
+    ``unicode``. ``calibration_flow(cell)`` builds the wizard's steps (tests pass their own).
     """
-    return FitngpApp(config, cell, image_renderer=image_renderer)
+    return FitngpApp(config, cell, image_renderer=image_renderer, calibration_flow=calibration_flow)
 
 
 def run_app(config: Any, cell: Any, image_renderer: str = "auto") -> int:

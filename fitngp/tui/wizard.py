@@ -1,19 +1,254 @@
-"""The calibration wizard (placeholder until the calibration flow lands)."""
+"""The calibration wizard: one step at a time, each repeatable, the whole wizard abandonable.
+
+Steps: board check (live corner detection) → planned poses → capture (per-view quality) →
+solve → report (residuals, method agreement) → save. The wizard only shows and sequences; the
+work is done by a *flow* object (:class:`WizardFlow`) from ``fitngp.cell`` (the calibration
+steps that move the arm live in the cell, which owns kinematics and the safety checks). Each
+step runs in a worker thread; ``update`` may be called from it any number of times (for the
+live board check and each captured view) and is forwarded to the UI with ``post_message``.
+STOP (space, escape) works here as everywhere.
+"""
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+from rich.text import Text
+from textual import work
 from textual.app import ComposeResult
 from textual.binding import Binding
+from textual.containers import Horizontal, Vertical
+from textual.message import Message
 from textual.screen import Screen
-from textual.widgets import Footer, Static
+from textual.widgets import DataTable, Footer, Static
+
+from fitngp.tui.images import ImagePane
+from fitngp.tui.widgets import STOP_BINDING
+
+STEPS: tuple[tuple[str, str], ...] = (
+    ("board", "Board check"),
+    ("plan", "Planned poses"),
+    ("capture", "Capture"),
+    ("solve", "Solve"),
+    ("report", "Report"),
+    ("save", "Save"),
+)
+STEP_HELP = {
+    "board": "Point the camera at the board: corners are detected live. Enter checks again.",
+    "plan": "Poses around the board, checked against the arm's limits and the workspace.",
+    "capture": "The arm visits each planned pose; each view's corners and reprojection error.",
+    "solve": "Intrinsics, then hand-eye (Tsai), compared with the other methods.",
+    "report": "Residuals and method agreement: accept, or repeat a step.",
+    "save": "Write the calibration files the cell loads.",
+}
+
+
+@dataclass
+class StepResult:
+    """What a step shows: ``ok`` (may the wizard go on), a summary, an optional table and image."""
+
+    ok: bool
+    summary: str
+    columns: tuple[str, ...] = ()
+    rows: list[tuple[Any, ...]] = field(default_factory=list)
+    image: str | Path | None = None
+    final: bool = True
+    """False for interim updates from a running step (a live detection, one more view)."""
+
+
+class WizardFlow(Protocol):
+    """The calibration steps, as the wizard drives them. Blocking; called in a worker thread."""
+
+    def run_step(self, step: str, update: Callable[[StepResult], None]) -> StepResult:
+        """Run ``step`` (a name in :data:`STEPS`); raise to report a failure (shown, repeatable)."""
+
+    def abandon(self) -> None:
+        """Leave the calibration: stop what runs, keep the old calibration files."""
+
+
+def default_flow(cell: Any) -> WizardFlow | None:
+    """The cell's calibration flow (``fitngp.cell.calibrate``), or None where it is not built."""
+    try:
+        from fitngp.cell import calibrate
+    except ImportError:
+        return None
+    make = getattr(calibrate, "wizard_flow", None)
+    return make(cell) if callable(make) else None
+
+
+class StepUpdate(Message):
+    def __init__(self, step: str, result: StepResult | None, error: str = "") -> None:
+        super().__init__()
+        self.step = step
+        self.result = result
+        self.error = error
 
 
 class CalibrationWizard(Screen):
-    BINDINGS = [Binding("b", "back", "Back")]
+    """The wizard screen. ``flow`` defaults to :func:`default_flow` on the app's cell."""
+
+    BINDINGS = [
+        STOP_BINDING,
+        Binding("enter", "run_step", "Run step"),
+        Binding("n", "next_step", "Next"),
+        Binding("u", "previous_step", "Previous"),
+        Binding("x", "abandon", "Abandon"),
+    ]
+
+    def __init__(self, flow: WizardFlow | None = None) -> None:
+        super().__init__()
+        self._flow = flow
+        self.index = 0
+        self.status: dict[str, str] = {name: "pending" for name, _ in STEPS}
+        self.results: dict[str, StepResult] = {}
+        self.errors: dict[str, str] = {}
+        self.running: str | None = None
+
+    @property
+    def flow(self) -> WizardFlow | None:
+        if self._flow is None:
+            factory = getattr(self.app, "calibration_flow", None) or default_flow
+            self._flow = factory(self.app.cell)
+        return self._flow
+
+    @property
+    def step(self) -> str:
+        return STEPS[self.index][0]
 
     def compose(self) -> ComposeResult:
-        yield Static("calibration wizard")
-        yield Footer()
+        yield Static(Text(" calibration wizard ", style="bold reverse"), id="wizard-title")
+        with Horizontal(id="wizard-main"):
+            yield Static(id="wizard-steps")
+            with Vertical(id="wizard-body"):
+                yield Static(id="wizard-help")
+                yield Static(id="wizard-summary")
+                table = DataTable(id="wizard-table", cursor_type="row", zebra_stripes=True)
+                table.can_focus = False  # enter runs the step; the table only shows
+                yield table
+            yield ImagePane("camera", renderer=self.app.image_renderer, empty="no image", id="wizard-image")
+        yield Footer(compact=True)
 
-    def action_back(self) -> None:
+    def on_mount(self) -> None:
+        if self.flow is None:
+            self.errors["board"] = "the calibration flow is not built yet (fitngp.cell.calibrate.wizard_flow)"
+        self.refresh_view()
+
+    # -- display ---------------------------------------------------------------------------------
+
+    def refresh_view(self) -> None:
+        marks = {"pending": ("·", "dim"), "running": ("▶", "yellow"), "ok": ("✔", "green"),
+                 "failed": ("✘", "red")}
+        steps = Text()
+        for i, (name, title) in enumerate(STEPS):
+            mark, style = marks[self.status[name]]
+            line = Text(f"{mark} {i + 1} {title}\n", style=style)
+            if i == self.index:
+                line.stylize("bold reverse")
+            steps.append(line)
+        self.query_one("#wizard-steps", Static).update(steps)
+        name, title = STEPS[self.index]
+        help_text = Text(f"Step {self.index + 1} of {len(STEPS)}: {title}\n", style="bold")
+        help_text.append(STEP_HELP[name], style="dim")
+        self.query_one("#wizard-help", Static).update(help_text)
+        result = self.results.get(name)
+        summary = Text()
+        if self.running == name:
+            summary.append("running… (space/esc stops the arm)\n", style="yellow")
+        if name in self.errors:
+            summary.append(f"{self.errors[name]}\n", style="bold red")
+        if result is not None:
+            summary.append(result.summary, style="" if result.ok else "red")
+        elif self.running != name and name not in self.errors:
+            summary.append("press enter to run this step", style="dim")
+        self.query_one("#wizard-summary", Static).update(summary)
+        table = self.query_one(DataTable)
+        table.clear(columns=True)
+        if result is not None and result.columns:
+            table.add_columns(*result.columns)
+            for row in result.rows:
+                table.add_row(*[r if isinstance(r, Text) else str(r) for r in row])
+        table.display = bool(result is not None and result.columns)
+        self.query_one("#wizard-image", ImagePane).show(result.image if result is not None else None)
+        self.refresh_bindings()
+
+    # -- keys --------------------------------------------------------------------------------------
+
+    def check_action(self, action: str, parameters: tuple[object, ...]) -> bool | None:
+        if action == "run_step":
+            prior_ok = all(self.status[n] == "ok" for n, _ in STEPS[: self.index])
+            return True if self.running is None and prior_ok and self.flow is not None else None
+        if action == "next_step":
+            return True if self.running is None and self.status[self.step] == "ok" and \
+                self.index < len(STEPS) - 1 else None
+        if action == "previous_step":
+            return True if self.running is None and self.index > 0 else None
+        return True
+
+    def action_run_step(self) -> None:
+        if self.check_action("run_step", ()) is not True:
+            return
+        name = self.step
+        # repeating a step invalidates what was built on it
+        for later, _ in STEPS[self.index:]:
+            self.status[later] = "pending"
+            self.results.pop(later, None)
+            self.errors.pop(later, None)
+        self.status[name] = "running"
+        self.running = name
+        self.refresh_view()
+        self._run(name)
+
+    @work(thread=True, group="wizard", exit_on_error=False)
+    def _run(self, name: str) -> None:
+        def update(result: StepResult) -> None:
+            result.final = False
+            self.post_message(StepUpdate(name, result))
+
+        try:
+            result = self.flow.run_step(name, update)
+        except Exception as e:  # noqa: BLE001 - any failure is shown and the step can be repeated
+            self.post_message(StepUpdate(name, None, f"{type(e).__name__}: {e}"))
+            return
+        result.final = True
+        self.post_message(StepUpdate(name, result))
+
+    def on_step_update(self, message: StepUpdate) -> None:
+        name = message.step
+        if message.error:
+            self.errors[name] = message.error
+            self.status[name] = "failed"
+            self.running = None
+        elif message.result is not None:
+            self.results[name] = message.result
+            if message.result.final:
+                self.status[name] = "ok" if message.result.ok else "failed"
+                self.running = None
+        if name == self.step or self.running is None:
+            self.refresh_view()
+        if message.result is not None and message.result.final and message.result.ok:
+            self.app.note(f"calibration: {dict(STEPS)[name].lower()} done")
+            if name != STEPS[-1][0]:
+                self.action_next_step()
+
+    def action_next_step(self) -> None:
+        if self.check_action("next_step", ()) is True:
+            self.index += 1
+            self.refresh_view()
+
+    def action_previous_step(self) -> None:
+        if self.check_action("previous_step", ()) is True:
+            self.index -= 1
+            self.refresh_view()
+
+    def action_abandon(self) -> None:
+        if self.flow is not None:
+            try:
+                self.flow.abandon()
+            except Exception as e:  # noqa: BLE001
+                self.app.note(f"abandoning the calibration: {e}", "warning")
+        if self.status["save"] != "ok":
+            self.app.note("calibration abandoned; the previous calibration files are unchanged", "warning")
         self.app.pop_screen()
