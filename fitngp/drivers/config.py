@@ -82,3 +82,8 @@ class GripperConfig:
     slave_id: int = option(9, "Modbus slave id (Robotiq default 9)", ge=1, le=247)
     timeout_s: float = option(0.5, "read/write timeout, s", gt=0, le=10)
     open_before_scan: bool = option(True, "open the fingers before a scan so they stay out of view")
+    model: Literal["2f85", "2f140"] = option("2f85", "Robotiq model: sets the stroke (85 or 140 mm)")
+    activation_timeout_s: float = option(10.0, "activation (fingers open and close once) must finish within, s",
+                                         gt=0, le=60)
+    move_timeout_s: float = option(5.0, "a move must stop (at position or on an object) within, s", gt=0, le=60)
+    default_force: float = option(0.5, "force for open(), 0…1", ge=0, le=1)
