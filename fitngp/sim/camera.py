@@ -1,0 +1,88 @@
+"""The simulated wrist camera: renders the shared :class:`~fitngp.sim.world.SimWorld` from the TRUE
+camera pose (true FK · true hand-eye), so the images carry the arm's and the calibration's errors
+exactly as a real cell's do. Implements :class:`fitngp.drivers.base.Camera`.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from fitngp.drivers.base import CameraDisconnected, CameraTimeout, Frame, Intrinsics
+
+
+class SimCamera:
+    """A :class:`~fitngp.drivers.base.Camera` over a :class:`~fitngp.sim.world.SimWorld`.
+
+    ``capture()`` renders (blocks ~0.1-0.5 s at 640×480) with sensor noise. Injected fault:
+    ``world.sim.faults.camera_timeout_at_view = k`` makes the k-th ``capture()`` call (0-based
+    count of calls) raise :class:`CameraTimeout`, once.
+    """
+
+    def __init__(self, world: Any):
+        self.world = world
+        self._connected = False
+        self._renderer = None
+        self._count = 0
+        self._timeout_fired = False
+
+    # lifecycle --------------------------------------------------------------------------------
+    @property
+    def is_connected(self) -> bool:
+        return self._connected
+
+    def connect(self) -> None:
+        """Builds the renderer for the world's scene (loading it by name from the sim config if the
+        world has none yet). Raises InputError for an unknown scene."""
+        from fitngp.sim.render import Renderer
+        from fitngp.sim.scene import load_scene
+
+        with self.world.lock:
+            if self.world.scene is None:
+                self.world.scene = load_scene(self.world.sim.scene)
+            scene = self.world.scene
+        self._renderer = Renderer(scene, self.world.sim.render)
+        self._connected = True
+
+    def close(self) -> None:
+        """Safe to call twice."""
+        self._connected = False
+        self._renderer = None
+
+    def __enter__(self) -> SimCamera:
+        self.connect()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # data ---------------------------------------------------------------------------------------
+    def intrinsics(self) -> Intrinsics:
+        """The TRUE intrinsics of the simulated camera (with the configured lens distortion)."""
+        return self.world.intrinsics
+
+    @property
+    def captures(self) -> int:
+        """How many times ``capture()`` was called."""
+        return self._count
+
+    def capture(self) -> Frame:
+        """Renders the scene from the camera's true pose now. Raises CameraDisconnected when not
+        connected, CameraTimeout when the configured fault fires."""
+        if not self._connected or self._renderer is None:
+            raise CameraDisconnected("simulated camera is not connected")
+        view = self._count
+        self._count += 1
+        k = self.world.sim.faults.camera_timeout_at_view
+        if k >= 0 and view == k and not self._timeout_fired:
+            self._timeout_fired = True
+            raise CameraTimeout(f"simulated capture timed out at view {view} (injected fault)")
+        with self.world.lock:
+            base_T_cam = np.array(self.world.true_base_T_cam(), float)
+            t = float(self.world.time)
+            # capture noise: seeded by the sim seed and the capture count (reproducible runs)
+            rng = np.random.default_rng([self.world.sim.seed, 7919, view])
+        out = self._renderer.render(base_T_cam, self.world.intrinsics, rng)
+        return Frame(out.rgb, t, float(self.world.camera.exposure_us),
+                     {"base_T_cam_true": base_T_cam, "view": view})
