@@ -54,7 +54,7 @@ class ScanConfig:
     capture_s: float = option(0.05, "time one capture takes at rest (exposure + transfer), s; "
                                     "used for the scan-time estimate", ge=0, le=5)
     ik_max_joint_step_rad: float = option(
-        1.2, "an IK solution further than this from the previous waypoint (any joint) is a wrist or "
+        2.0, "an IK solution further than this from the previous waypoint (any joint) is a wrist or "
              "elbow flip and the view is skipped, rad", gt=0, le=6.3)
 
     def check(self) -> None:

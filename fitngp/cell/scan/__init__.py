@@ -5,7 +5,9 @@ and execution into a posed-image dataset (docs/scan.md).
 ``run_scan(arm, camera, plan, out_dir, progress=..., should_stop=...) -> ScanResult``.
 """
 
+from fitngp.cell.scan.execute import ScanResult, run_scan
 from fitngp.cell.scan.plan import NotEnoughViews, ScanPlan, SkippedView, check_plan, plan_scan
 from fitngp.cell.scan.safety import StartMismatch, UnsafePlan
 
-__all__ = ["plan_scan", "check_plan", "ScanPlan", "SkippedView", "NotEnoughViews", "UnsafePlan", "StartMismatch"]
+__all__ = ["plan_scan", "run_scan", "ScanResult", "check_plan", "ScanPlan", "SkippedView", "NotEnoughViews",
+           "UnsafePlan", "StartMismatch"]

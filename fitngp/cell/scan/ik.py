@@ -49,7 +49,7 @@ class IKSolver:
     """Damped-least-squares IK with joint limits for one arm model (nominal kinematics)."""
 
     def __init__(self, model: str = "ur5e", lower: np.ndarray | None = None, upper: np.ndarray | None = None,
-                 max_joint_step: float = 1.2):
+                 max_joint_step: float = 2.0):
         self.kin = Kinematics(model)
         self.lower = np.full(6, -2 * np.pi) if lower is None else np.asarray(lower, float)
         self.upper = np.full(6, 2 * np.pi) if upper is None else np.asarray(upper, float)
