@@ -149,10 +149,12 @@ class Capture:
 
 
 def capture_views(arm, camera, plan: CalibrationPlan, *, model: str = "ur5e", sim_world=None,
-                  progress: Progress = _no_progress, should_stop: Callable[[], bool] = lambda: False) -> list[Capture]:
+                  progress: Progress = _no_progress, should_stop: Callable[[], bool] = lambda: False,
+                  on_capture: Callable[[Capture], None] | None = None) -> list[Capture]:
     """Run the planned moves (each ends with the settle time at rest) and capture at each pose.
 
-    Returns early (with what it has) when ``should_stop()``. Driver faults propagate typed."""
+    Returns early (with what it has) when ``should_stop()``; ``on_capture`` sees each capture as it
+    is taken. Driver faults propagate typed."""
     from fitngp.drivers.kinematics import Kinematics
 
     kin = Kinematics(model)
@@ -165,11 +167,13 @@ def capture_views(arm, camera, plan: CalibrationPlan, *, model: str = "ur5e", si
         arm.execute(move.trajectory)
         frame = camera.capture()
         q = np.asarray(arm.joint_positions(), float)
-        truth = None
-        if sim_world is not None:
+        truth = frame.info.get("base_T_cam_true") if isinstance(frame.info, dict) else None
+        if truth is None and sim_world is not None:
             with sim_world.lock:
                 truth = sim_world.true_base_T_cam()
         captures.append(Capture(move.view_index, np.asarray(frame.image), q, kin.fk(q), truth))
+        if on_capture is not None:
+            on_capture(captures[-1])
         progress(k + 1, n, f"captured pose {move.view_index}")
     return captures
 
@@ -204,7 +208,8 @@ def solve_captures(config, captures: list[Capture], camera_intrinsics: Intrinsic
         intr = factory_intrinsics(detected, camera_intrinsics)
     else:
         size = (camera_intrinsics.width, camera_intrinsics.height)
-        intr = calibrate_intrinsics(detected, size, guess=camera_intrinsics, distortion_model=cal.distortion_model)
+        # no seed from the camera: on the sim it reports the TRUE intrinsics, which would flatter the result
+        intr = calibrate_intrinsics(detected, size, guess=None, distortion_model=cal.distortion_model)
     views = [with_pose(v, intr.intrinsics, cal.max_pnp_rms_px) for v in detected]
     by_index = {c.index: c for c in captures}
     usable = [v for v in views if v.ok]
@@ -299,12 +304,12 @@ def save_outputs(out: Path, config, solution: CalibrationSolution, report: str, 
 
 
 # ---------------------------------------------------------------------------------------------
-# the whole flow
+# the whole flow, step by step
 
 
 @dataclass
 class CalibrationOutcome:
-    """The result of :func:`calibrate_cell`: ``complete`` False when stopped before solving."""
+    """The result of a whole calibration: ``complete`` False when stopped before solving."""
 
     complete: bool
     plan: CalibrationPlan | None = None
@@ -316,43 +321,254 @@ class CalibrationOutcome:
     timings: dict[str, float] = field(default_factory=dict)
 
 
+@dataclass
+class StepResult:
+    """What one wizard step shows (the fields the UI's wizard reads): ``ok`` (may it go on), a
+    summary, an optional table (``columns``, ``rows``) and image, ``final`` False for interim updates."""
+
+    ok: bool
+    summary: str
+    columns: tuple[str, ...] = ()
+    rows: list[tuple[Any, ...]] = field(default_factory=list)
+    image: str | Path | None = None
+    final: bool = True
+
+
+WIZARD_STEPS = ("board", "plan", "capture", "solve", "report", "save")
+
+
+class CalibrationFlow:
+    """The calibration's steps on a connected arm and camera, each callable (and repeatable) alone:
+    :meth:`check_board`, :meth:`plan`, :meth:`capture`, :meth:`solve`, :meth:`validate`,
+    :meth:`save`; :meth:`run_all` does them in order (headless) and :meth:`run_step` is what the
+    UI's wizard calls. ``sim_world``: the simulated world (its truth joins the report; while the
+    flow runs, the simulated table holds the board and no parts)."""
+
+    def __init__(self, config, arm, camera, out: str | Path, *, sim_world=None, progress: Progress = _no_progress,
+                 log: Callable[[str], None] = lambda s: None, should_stop: Callable[[], bool] | None = None):
+        self.config = config
+        self.arm = arm
+        self.camera = camera
+        self.out = Path(out)
+        self.sim_world = sim_world
+        self.progress = progress
+        self.log = log
+        self._stop_requested = False
+        self._external_stop = should_stop or (lambda: False)
+        self.tcp_T_cam_nominal = from_xyz_quat(config.camera.tcp_T_cam)
+        self.calibration_plan: CalibrationPlan | None = None
+        self.captures: list[Capture] = []
+        self.solution: CalibrationSolution | None = None
+        self.report = ""
+        self.scan_errors: dict[str, PoseErrorStats] = {}
+        self.files: dict[str, Path] = {}
+        self.timings: dict[str, float] = {}
+        self._scene_before = None
+        self._swapped = False
+        if sim_world is not None:
+            self._put_board_on_table()
+
+    # --- the simulated table --------------------------------------------------------------
+
+    def _put_board_on_table(self) -> None:
+        w = self.sim_world
+        patches = getattr(w.scene, "patches", None) or []
+        if any(getattr(p, "name", "") == "charuco_board" for p in patches):
+            return
+        self._scene_before = w.scene
+        self._swapped = True
+        with w.lock:
+            w.scene = calibration_scene(self.config, w.scene)
+        self._reconnect_camera()
+
+    def _reconnect_camera(self) -> None:
+        # the simulated camera builds its renderer from the scene when it connects
+        if getattr(self.camera, "is_connected", False):
+            self.camera.close()
+            self.camera.connect()
+
+    def restore_scene(self) -> None:
+        """Put the simulated scene back as it was before the calibration (parts on the table)."""
+        if self.sim_world is not None and self._swapped:
+            with self.sim_world.lock:
+                self.sim_world.scene = self._scene_before
+            self._scene_before = None
+            self._swapped = False
+            self._reconnect_camera()
+
+    def should_stop(self) -> bool:
+        return self._stop_requested or self._external_stop()
+
+    # --- steps ----------------------------------------------------------------------------
+
+    def intrinsics_guess(self) -> Intrinsics:
+        return self.camera.intrinsics()
+
+    def check_board(self) -> tuple[ViewResult, np.ndarray]:
+        """Capture at the current pose and detect the board (the wizard's live board check)."""
+        frame = self.camera.capture()
+        image = np.asarray(frame.image)
+        cal = self.config.calibration
+        return analyse_view(0, image, self.config.board, self.intrinsics_guess(), cal.min_corners,
+                            cal.max_pnp_rms_px), image
+
+    def plan(self) -> CalibrationPlan:
+        t = time.perf_counter()
+        self.calibration_plan = plan_motion(self.config, np.asarray(self.arm.joint_positions(), float),
+                                            self.intrinsics_guess(), self.tcp_T_cam_nominal)
+        self.timings["plan_s"] = time.perf_counter() - t
+        self.log(f"planned {len(self.calibration_plan.poses)} calibration poses; motion: "
+                 f"{self.calibration_plan.motion.summary()}")
+        return self.calibration_plan
+
+    def capture(self, on_view: Callable[[Capture], None] | None = None) -> list[Capture]:
+        """Visit the planned poses (re-planned from where the arm is now, so a repeat is safe)."""
+        self.plan()
+        t = time.perf_counter()
+        assert self.calibration_plan is not None
+        self.captures = capture_views(self.arm, self.camera, self.calibration_plan, model=self.config.arm.model,
+                                      sim_world=self.sim_world, progress=self.progress,
+                                      should_stop=self.should_stop, on_capture=on_view)
+        self.timings["capture_s"] = time.perf_counter() - t
+        return self.captures
+
+    def solve(self) -> CalibrationSolution:
+        if not self.captures:
+            raise CalibrationError("nothing captured yet: run the capture step first")
+        t = time.perf_counter()
+        self.solution = solve_captures(self.config, self.captures, self.intrinsics_guess())
+        self.timings["solve_s"] = time.perf_counter() - t
+        return self.solution
+
+    def validate(self) -> str:
+        """The quality report (with the simulated truth when there is one)."""
+        if self.solution is None:
+            raise CalibrationError("nothing solved yet: run the solve step first")
+        truth = None
+        if self.sim_world is not None:
+            t = time.perf_counter()
+            self.scan_errors = scan_pose_errors(self.config, self.sim_world,
+                                                {"nominal": self.tcp_T_cam_nominal,
+                                                 "calibrated": self.solution.hand_eye.tcp_T_cam})
+            truth = truth_lines(self.config, self.sim_world, self.solution, self.captures, self.scan_errors)
+            self.timings["validate_s"] = time.perf_counter() - t
+        s = self.solution
+        self.report = format_report(s.views, s.intrinsics, s.hand_eye, truth)
+        return self.report
+
+    def save(self) -> dict[str, Path]:
+        if self.solution is None:
+            raise CalibrationError("nothing solved yet: run the solve step first")
+        if not self.report:
+            self.validate()
+        serial = getattr(self.config.camera, "device_id", "") or ("sim" if self.sim_world is not None else "")
+        files = save_outputs(self.out, self.config, self.solution, self.report, self.captures, serial)
+        files.update({f"board_{p.suffix[1:]}": p for p in write_printable(self.config.board, self.out / "board")})
+        self.files = files
+        return files
+
+    def run_all(self) -> CalibrationOutcome:
+        """Every step in order (headless). Raises CalibrationError (bad data: exit 2 with what to
+        change), UnsafePlan and driver faults (exit 1)."""
+        t0 = time.perf_counter()
+        try:
+            self.capture()
+            if self.should_stop():
+                return CalibrationOutcome(False, self.calibration_plan, self.captures, timings=self.timings)
+            self.solve()
+            self.validate()
+            self.save()
+        finally:
+            self.restore_scene()
+        self.timings["total_s"] = time.perf_counter() - t0
+        return CalibrationOutcome(True, self.calibration_plan, self.captures, self.solution, self.report,
+                                  self.files, self.scan_errors, self.timings)
+
+    # --- the wizard's protocol ------------------------------------------------------------
+
+    def run_step(self, step: str, update: Callable[[StepResult], None]) -> StepResult:
+        """One wizard step (a name in :data:`WIZARD_STEPS`); raises on failure (the UI shows it)."""
+        self._stop_requested = False
+        if step == "board":
+            v, image = self.check_board()
+            path = self._annotated(image, v, self.out / "wizard" / "board_check.png")
+            ok = v.ok
+            text = (f"{v.n_corners} corners, PnP RMS {v.rms_px:.2f} px" if ok else f"not usable: {v.reason}")
+            return StepResult(ok, text, ("corners", "markers", "rms px"),
+                              [(v.n_corners, v.detection.n_markers if v.detection else 0, round(v.rms_px, 3))],
+                              path)
+        if step == "plan":
+            p = self.plan()
+            rows = [(i, *(round(a, 1) for a in pp.angles_deg), round(pp.distance_m, 3))
+                    for i, pp in enumerate(p.poses)]
+            return StepResult(True, f"{len(p.poses)} poses; {p.motion.summary()}",
+                              ("pose", "about x°", "about y°", "about z°", "distance m"), rows)
+        if step == "capture":
+            rows: list[tuple[Any, ...]] = []
+
+            def on_view(c: Capture) -> None:
+                v = analyse_view(c.index, c.image, self.config.board, self.intrinsics_guess(),
+                                 self.config.calibration.min_corners)
+                rows.append((c.index, v.n_corners, round(v.rms_px, 3) if v.ok else "-", v.reason or "ok"))
+                path = self.out / "wizard" / f"view_{c.index:03d}.png"
+                update(StepResult(True, f"captured {len(rows)} views", ("pose", "corners", "rms px", "status"),
+                                  list(rows), self._annotated(c.image, v, path), final=False))
+
+            caps = self.capture(on_view)
+            usable = sum(1 for r in rows if r[3] == "ok")
+            return StepResult(usable >= 3 and not self.should_stop(),
+                              f"{len(caps)} views captured, {usable} usable",
+                              ("pose", "corners", "rms px", "status"), rows)
+        if step == "solve":
+            s = self.solve()
+            he, k = s.hand_eye, s.intrinsics.intrinsics
+            rows = [(m, round(mm, 3), round(deg, 4)) for m, (mm, deg) in he.agreement.items()]
+            return StepResult(True, f"intrinsics fx {k.fx:.1f} px (RMS {s.intrinsics.rms_px:.3f} px); hand-eye "
+                                    f"{he.method}: AX=XB {he.axxb_trans_mm:.2f} mm / {he.axxb_rot_deg:.3f}°",
+                              (f"method vs {he.method}", "mm", "deg"), rows)
+        if step == "report":
+            return StepResult(True, self.validate())
+        if step == "save":
+            files = self.save()
+            return StepResult(True, f"saved to {self.out}", ("file", "path"), [(k, str(v)) for k, v in files.items()])
+        raise InputError(f"unknown calibration step {step!r}; steps: {', '.join(WIZARD_STEPS)}")
+
+    def abandon(self) -> None:
+        """Stop what runs (the arm stops at once); nothing is saved; the old files stay."""
+        self._stop_requested = True
+        try:
+            self.arm.stop()
+        finally:
+            self.restore_scene()
+
+    @staticmethod
+    def _annotated(image: np.ndarray, v: ViewResult, path: Path) -> Path:
+        import cv2
+
+        from fitngp.io import write_image
+
+        img = np.ascontiguousarray(image.copy())
+        if v.detection is not None and v.detection.n_corners:
+            for x, y in v.detection.corners:
+                cv2.circle(img, (int(round(x)), int(round(y))), 4, (0, 255, 0), 1, cv2.LINE_AA)
+        write_image(path, img)
+        return path
+
+
 def calibrate_cell(config, arm, camera, out: str | Path, *, sim_world=None, progress: Progress = _no_progress,
                    log: Callable[[str], None] = lambda s: None,
                    should_stop: Callable[[], bool] = lambda: False) -> CalibrationOutcome:
-    """Every step on a connected ``arm`` and ``camera``; saves to ``out``. ``sim_world``: the
-    simulated world (adds the truth to the report). Raises CalibrationError (bad data: exit 2
-    with what to change), UnsafePlan / driver faults (exit 1)."""
-    out = Path(out)
-    t0 = time.perf_counter()
-    timings: dict[str, float] = {}
-    cam_intr = camera.intrinsics()
-    tcp_T_cam_nominal = from_xyz_quat(config.camera.tcp_T_cam)
-    plan = plan_motion(config, np.asarray(arm.joint_positions(), float), cam_intr, tcp_T_cam_nominal)
-    timings["plan_s"] = time.perf_counter() - t0
-    log(f"planned {len(plan.poses)} calibration poses; motion: {plan.motion.summary()}")
-    t = time.perf_counter()
-    captures = capture_views(arm, camera, plan, model=config.arm.model, sim_world=sim_world, progress=progress,
-                             should_stop=should_stop)
-    timings["capture_s"] = time.perf_counter() - t
-    if should_stop():
-        return CalibrationOutcome(False, plan, captures, timings=timings)
-    t = time.perf_counter()
-    solution = solve_captures(config, captures, cam_intr)
-    timings["solve_s"] = time.perf_counter() - t
-    scan_errors: dict[str, PoseErrorStats] = {}
-    truth = None
-    if sim_world is not None:
-        t = time.perf_counter()
-        scan_errors = scan_pose_errors(config, sim_world, {"nominal": tcp_T_cam_nominal,
-                                                            "calibrated": solution.hand_eye.tcp_T_cam})
-        truth = truth_lines(config, sim_world, solution, captures, scan_errors)
-        timings["validate_s"] = time.perf_counter() - t
-    report = format_report(solution.views, solution.intrinsics, solution.hand_eye, truth)
-    serial = getattr(config.camera, "device_id", "") or ("sim" if sim_world is not None else "")
-    files = save_outputs(out, config, solution, report, captures, serial)
-    files.update({f"board_{p.suffix[1:]}": p for p in write_printable(config.board, out / "board")})
-    timings["total_s"] = time.perf_counter() - t0
-    return CalibrationOutcome(True, plan, captures, solution, report, files, scan_errors, timings)
+    """Every step on a connected ``arm`` and ``camera``; saves to ``out`` (see :class:`CalibrationFlow`)."""
+    return CalibrationFlow(config, arm, camera, out, sim_world=sim_world, progress=progress, log=log,
+                           should_stop=should_stop).run_all()
+
+
+def wizard_flow(cell) -> CalibrationFlow:
+    """The flow the UI's wizard drives, on the cell's devices; saves to ``calibration.out``."""
+    config = cell.config
+    return CalibrationFlow(config, cell.arm, cell.camera, config.resolve(config.calibration.out),
+                           sim_world=getattr(cell, "sim_world", None), log=lambda s: None,
+                           should_stop=getattr(cell, "_should_stop", None))
 
 
 def run_calibration(ctx) -> CalibrationOutcome:
@@ -370,18 +586,24 @@ def run_calibration(ctx) -> CalibrationOutcome:
 # the command line
 
 
-def _sim_cell(config):
-    """(world, arm, camera) of the simulated cell with the board on an empty table."""
+def _drivers(config):
+    """(arm, camera, sim_world or None) for the config: the cell's driver factory, or, where that
+    is not built, the simulated arm and camera on a fresh simulated world."""
+    try:
+        from fitngp.cell.drivers import build_drivers
+    except ImportError:
+        build_drivers = None
+    if build_drivers is not None:
+        arm, camera, _gripper = build_drivers(config)
+        return arm, camera, getattr(arm, "world", None)
+    if config.arm.driver != "sim" or config.camera.driver != "sim":
+        raise JobFailed("the cell's driver factory (fitngp.cell.drivers) is not built; use --sim")
+    from fitngp.sim.arm import SimArm
+    from fitngp.sim.camera import SimCamera
     from fitngp.sim.world import SimWorld
 
     world = SimWorld(config.sim, config.arm, config.camera)
-    world.scene = calibration_scene(config)
-    try:
-        from fitngp.sim.arm import SimArm
-        from fitngp.sim.camera import SimCamera
-    except ImportError as e:
-        raise JobFailed(f"the simulated arm or camera is not built yet ({e.name})") from None
-    return world, SimArm(world), SimCamera(world)
+    return SimArm(world), SimCamera(world), world
 
 
 def cmd_calibrate(args) -> int:
@@ -392,20 +614,14 @@ def cmd_calibrate(args) -> int:
     if args.sim:
         config = with_overrides(config, arm={"driver": "sim"}, camera={"driver": "sim"})
     if not args.headless:
-        try:
-            from fitngp.tui.app import run_app
-        except ImportError:
-            raise InputError("the calibration wizard UI is not available; use --headless") from None
-        return int(run_app(config, screen="calibrate") or 0)
-    out = Path(args.out) if args.out else config.resolve(config.calibration.out)
-    if config.arm.driver == "sim" and config.camera.driver == "sim":
-        world, arm, camera = _sim_cell(config)
-    else:
-        from fitngp.cell.drivers import build_drivers
+        # the operator UI on the cell; its calibration wizard drives wizard_flow(cell)
+        from fitngp.cell.cell import Cell
+        from fitngp.tui.app import run_app
 
-        world = None
-        drivers = build_drivers(config)
-        arm, camera = drivers.arm, drivers.camera
+        cell = Cell.from_config(config, sim=bool(args.sim))
+        return int(run_app(config, cell, calibration_flow=wizard_flow) or 0)
+    out = Path(args.out) if args.out else config.resolve(config.calibration.out)
+    arm, camera, world = _drivers(config)
 
     def progress(k: int, n: int, message: str) -> None:
         print(f"[{k:2d}/{n}] {message}", flush=True)
