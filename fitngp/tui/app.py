@@ -153,7 +153,8 @@ def make_app(config: Any, cell: Any, image_renderer: str = "auto",
     return FitngpApp(config, cell, image_renderer=image_renderer, calibration_flow=calibration_flow)
 
 
-def run_app(config: Any, cell: Any, image_renderer: str = "auto") -> int:
+def run_app(config: Any, cell: Any, image_renderer: str = "auto",
+            calibration_flow: Callable[[Any], Any] | None = None) -> int:
     """Run the operator UI until the operator quits; stops and closes the cell on every path.
 
     Returns an exit code: 0, or 1 when the cell ended in a fault.
@@ -161,7 +162,7 @@ def run_app(config: Any, cell: Any, image_renderer: str = "auto") -> int:
     # textual-image asks the terminal about graphics support on import: before Textual owns it
     import textual_image.widget  # noqa: F401
 
-    app = make_app(config, cell, image_renderer=image_renderer)
+    app = make_app(config, cell, image_renderer=image_renderer, calibration_flow=calibration_flow)
     try:
         app.run()
     finally:

@@ -37,7 +37,7 @@ class ImagePane(Vertical):
     ImagePane > .image-title { height: 1; text-style: bold; }
     ImagePane > .image-caption { height: 1; color: $text-muted; }
     ImagePane > .image-empty { height: 1fr; content-align: center middle; color: $text-muted; }
-    ImagePane > .image { width: 1fr; height: 1fr; }
+    ImagePane > .image { width: auto; height: 1fr; max-width: 100%; }
     """
 
     def __init__(self, title: str, renderer: str = "auto", empty: str = "no image yet", **kw) -> None:

@@ -44,7 +44,17 @@ class OperatorScreen(Screen):
         yield CellLog(id="log")
         yield Footer(compact=True)
 
+    def __init__(self) -> None:
+        super().__init__()
+        self._ready = False
+        self._shown_state: State | None = None
+        self._early: list[object] = []  # cell messages that arrived before the widgets existed
+
     def on_mount(self) -> None:
+        self._ready = True
+        for item in self._early:
+            self.cell_update(item)
+        self._early.clear()
         self.refresh_state()
         self.refresh_devices()
         # 2 Hz: status() reads the latest state the driver already holds; it never blocks
@@ -53,6 +63,9 @@ class OperatorScreen(Screen):
     # -- updates from the cell (called by the app on the UI thread) --------------------------
 
     def cell_update(self, item: object) -> None:
+        if not self._ready:
+            self._early.append(item)
+            return
         if isinstance(item, Progress):
             self.query_one(StageBars).show(item)
             if item.image:
@@ -67,8 +80,11 @@ class OperatorScreen(Screen):
             self.refresh_devices()
 
     def refresh_state(self) -> None:
+        if not self._ready:
+            return
         cell = self.app.cell
         state = cell.machine.state
+        self._shown_state = state
         title = Text()
         title.append(" fitngp ", style="bold reverse")
         title.append(f"  {self.app.config.cell.name}  ")
@@ -81,7 +97,11 @@ class OperatorScreen(Screen):
         self.refresh_bindings()
 
     def refresh_devices(self) -> None:
+        if not self._ready:
+            return
         cell = self.app.cell
+        if cell.machine.state is not self._shown_state:  # a transition the channel did not carry
+            self.refresh_state()
         text = device_lines(getattr(cell, "arm", None), getattr(cell, "camera", None),
                             getattr(cell, "gripper", None))
         self.query_one("#devices", Static).update(text)

@@ -9,7 +9,7 @@ import numpy as np
 from rich.text import Text
 from textual.app import ComposeResult
 from textual.binding import Binding
-from textual.containers import Horizontal, Vertical
+from textual.containers import Horizontal
 from textual.screen import Screen
 from textual.widgets import DataTable, Footer, Static
 
@@ -19,7 +19,9 @@ from fitngp.tui.widgets import STOP_BINDING
 MARGIN_LOW = 0.02
 """Below this confidence margin the best pose barely beats the runner-up: the table says "check"."""
 
-COLUMNS = ("object", "model", "x mm", "y mm", "z mm", "rotation (rx ry rz °)", "fitness", "margin", "status")
+COLUMNS = ("object", "position x y z mm", "rotation rx ry rz °", "fitness", "margin", "status")
+"""Most important first: at 80 columns the last ones (truth error, model) scroll to the right."""
+TRUTH_COLUMN = "vs truth"
 
 
 def rotation_text(obj: dict) -> str:
@@ -37,22 +39,34 @@ def rotation_text(obj: dict) -> str:
     s = math.sqrt(x * x + y * y + z * z)
     angle = 2.0 * math.atan2(s, w)
     if s < 1e-12:
-        return "0 0 0"
+        return "0.0 0.0 0.0"
     k = math.degrees(angle) / s
-    return f"{x * k:.1f} {y * k:.1f} {z * k:.1f}"
+    return " ".join(f"{v * k + 0.0:.1f}" for v in (x, y, z))
 
 
 def status_text(obj: dict) -> Text:
-    """ok / check (low margin) / failed (an ``error`` string or no pose), plus the error vs truth where known."""
+    """ok / check (a low margin: the runner-up pose fits almost as well) / failed."""
     if obj.get("failed") or obj.get("status") == "failed" or obj.get("position_m") is None:
         return Text(str(obj.get("reason", "failed")), style="bold red")
     margin = obj.get("margin")
-    text = Text("ok", style="green") if margin is None or margin >= MARGIN_LOW else Text("check", style="yellow")
+    if margin is None or margin >= MARGIN_LOW:
+        return Text("ok", style="green")
+    return Text("check", style="yellow")
+
+
+def truth_text(obj: dict) -> str:
+    """The error against the ground truth (simulated cell, ``fitngp fit --truth``), else empty."""
     err = obj.get("error")
     if isinstance(err, dict) and "translation_mm" in err:
-        text.append(f"  err {err['translation_mm']:.1f} mm / {err.get('rotation_deg', float('nan')):.1f}°",
-                    style="dim")
-    return text
+        return f"{float(err['translation_mm']):.1f} mm {float(err.get('rotation_deg', float('nan'))):.1f}°"
+    return ""
+
+
+def position_text(obj: dict) -> str:
+    pos = obj.get("position_m")
+    if pos is None:
+        return "—"
+    return " ".join(f"{float(v) * 1000.0 + 0.0:.1f}" for v in pos)
 
 
 def _num(v: object, fmt: str) -> str:
@@ -81,14 +95,14 @@ def run_files(run_dir: Path | None) -> Text:
         return Text("no run folder", style="dim")
     run_dir = Path(run_dir)
     text = Text()
-    text.append("run folder: ", style="bold")
-    text.append(f"{run_dir}\n")
+    text.append("run folder\n", style="bold")
+    text.append(f"{run_dir}\n\n")
     names = []
     for name in ("poses.json", "report.md", "report.html", "report.json", "scan", "field", "overlays", "log.txt",
                  "run.log", "config.yaml"):
         if (run_dir / name).exists():
             names.append(name + ("/" if (run_dir / name).is_dir() else ""))
-    text.append("  ".join(names) if names else "(empty)", style="dim")
+    text.append("\n".join(names) if names else "(empty)", style="dim")
     return text
 
 
@@ -99,11 +113,10 @@ class ResultsScreen(Screen):
 
     def compose(self) -> ComposeResult:
         yield Static(" results ", id="results-title")
+        yield DataTable(id="objects", cursor_type="row", zebra_stripes=True)
         with Horizontal(id="results-main"):
-            with Vertical(id="results-left"):
-                yield DataTable(id="objects", cursor_type="row", zebra_stripes=True)
-                yield Static(id="files")
             yield ImagePane("overlay", renderer=self.app.image_renderer, empty="no overlay image", id="overlay")
+            yield Static(id="files")
         yield Footer(compact=True)
 
     def on_mount(self) -> None:
@@ -114,13 +127,12 @@ class ResultsScreen(Screen):
         objects = list(getattr(cell, "results", None) or [])
         table = self.query_one(DataTable)
         table.clear(columns=True)
-        table.add_columns(*COLUMNS)
+        truth = any(truth_text(o) for o in objects)
+        table.add_columns(*COLUMNS, *((TRUTH_COLUMN,) if truth else ()), "model")
         for i, obj in enumerate(objects):
-            pos = obj.get("position_m") or [None, None, None]
-            mm = [(_num(float(v) * 1000.0, ".1f") if v is not None else "—") for v in pos]
-            table.add_row(str(obj.get("name", f"#{i}")), str(obj.get("model", "")), *mm, rotation_text(obj),
-                          _num(obj.get("fitness"), ".3f"), _num(obj.get("margin"), ".3f"), status_text(obj),
-                          key=str(i))
+            row = [str(obj.get("name", f"#{i}")), position_text(obj), rotation_text(obj),
+                   _num(obj.get("fitness"), ".3f"), _num(obj.get("margin"), ".3f"), status_text(obj)]
+            table.add_row(*row, *((truth_text(obj),) if truth else ()), str(obj.get("model", "")), key=str(i))
         n = len(objects)
         title = f" results: {n} object{'s' if n != 1 else ''} "
         self.query_one("#results-title", Static).update(Text(title, style="bold reverse"))

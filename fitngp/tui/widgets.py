@@ -83,13 +83,14 @@ def progress_detail(p: Progress) -> str:
         if "elevation_deg" in m and "azimuth_deg" in m:
             parts.append(f"el {float(m['elevation_deg']):.0f}° az {float(m['azimuth_deg']):.0f}°")
     elif p.stage == "field":
-        if p.n:
+        # the real field stage reports k/n as a fraction of its budget and the step as a metric
+        if "step" in m:
+            parts.append(f"step {int(m['step'])}")
+        elif p.n:
             parts.append(f"step {p.k}/{p.n}")
-        psnr = next((m[k] for k in ("heldout_psnr", "val_psnr", "psnr") if k in m), None)
+        psnr = next((m[k] for k in ("heldout_psnr", "held_out_psnr", "val_psnr", "psnr") if k in m), None)
         if psnr is not None:
             parts.append(f"held-out PSNR {float(psnr):.1f} dB")
-        if "loss" in m:
-            parts.append(f"loss {float(m['loss']):.4f}")
     elif p.stage == "fit":
         if p.n:
             parts.append(f"object {p.k}/{p.n}")
@@ -101,7 +102,7 @@ def progress_detail(p: Progress) -> str:
         parts.append(f"{p.k}/{p.n}")
     if p.message:
         parts.append(p.message)
-    eta = format_eta(p.eta_s)
+    eta = format_eta(p.eta_s) if p.k < p.n else ""
     if eta:
         parts.append(eta)
     return " · ".join(parts)
@@ -113,10 +114,12 @@ class StageRow(Vertical):
     DEFAULT_CSS = """
     StageRow { height: 2; }
     StageRow > Horizontal { height: 1; }
-    StageRow .stage-name { width: 9; }
+    StageRow .stage-name { width: 8; }
     StageRow ProgressBar { width: 1fr; }
     StageRow ProgressBar Bar { width: 1fr; }
-    StageRow .stage-detail { height: 1; color: $text-muted; padding-left: 9; }
+    StageRow .stage-detail {
+        height: 1; color: $text-muted; padding-left: 8; text-wrap: nowrap; text-overflow: ellipsis;
+    }
     """
 
     def __init__(self, stage: str, **kw) -> None:
