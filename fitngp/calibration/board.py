@@ -103,7 +103,7 @@ def write_printable(cfg: BoardConfig, path: str | Path, dpi: int = 300, margin_m
     page[y0:y0 + bar_h, margin:margin + bar_len] = 0
     text = (f"ChArUco {cfg.squares_x}x{cfg.squares_y}  square {cfg.square_m * 1000:.2f} mm  marker "
             f"{cfg.marker_m * 1000:.2f} mm  {cfg.dictionary}{'  legacy' if cfg.legacy_pattern else ''}"
-            f"   bar = 100 mm  ({dpi} dpi, print at 100 %)")
+            f"   bar = 100 mm  ({dpi_exact:.1f} dpi, print at 100 %)")
     scale = 0.0025 * px_per_m / 22.0
     cv2.putText(page, text, (margin, y0 + bar_h + int(0.008 * px_per_m)), cv2.FONT_HERSHEY_SIMPLEX,
                 scale, 0, max(1, int(scale * 1.5)), cv2.LINE_AA)

@@ -489,6 +489,8 @@ class CalibrationFlow:
     def run_step(self, step: str, update: Callable[[StepResult], None]) -> StepResult:
         """One wizard step (a name in :data:`WIZARD_STEPS`); raises on failure (the UI shows it)."""
         self._stop_requested = False
+        if self.sim_world is not None:
+            self._put_board_on_table()  # again after a save or an abandon: the step may be repeated
         if step == "board":
             v, image = self.check_board()
             path = self._annotated(image, v, self.out / "wizard" / "board_check.png")
@@ -530,6 +532,7 @@ class CalibrationFlow:
             return StepResult(True, self.validate())
         if step == "save":
             files = self.save()
+            self.restore_scene()  # the integrator takes the board away: the parts are back for scans
             return StepResult(True, f"saved to {self.out}", ("file", "path"), [(k, str(v)) for k, v in files.items()])
         raise InputError(f"unknown calibration step {step!r}; steps: {', '.join(WIZARD_STEPS)}")
 
