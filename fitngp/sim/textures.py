@@ -26,6 +26,7 @@ TABLE_RGB = np.array([0.30, 0.22, 0.15])       # the table around the sheet (woo
 MINOR = (1e-3, 0.10e-3, 0.55)                  # period m, line width m, ink strength
 MAJOR = (10e-3, 0.30e-3, 0.85)
 TEXEL = 0.25e-3                                # print texture resolution, m
+LOD_BIAS = -0.5                                # mip level offset: trilinear mips blur ~2x a box, so sharpen
 
 
 def _cum(x: np.ndarray, period: float, width: float) -> np.ndarray:
@@ -76,7 +77,7 @@ class MipTexture:
         out = np.zeros((n, self.channels), np.float32)
         if n == 0:
             return out
-        lod = np.log2(np.maximum(footprint / min(self.texel), 1e-6))
+        lod = np.log2(np.maximum(footprint / min(self.texel), 1e-6)) + LOD_BIAS
         lod = np.clip(lod, 0.0, len(self.levels) - 1.0)
         l0 = np.floor(lod).astype(int)
         frac = (lod - l0).astype(np.float32)

@@ -1,0 +1,63 @@
+"""The simulated camera: the Camera protocol, rendering from the TRUE pose, injected timeouts."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from fitngp.drivers.base import Camera, CameraDisconnected, CameraTimeout, Frame
+from fitngp.drivers.config import ArmConfig, CameraConfig
+from fitngp.sim.camera import SimCamera
+from fitngp.sim.config import SimConfig, SimFaults
+from fitngp.sim.world import SimWorld
+
+
+def _world(timeout_at: int = -1) -> SimWorld:
+    sim = SimConfig(faults=SimFaults(camera_timeout_at_view=timeout_at))
+    return SimWorld(sim, ArmConfig(), CameraConfig(width=96, height=72))
+
+
+def test_sim_camera_is_a_camera_and_renders_from_the_true_pose():
+    world = _world()
+    cam = SimCamera(world)
+    assert isinstance(cam, Camera)
+    assert not cam.is_connected
+    with pytest.raises(CameraDisconnected):
+        cam.capture()
+    with cam:
+        assert cam.is_connected and world.scene is not None and world.scene.name == "default"
+        assert cam.intrinsics() == world.intrinsics
+        world.time = 1.25
+        f = cam.capture()
+        assert isinstance(f, Frame) and f.image.shape == (72, 96, 3) and f.image.dtype == np.uint8
+        assert f.timestamp == 1.25 and f.exposure_us == world.camera.exposure_us
+        np.testing.assert_array_equal(f.info["base_T_cam_true"], world.true_base_T_cam())
+        assert f.info["view"] == 0
+        # the camera sees the TRUE pose: it differs from the nominal (believed) one by mm
+        believed = world.nominal_kin.fk(world.q) @ world.truth.tcp_T_cam_nominal
+        assert 0.1 < np.linalg.norm(believed[:3, 3] - f.info["base_T_cam_true"][:3, 3]) * 1000 < 50
+        assert cam.capture().info["view"] == 1
+    assert not cam.is_connected
+    cam.close()  # twice is fine
+
+
+def test_injected_timeout_fires_once_at_the_chosen_capture():
+    cam = SimCamera(_world(timeout_at=1))
+    cam.connect()
+    cam.capture()
+    with pytest.raises(CameraTimeout, match="view 1"):
+        cam.capture()
+    f = cam.capture()
+    assert f.info["view"] == 2
+    cam.close()
+
+
+def test_unknown_scene_is_a_clear_error():
+    from fitngp.errors import InputError
+
+    world = _world()
+    world.sim = dataclasses.replace(world.sim, scene="no_such_scene")
+    with pytest.raises(InputError, match="unknown scene 'no_such_scene'"):
+        SimCamera(world).connect()
