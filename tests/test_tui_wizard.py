@@ -126,3 +126,36 @@ def test_wizard_without_a_flow_explains(tmp_path):
             assert "not built" in app.screen.errors["board"]
             assert app.screen.check_action("run_step", ()) is None
     asyncio.run(main())
+
+
+def test_wizard_on_the_simulated_cell_saves_a_calibration(tmp_path):
+    """The real flow (fitngp.cell.calibrate.wizard_flow) on Cell.from_config(sim=True)."""
+    from fitngp.cell.calibrate import wizard_flow
+    from fitngp.cell.cell import Cell
+    from fitngp.cell.machine import State
+    from fitngp.config import load_config, with_overrides
+
+    out = tmp_path / "calibration"
+    config = with_overrides(load_config(), calibration={"poses": 8, "out": str(out)})
+    cell = Cell.from_config(config, sim=True, runs_dir=tmp_path / "runs")
+
+    async def main():
+        app = make_app(config, cell, image_renderer="halfcell", calibration_flow=wizard_flow)
+        async with app.run_test(size=(120, 40)) as pilot:
+            await pilot.press("c")
+            await wait_for(pilot, lambda: cell.machine.state is State.READY, timeout=60)
+            await pilot.press("k")
+            wiz = app.screen
+            for name, _ in STEPS:
+                assert wiz.step == name
+                await pilot.press("enter")
+                await wait_for(pilot, lambda: wiz.running is None, timeout=120)
+                assert wiz.status[name] == "ok", (name, wiz.errors, wiz.results.get(name))
+            assert (out / "hand_eye.yaml").is_file()
+            assert "saved" in wiz.results["save"].summary
+            await pilot.press("x")
+            assert app.screen is app.operator
+    try:
+        asyncio.run(main())
+    finally:
+        cell.close()
