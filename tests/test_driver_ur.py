@@ -5,6 +5,7 @@ stale data, no replayed move, protective stops, limits checked before anything i
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import inspect
 import itertools
 import re
@@ -104,7 +105,7 @@ def _real_params(cls, name: str) -> list[tuple[str, bool]]:
      ["__init__", "connect", "stop", "unlockProtectiveStop", "disconnect", "isConnected"]),
 ])
 def test_fake_has_ur_rtde_signatures(real_mod, cls_name, fake, methods):
-    mod = pytest.importorskip(real_mod)
+    mod = importlib.import_module(real_mod)
     real = getattr(mod, cls_name)
     for m in methods:
         want = _real_params(real, m)

@@ -19,12 +19,11 @@ import time
 
 import numpy as np
 import pytest
+import rtde_receive
 
 from fitngp.drivers.base import ArmDisconnected, ArmStatus, StaleState
 from fitngp.drivers.rtde_wire import probe_rtde
 from fitngp.drivers.ur import RECEIVE_VARIABLES, UrReceiver
-
-rtde_receive = pytest.importorskip("rtde_receive")
 
 # a loopback address of our own (all of 127/8 is loopback on Linux): ur_rtde's receive side
 # always uses port 30004, and other test runs on this machine may hold 127.0.0.1:30004

@@ -66,6 +66,12 @@ class CameraConfig:
     exposure_us: int = option(8000, "locked exposure time for a scan, µs", ge=1, le=33000)
     iso: int = option(400, "locked sensor sensitivity", ge=100, le=1600)
     capture_timeout_s: float = option(2.0, "a capture that takes longer is a CameraTimeout", gt=0, le=60)
+    socket: Literal["CAM_A", "CAM_B", "CAM_C", "CAM_D"] = option("CAM_A", "OAK camera socket (CAM_A: colour)")
+    fps: float = option(15.0, "sensor frame rate; the exposure must fit one frame", gt=0, le=60)
+    resize_mode: Literal["crop", "stretch"] = option(
+        "crop", "how the sensor image becomes width×height (the intrinsics follow the same resize)")
+    white_balance_k: int = option(0, "manual white balance, K (1000..12000); 0: auto for a moment, then locked",
+                                  ge=0, le=12000)
     tcp_T_cam: tuple[float, float, float, float, float, float, float] = option(
         (0.0, -0.06, 0.04, 0.0, 0.0, 0.0, 1.0),
         "nominal hand-eye: camera pose in the TCP frame [x y z qx qy qz qw], m (replaced by calibration)")
