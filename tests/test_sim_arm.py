@@ -74,9 +74,9 @@ def test_limits_checked_before_anything_moves():
     with pytest.raises(LimitViolation, match="starts"):
         arm.execute(far)
     q_out = world.q.copy()
-    q_out[2] = 3.0
-    out = rest_to_rest(world.q, q_out, motion_limits(with_overrides(cfg, arm={"max_velocity": 3.0}).arm), DT)
-    with pytest.raises(LimitViolation):
+    q_out[2] = 3.3  # the elbow beyond its 3.1416 rad limit
+    out = rest_to_rest(world.q, q_out, motion_limits(cfg.arm), DT)
+    with pytest.raises(LimitViolation, match="outside"):
         arm.execute(out)
     assert np.array_equal(world.q, q_before) and world.time == t_before
     assert arm.status() == ArmStatus.OK

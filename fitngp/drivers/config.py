@@ -26,9 +26,12 @@ class ArmConfig:
         (-6.2832, -6.2832, -3.1416, -6.2832, -6.2832, -6.2832), "lower joint limits, rad")
     joint_upper: tuple[float, float, float, float, float, float] = option(
         UR5E_JOINT_LIMITS, "upper joint limits, rad")
-    max_velocity: float = option(1.0, "joint speed limit for planned motion, rad/s", gt=0, le=3.14)
-    max_acceleration: float = option(2.0, "joint acceleration limit, rad/s²", gt=0, le=40)
-    max_jerk: float = option(20.0, "joint jerk limit, rad/s³", gt=0, le=2000)
+    # Defaults for a stop-and-capture scan with a ~0.3 kg camera: under half the UR5e's 180°/s joint
+    # speed, 4 rad/s² (ur_rtde allows 40), jerk ramps of 0.1 s so the camera does not ring before the
+    # settle ends. The 78-view scan takes 56.5 s at the arm with these, 69.5 s at 1/2/20 (bench/scan_time.py).
+    max_velocity: float = option(1.5, "joint speed limit for planned motion, rad/s", gt=0, le=3.14)
+    max_acceleration: float = option(4.0, "joint acceleration limit, rad/s²", gt=0, le=40)
+    max_jerk: float = option(40.0, "joint jerk limit, rad/s³", gt=0, le=2000)
     home: tuple[float, float, float, float, float, float] = option(
         (2.8771, -1.5027, 1.8866, -1.9548, -1.5708, 2.8771),
         "joint configuration the cell starts from, rad (default: elbow up in front of the arm, the camera "
