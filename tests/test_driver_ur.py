@@ -43,13 +43,14 @@ _ids = itertools.count()
 
 
 def ramp(q0: np.ndarray, dq: np.ndarray, duration: float, dt: float = 0.002) -> JointTrajectory:
-    """A smooth rest-to-rest move (cosine profile) from q0 by dq."""
+    """A rest-to-rest minimum-jerk (quintic) move from q0 by dq, with analytic qd and qdd."""
     n = max(2, int(round(duration / dt)) + 1)
-    s = (1 - np.cos(np.linspace(0, np.pi, n))) / 2
-    q = q0 + s[:, None] * dq
-    qd = np.gradient(q, dt, axis=0)
-    qdd = np.gradient(qd, dt, axis=0)
-    return JointTrajectory(q=q, qd=qd, qdd=qdd, dt=dt)
+    t = np.linspace(0.0, 1.0, n)[:, None]
+    s = 10 * t**3 - 15 * t**4 + 6 * t**5
+    ds = 30 * t**2 - 60 * t**3 + 30 * t**4
+    dds = 60 * t - 180 * t**2 + 120 * t**3
+    T = (n - 1) * dt
+    return JointTrajectory(q=q0 + s * dq, qd=ds * dq / T, qdd=dds * dq / T**2, dt=dt)
 
 
 @pytest.fixture
@@ -60,7 +61,7 @@ def cell():
     FAKES[host] = c
     cfg = ArmConfig(driver="ur", host=host, stale_after_s=0.1, tcp_offset=(0.0, 0.0, 0.15, 0.0, 0.0, 0.0),
                     payload_kg=0.42, payload_cog=(0.0, 0.01, 0.05), settle_timeout_s=0.5,
-                    max_velocity=2.0, max_acceleration=30.0)
+                    max_velocity=2.0, max_acceleration=30.0, max_jerk=2000.0)
     arm = UrArm(cfg, sdk=fake_sdk(), probe=fake_probe())
     arm.connect()
     yield c, arm
@@ -188,7 +189,7 @@ def test_controller_safety_limits_refuse_goal(cell):
     c, arm = cell
     c.within_safety_limits = False
     with pytest.raises(LimitViolation, match="safety limits"):
-        arm.execute(ramp(HOME, np.full(6, 0.05), 0.1))
+        arm.execute(ramp(HOME, np.full(6, 0.05), 0.2))
     assert c.motion_commands() == []
 
 
@@ -298,12 +299,12 @@ def test_reconnect_and_resend_never_replays_a_move(cell):
     # and nothing moves again on this connection, even if asked
     n_log = len(c.log)
     with pytest.raises(ArmDisconnected, match="lost earlier"):
-        arm.execute(ramp(arm.joint_positions(), np.full(6, 0.01), 0.1))
+        arm.execute(ramp(arm.joint_positions(), np.full(6, 0.01), 0.2))
     assert [n for n, _ in c.log[n_log:] if n == "servoJ"] == []
     assert arm.status() is ArmStatus.DISCONNECTED
     # a fresh connect (the operator's resume) clears it
     arm.connect()
-    arm.execute(ramp(arm.joint_positions(), np.full(6, 0.01), 0.05))
+    arm.execute(ramp(arm.joint_positions(), np.full(6, 0.01), 0.2))
 
 
 def test_no_send_while_control_connection_is_down(cell):
@@ -327,7 +328,7 @@ def test_protective_stop_is_typed_latched_and_needs_the_operator(cell):
     c.on_servo = None
     q = arm.joint_positions()
     with pytest.raises(ProtectiveStop):  # refused while stopped: nothing sent
-        arm.execute(ramp(q, np.full(6, 0.01), 0.05))
+        arm.execute(ramp(q, np.full(6, 0.01), 0.2))
     with pytest.raises(ProtectiveStop, match="pendant"):
         arm.recover()  # the operator has not cleared it yet
     assert c.servo_count == 15
@@ -335,7 +336,7 @@ def test_protective_stop_is_typed_latched_and_needs_the_operator(cell):
     assert arm.status() is ArmStatus.OK
     arm.recover()
     assert ("reuploadScript", ()) in c.log
-    arm.execute(ramp(q, np.full(6, 0.01), 0.05))
+    arm.execute(ramp(q, np.full(6, 0.01), 0.2))
     assert c.unlock_calls == 0  # software never unlocks a protective stop
 
 

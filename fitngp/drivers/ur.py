@@ -453,8 +453,8 @@ class UrArm:
         """Check the plan against the configured limits and resample it to the controller step.
 
         Returns (N, 6) joint setpoints, one per controller step. Raises LimitViolation before
-        anything is sent: wrong shape, non-finite values, a joint outside its limits, a speed or
-        acceleration (stated, or implied by the samples) above the limit.
+        anything is sent: wrong shape, non-finite values, a joint outside its limits, a speed,
+        acceleration or jerk (stated, or implied by the samples) above the limit.
         """
         cfg = self.cfg
         q = np.asarray(trajectory.q, float)
@@ -478,8 +478,9 @@ class UrArm:
         # 1 % slack for the planner's rounding; the implied speed also catches a plan whose
         # qd column does not match its positions
         v_implied = np.abs(np.diff(q, axis=0)) / dt if len(q) > 1 else np.zeros((0, 6))
+        jerk = np.abs(np.diff(qdd, axis=0)) / dt if len(q) > 1 else np.zeros((0, 6))
         for name, arr, lim in (("speed", np.abs(qd), v_lim), ("speed between samples", v_implied, v_lim),
-                               ("acceleration", np.abs(qdd), a_lim)):
+                               ("acceleration", np.abs(qdd), a_lim), ("jerk", jerk, cfg.max_jerk)):
             if arr.size and arr.max() > lim * 1.01:
                 i, j = np.unravel_index(int(np.argmax(arr)), arr.shape)
                 raise LimitViolation(f"sample {i}: joint {j} {name} {arr[i, j]:.3f} exceeds the limit {lim:g}")

@@ -1,0 +1,51 @@
+"""The real-driver factory: each config builds its driver, unconnected, and no vendor SDK is
+imported until a driver connects (checked in a fresh interpreter, like harlequin's hygiene test)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from fitngp.drivers.config import ArmConfig, CameraConfig, GripperConfig
+from fitngp.drivers.factory import make_arm, make_camera, make_gripper
+from fitngp.errors import InputError
+
+
+def test_builds_each_real_driver_unconnected():
+    from fitngp.drivers.oak import OakCamera
+    from fitngp.drivers.robotiq import RobotiqGripper
+    from fitngp.drivers.ur import UrArm
+
+    arm = make_arm(ArmConfig(driver="ur", host="10.0.0.5"))
+    cam = make_camera(CameraConfig(driver="oak"))
+    grip = make_gripper(GripperConfig(driver="robotiq", port="/dev/ttyUSB3"))
+    assert isinstance(arm, UrArm) and arm.cfg.host == "10.0.0.5" and not arm.is_connected
+    assert isinstance(cam, OakCamera) and not cam.is_connected
+    assert isinstance(grip, RobotiqGripper) and not grip.is_connected
+    assert make_gripper(GripperConfig(driver="none")) is None
+
+
+@pytest.mark.parametrize("call", [lambda: make_arm(ArmConfig(driver="sim")),
+                                  lambda: make_camera(CameraConfig(driver="sim")),
+                                  lambda: make_gripper(GripperConfig(driver="sim"))])
+def test_sim_drivers_are_not_built_here(call):
+    with pytest.raises(InputError, match="built by the cell"):
+        call()
+
+
+def test_no_vendor_sdk_is_imported_until_a_driver_connects():
+    code = """
+import sys
+from fitngp.drivers.config import ArmConfig, CameraConfig, GripperConfig
+from fitngp.drivers.factory import make_arm, make_camera, make_gripper
+make_arm(ArmConfig(driver="ur")); make_camera(CameraConfig(driver="oak"))
+make_gripper(GripperConfig(driver="robotiq"))
+loaded = sorted(m for m in ("rtde_control", "rtde_receive", "dashboard_client", "depthai", "serial", "fitngp.sim")
+                if m in sys.modules)
+print(",".join(loaded))
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == ""
