@@ -214,3 +214,18 @@ def test_replan_keeps_the_goals_and_skips_captured_views(plan78, config):
     for a, b in zip(re.moves, plan78.moves[11:]):
         assert np.array_equal(a.waypoint.q, b.waypoint.q)
     assert np.array_equal(re.moves[0].trajectory.q[0], start)
+
+
+def test_a_calibrated_hand_eye_file_replaces_the_nominal_mount(config, tmp_path):
+    from fitngp.calibration.store import save_hand_eye
+    from fitngp.cell.scan.plan import nominal_tcp_T_cam
+    from fitngp.geometry import from_xyz_quat
+
+    X = from_xyz_quat((0.002, -0.058, 0.041, 0.0, 0.0, 0.0087265, 0.9999619))
+    save_hand_eye(tmp_path / "he.yaml", X, "tsai")
+    cfg = with_overrides(config, camera={"hand_eye_file": str(tmp_path / "he.yaml")}, scan={"views": 20})
+    assert np.abs(nominal_tcp_T_cam(cfg) - X).max() < 1e-9
+    plan = plan_scan(cfg, np.array(config.arm.home), dt=DT)
+    assert np.abs(plan.tcp_T_cam - X).max() < 1e-9
+    for m in plan.moves:
+        assert np.abs(m.waypoint.base_T_cam[:3, 3] - m.waypoint.view.base_T_cam[:3, 3]).max() < 1e-6

@@ -133,7 +133,7 @@ def test_protective_stop_at_the_kth_move_until_the_operator_clears_it():
         arm.execute(again)
     assert np.array_equal(world.q, q_stopped)  # nothing moved
     assert arm.status() == ArmStatus.PROTECTIVE_STOP
-    arm.clear_protective_stop()  # the operator, on the pendant
+    world.clear_protective_stop()  # the operator, on the pendant
     assert arm.status() == ArmStatus.OK
     arm.execute(again)  # once only: this move completes
     assert np.array_equal(world.q, tr.q[-1])

@@ -14,7 +14,8 @@ It behaves as the project's real arm driver does, so the cell's code path is the
 - Injected faults (``sim.faults``), each once, counted in ``execute()`` calls since creation
   (0-based; the scan makes one call per view): ``protective_stop_at_view`` stops midway and
   raises :class:`ProtectiveStop`, and the arm refuses to move until the operator clears it on the
-  pendant (:meth:`clear_protective_stop`; the cell's software never calls it);
+  pendant (``world.clear_protective_stop()``, the same as :meth:`clear_protective_stop`; the cell's
+  software never calls it);
   ``disconnect_at_view`` drops the connection midway (:class:`ArmDisconnected`, ``connect()``
   reconnects); ``stall_at_view`` freezes the state stream midway: the timestamps stop, the
   staleness watchdog stops the arm after ``arm.stale_after_s`` and :class:`StaleState` is raised
@@ -61,6 +62,9 @@ class SimArm:
         self._fired: set[str] = set()
         self.stop_requested_at: float | None = None  # simulated time of the last stop() during a move
         self.halted_at: float | None = None  # simulated time the arm stood still after it
+        # the pendant belongs to the simulated world: ``world.clear_protective_stop()`` is the
+        # operator's action (tests and demos call it; the cell never does)
+        world.clear_protective_stop = self.clear_protective_stop
 
     # --- lifecycle -----------------------------------------------------------------------------
 

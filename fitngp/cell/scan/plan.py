@@ -140,7 +140,12 @@ def control_period(config) -> float:
 
 
 def nominal_tcp_T_cam(config) -> np.ndarray:
-    """The nominal hand-eye from the config (``camera.tcp_T_cam``)."""
+    """The hand-eye the cell believes: the calibrated one (``camera.hand_eye_file``, written by
+    ``fitngp calibrate``) when set, else the nominal mount ``camera.tcp_T_cam``."""
+    if config.camera.hand_eye_file:
+        from fitngp.calibration.store import load_hand_eye
+
+        return np.asarray(load_hand_eye(config.resolve(config.camera.hand_eye_file)).tcp_T_cam, float)
     return from_xyz_quat(config.camera.tcp_T_cam)
 
 
