@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -49,3 +50,17 @@ print(",".join(loaded))
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == ""
+
+
+def test_the_real_cell_config_builds_real_drivers_through_the_cell():
+    from fitngp.cell.drivers import build_drivers
+    from fitngp.config import load_config
+    from fitngp.drivers.oak import OakCamera
+    from fitngp.drivers.robotiq import RobotiqGripper
+    from fitngp.drivers.ur import UrArm
+
+    config = load_config(Path(__file__).resolve().parents[1] / "config" / "ur_oak.yaml")
+    arm, camera, gripper = build_drivers(config)
+    assert isinstance(arm, UrArm) and isinstance(camera, OakCamera) and isinstance(gripper, RobotiqGripper)
+    assert arm.cfg.frequency_hz == 500 and camera.cfg.resize_mode == "crop" and gripper.cfg.slave_id == 9
+    assert not (arm.is_connected or camera.is_connected or gripper.is_connected)
