@@ -399,3 +399,14 @@ def test_refused_set_tcp_fails_connect_and_cleans_up():
         arm.connect()
     names = [n for n, _ in c.log]
     assert "control.disconnect" in names and "receive.disconnect" in names
+
+
+def test_script_not_running_is_refused_before_sending_and_recover_reuploads(cell):
+    c, arm = cell
+    c.program_running = False  # e.g. stopped from the pendant or by the dashboard fallback
+    with pytest.raises(ArmFault, match="recover"):
+        arm.execute(ramp(HOME, np.full(6, 0.01), 0.2))
+    assert c.motion_commands() == []
+    arm.recover()
+    assert ("reuploadScript", ()) in c.log
+    arm.execute(ramp(HOME, np.full(6, 0.01), 0.2))

@@ -143,7 +143,6 @@ def probe_rtde(host: str, port: int = 30004, timeout: float = 2.0,
     """Walk the RTDE receive handshake with ``timeout`` on every step; raise RtdeProtocolError
     (or OSError for an unreachable host) naming the step that failed. Blocks at most about
     ``timeout`` per step; closes its socket on every path."""
-    deadline = time.monotonic() + timeout
     step = "connect"
     try:
         with socket.create_connection((host, port), timeout=timeout) as sock:
@@ -168,7 +167,6 @@ def probe_rtde(host: str, port: int = 30004, timeout: float = 2.0,
             if not struct.unpack(">B", _recv_reply(sock, CONTROL_PACKAGE_START)[:1])[0]:
                 raise RtdeProtocolError("the controller refused to start data synchronisation")
             step = "first data package"
-            sock.settimeout(max(0.05, deadline - time.monotonic() + timeout))
             payload = _recv_reply(sock, DATA_PACKAGE)
             values = unpack_values(types, payload[1:])
             step = "pause"

@@ -520,6 +520,9 @@ class UrArm:
                                  hint="re-plan from the arm's current joints")
         goal = setpoints[-1]
         with self._cmd_lock:
+            if not control.query("isProgramRunning", self._ctrl.isProgramRunning):
+                raise ArmFault("the ur_rtde control script is not running on the controller (stopped from the "
+                               "pendant or the dashboard?)", hint="call recover() to re-upload it, then resume")
             if not control.query("isJointsWithinSafetyLimits", self._ctrl.isJointsWithinSafetyLimits, goal.tolist()):
                 raise LimitViolation(f"the controller's safety limits refuse the goal {np.round(goal, 4).tolist()}",
                                      hint="re-plan within the safety configuration set on the pendant")
@@ -582,7 +585,7 @@ class UrArm:
             pass
         if not running:
             raise ArmFault("the controller refused the move: the ur_rtde control script is not running",
-                           hint="check the pendant (a popup, local mode?), then resume")
+                           hint="check the pendant (a popup, local mode?), then recover() and resume")
         raise ArmFault("the controller refused the move (servoJ returned False)")
 
     def stop(self) -> None:
