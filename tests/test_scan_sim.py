@@ -76,3 +76,24 @@ def test_sim_render_command_writes_dataset_and_truth(tmp_path, capsys):
     assert "plan: 3 views" in capsys.readouterr().out
     assert main(["sim", "scenes"]) == 0
     assert "default" in capsys.readouterr().out.split()
+
+
+def test_views_option_and_driver_choices():
+    import pytest
+
+    from fitngp.cell.drivers import SimGripper
+    from fitngp.cell.scan.viewpoints import select_viewpoints
+    from fitngp.cell.sim_commands import scan_overrides
+    from fitngp.errors import InputError
+
+    cfg = Config()
+    for n in (5, 78, 100):
+        scan = with_overrides(cfg, scan=scan_overrides(cfg.scan, n)).scan
+        assert len(select_viewpoints(scan)) == n and scan.min_views <= n
+    with pytest.raises(InputError):
+        scan_overrides(cfg.scan, 0)
+    with pytest.raises(InputError, match="share one simulated world"):
+        build_drivers(with_overrides(cfg, camera={"driver": "oak"}))
+    arm, camera, gripper = build_drivers(with_overrides(cfg, gripper={"driver": "sim"}))
+    assert arm.world is camera.world and isinstance(gripper, SimGripper)
+    assert build_drivers(cfg)[2] is None
