@@ -178,3 +178,13 @@ def test_close_releases_the_device_and_is_idempotent(board_cam):
     assert board.closed == 1 and not board.pipelines[0].running
     with pytest.raises(CameraDisconnected):
         cam.capture()
+
+
+def test_configured_lens_position_overrides_the_calibration():
+    board = Board(lens_position=141)
+    cam = OakCamera(cfg(lens_position=90, white_balance_k=5000), dai=fake_dai(board))
+    cam.connect()
+    try:
+        assert board.pipelines[0].nodes[0].initialControl.getLensPosition() == 90 == cam.lens_position
+    finally:
+        cam.close()

@@ -75,6 +75,8 @@ class CameraConfig:
         "crop", "how the sensor image becomes width×height (the intrinsics follow the same resize)")
     white_balance_k: int = option(0, "manual white balance, K (1000..12000); 0: auto for a moment, then locked",
                                   ge=0, le=12000)
+    lens_position: int = option(-1, "manual focus 0..255; -1: the calibration's lens position (keeps K valid)",
+                                ge=-1, le=255)
     tcp_T_cam: tuple[float, float, float, float, float, float, float] = option(
         (0.0, -0.06, 0.04, 0.0, 0.0, 0.0, 1.0),
         "nominal hand-eye: camera pose in the TCP frame [x y z qx qy qz qw], m (replaced by calibration)")

@@ -185,10 +185,17 @@ class OakCamera:
             K, calib_w, calib_h = calib.getDefaultIntrinsics(socket)
             coeffs = calib.getDistortionCoefficients(socket)
             model = calib.getDistortionModel(socket)
-            self.lens_position = int(calib.getLensPosition(socket))
+            calib_lens = int(calib.getLensPosition(socket))
         except RuntimeError as e:
             raise CameraFault(f"OAK {self.device_id} has no calibration for {cfg.socket}: {e}",
                               hint="calibrate the camera (fitngp calibrate) or pick another camera.socket") from e
+        self.lens_position = calib_lens if cfg.lens_position < 0 else cfg.lens_position
+        if cfg.lens_position >= 0 and cfg.lens_position != calib_lens:
+            log.warning("OAK %s: focus locked at %d, the calibration was made at %d: recalibrate the intrinsics",
+                        self.device_id, cfg.lens_position, calib_lens)
+        elif calib_lens == 0:
+            log.warning("OAK %s: the calibration records lens position 0 (fixed-focus module, or none stored); "
+                        "set camera.lens_position if this camera has autofocus", self.device_id)
         if "Perspective" not in str(model):
             raise CameraFault(f"the {cfg.socket} calibration uses the {model} model; only perspective lenses are "
                               "supported", hint="use a standard-FOV OAK")
