@@ -122,6 +122,7 @@ def test_results_screen(snap_compare, tmp_path, files):
 
 def test_calibration_wizard_capture_step(snap_compare, tmp_path, files):
     cell = fake_cell(tmp_path)
+    cell.connect()
     app = make_app(cell.config, cell, image_renderer="halfcell", calibration_flow=lambda c: None)
 
     async def before(pilot):

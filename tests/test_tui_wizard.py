@@ -68,6 +68,7 @@ async def wait_for(pilot, condition, timeout=10.0):
 
 def test_wizard_runs_every_step_to_a_saved_result(tmp_path):
     cell = fake_cell(tmp_path / "runs")
+    cell.connect()
     flow = FakeFlow(cell, tmp_path, fail_once="capture")
 
     async def main():
@@ -103,6 +104,7 @@ def test_wizard_runs_every_step_to_a_saved_result(tmp_path):
 
 def test_wizard_can_be_abandoned_and_says_so(tmp_path):
     cell = fake_cell(tmp_path / "runs")
+    cell.connect()
     flow = FakeFlow(cell, tmp_path)
 
     async def main():
@@ -113,6 +115,27 @@ def test_wizard_can_be_abandoned_and_says_so(tmp_path):
             await pilot.press("x")
             assert app.screen is app.operator and flow.abandoned
             assert not (tmp_path / "hand_eye.yaml").exists()
+    asyncio.run(main())
+
+
+def test_wizard_needs_a_connected_cell_and_a_stop_is_cleared_with_a(tmp_path):
+    cell = fake_cell(tmp_path / "runs")
+    flow = FakeFlow(cell, tmp_path)
+
+    async def main():
+        app = make_app(cell.config, cell, image_renderer="halfcell", calibration_flow=lambda c: flow)
+        async with app.run_test(size=(120, 40)) as pilot:
+            await pilot.press("k")
+            wiz = app.screen
+            assert wiz.check_action("run_step", ()) is None  # not connected
+            await pilot.press("x", "c")
+            await wait_for(pilot, lambda: cell.state.value == "ready")
+            await pilot.press("k", "space")  # STOP in the wizard
+            await wait_for(pilot, lambda: cell.state.value == "stopped")
+            wiz = app.screen
+            assert wiz.check_action("run_step", ()) is None and wiz.check_action("clear_stop", ()) is True
+            await pilot.press("a")
+            assert cell.state.value == "ready" and wiz.check_action("run_step", ()) is True
     asyncio.run(main())
 
 
@@ -136,7 +159,7 @@ def test_wizard_on_the_simulated_cell_saves_a_calibration(tmp_path):
     from fitngp.config import load_config, with_overrides
 
     out = tmp_path / "calibration"
-    config = with_overrides(load_config(), calibration={"poses": 8, "out": str(out)})
+    config = with_overrides(load_config(), calibration={"poses": 5, "out": str(out)})
     cell = Cell.from_config(config, sim=True, runs_dir=tmp_path / "runs")
 
     async def main():

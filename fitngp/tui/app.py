@@ -41,8 +41,11 @@ class FitngpApp(App):
     ]
 
     def __init__(self, config: Any, cell: Any, image_renderer: str = "auto",
-                 calibration_flow: Callable[[Any], Any] | None = None) -> None:
+                 calibration_flow: Callable[[Any], Any] | None = None, start: str = "operator") -> None:
         super().__init__()
+        if start not in ("operator", "calibrate"):
+            raise ValueError(f"start={start!r}: allowed: operator, calibrate")
+        self.start = start
         self.config = config
         self.cell = cell
         self.image_renderer = image_renderer
@@ -56,6 +59,8 @@ class FitngpApp(App):
 
     def on_mount(self) -> None:
         self._unsubscribe = self.cell.channel.subscribe(self._from_cell)
+        if self.start == "calibrate":  # `fitngp calibrate`: the wizard over the operator screen
+            self.show_wizard()
 
     def on_unmount(self) -> None:
         if self._unsubscribe is not None:
@@ -144,25 +149,31 @@ class FitngpApp(App):
 
 
 def make_app(config: Any, cell: Any, image_renderer: str = "auto",
-             calibration_flow: Callable[[Any], Any] | None = None) -> FitngpApp:
+             calibration_flow: Callable[[Any], Any] | None = None, start: str = "operator") -> FitngpApp:
     """The app on ``cell`` (a :class:`fitngp.cell.cell.Cell`, real or simulated).
 
     ``image_renderer``: ``auto`` (the terminal's best graphics protocol), ``halfcell`` or
-    ``unicode``. ``calibration_flow(cell)`` builds the wizard's steps (tests pass their own).
+    ``unicode``. ``calibration_flow(cell)`` builds the wizard's steps (default:
+    ``fitngp.cell.calibrate.wizard_flow``; tests pass their own). ``start="calibrate"`` opens the
+    calibration wizard first (``fitngp calibrate``).
     """
-    return FitngpApp(config, cell, image_renderer=image_renderer, calibration_flow=calibration_flow)
+    return FitngpApp(config, cell, image_renderer=image_renderer, calibration_flow=calibration_flow, start=start)
 
 
 def run_app(config: Any, cell: Any, image_renderer: str = "auto",
-            calibration_flow: Callable[[Any], Any] | None = None) -> int:
+            calibration_flow: Callable[[Any], Any] | None = None, start: str | None = None) -> int:
     """Run the operator UI until the operator quits; stops and closes the cell on every path.
 
-    Returns an exit code: 0, or 1 when the cell ended in a fault.
+    ``start``: ``operator`` or ``calibrate`` (the wizard first); by default the wizard opens when
+    a ``calibration_flow`` is given, as ``fitngp calibrate`` does. Returns an exit code: 0, or 1
+    when the cell ended in a fault.
     """
     # textual-image asks the terminal about graphics support on import: before Textual owns it
     import textual_image.widget  # noqa: F401
 
-    app = make_app(config, cell, image_renderer=image_renderer, calibration_flow=calibration_flow)
+    if start is None:  # `fitngp calibrate` passes its flow: open the wizard
+        start = "calibrate" if calibration_flow is not None else "operator"
+    app = make_app(config, cell, image_renderer=image_renderer, calibration_flow=calibration_flow, start=start)
     try:
         app.run()
     finally:

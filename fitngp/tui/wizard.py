@@ -96,6 +96,7 @@ class CalibrationWizard(Screen):
         Binding("n", "next_step", "Next"),
         Binding("u", "previous_step", "Previous"),
         Binding("x", "abandon", "Abandon"),
+        Binding("a", "clear_stop", "Clear stop"),
     ]
 
     def __init__(self, flow: WizardFlow | None = None) -> None:
@@ -155,6 +156,12 @@ class CalibrationWizard(Screen):
         self.query_one("#wizard-help", Static).update(help_text)
         result = self.results.get(name)
         summary = Text()
+        if self.cell_halted():
+            summary.append(f"the cell is {self.app.cell.machine.state.value}: the arm is halted. "
+                           "Press a to clear it, then repeat the step.\n", style="bold red")
+        if self.cell_unconnected():
+            summary.append("the cell is not connected: press x, then c on the operator screen.\n",
+                           style="bold yellow")
         if self.running == name:
             summary.append("running… (space/esc stops the arm)\n", style="yellow")
         if name in self.errors:
@@ -176,10 +183,34 @@ class CalibrationWizard(Screen):
 
     # -- keys --------------------------------------------------------------------------------------
 
+    def cell_halted(self) -> bool:
+        """The cell is stopped or faulted: nothing moves until the operator clears it."""
+        from fitngp.cell.machine import State
+
+        return self.app.cell.machine.state in (State.STOPPED, State.FAULT)
+
+    def cell_unconnected(self) -> bool:
+        from fitngp.cell.machine import State
+
+        return self.app.cell.machine.state in (State.IDLE, State.CONNECTING)
+
+    def cell_update(self, item: object) -> None:
+        """Cell messages while the wizard shows: a STOP or a fault is said here too."""
+        from fitngp.cell.machine import Transition
+
+        if isinstance(item, Transition):
+            self.refresh_view()
+
     def check_action(self, action: str, parameters: tuple[object, ...]) -> bool | None:
+        if action == "clear_stop":
+            from fitngp.cell.machine import Abort
+
+            return True if self.running is None and self.cell_halted() and \
+                self.app.cell.machine.allowed(Abort()) else False
         if action == "run_step":
             prior_ok = all(self.status[n] == "ok" for n, _ in STEPS[: self.index])
-            return True if self.running is None and prior_ok and self.flow is not None else None
+            return True if self.running is None and prior_ok and self.flow is not None and \
+                not self.cell_halted() and not self.cell_unconnected() else None
         if action == "next_step":
             return True if self.running is None and self.status[self.step] == "ok" and \
                 self.index < len(STEPS) - 1 else None
@@ -241,6 +272,12 @@ class CalibrationWizard(Screen):
     def action_previous_step(self) -> None:
         if self.check_action("previous_step", ()) is True:
             self.index -= 1
+            self.refresh_view()
+
+    def action_clear_stop(self) -> None:
+        """After a STOP in the wizard: back to ready (the cell's abort), so steps can run again."""
+        if self.check_action("clear_stop", ()) is True:
+            self.app.cell_now("abort")
             self.refresh_view()
 
     def action_abandon(self) -> None:
