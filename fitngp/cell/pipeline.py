@@ -21,6 +21,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from fitngp.cell.machine import Stage
 from fitngp.cell.progress import Channel
 from fitngp.cell.runs import RunFolder
@@ -115,99 +117,199 @@ def connect_stage(ctx: StageContext) -> bool:
 
 
 def scan_stage(ctx: StageContext) -> bool:
-    """Plan the scan from the arm's ACTUAL joints (re-planned on every start and resume) and run it;
-    the scan writes the dataset incrementally and skips the views already on disk."""
-    from fitngp.cell import scan as scanpkg
+    """Plan the scan from the arm's ACTUAL joints (re-planned on every start and resume, leaving
+    out the views already on disk) and run it; the dataset is written view by view."""
+    from fitngp.cell.scan import plan_scan, run_scan
+    from fitngp.dataset import DatasetWriter
 
     cfg = ctx.config
-    gripper_cfg = getattr(cfg, "gripper", None)
-    if ctx.gripper is not None and getattr(gripper_cfg, "open_before_scan", False):
+    if ctx.gripper is not None and getattr(cfg.gripper, "open_before_scan", False):
         ctx.gripper.open()
+    scan_dir = ctx.run.scan_dir
+    have: set[int] = set()
+    if (scan_dir / "transforms.json").is_file():
+        have = DatasetWriter(scan_dir, ctx.camera.intrinsics()).captured_views()
     q_now = ctx.arm.joint_positions()
-    plan = scanpkg.plan_scan(cfg, q_now) if hasattr(scanpkg, "plan_scan") else None
-    if plan is None:
-        raise RuntimeError("the scan planner is not built (fitngp.cell.scan.plan_scan)")
-    _write_truth(ctx)
-    result = scanpkg.run_scan(ctx.arm, ctx.camera, plan, ctx.run.scan_dir,
-                              progress=_call_progress_adapter(ctx), should_stop=ctx.should_stop)
-    complete = getattr(result, "complete", None)
-    if complete is None:
-        from fitngp.dataset import load_dataset
+    plan = plan_scan(cfg, q_now, skip_views=have)
+    if not have:
+        ctx.log(plan.summary() if hasattr(plan, "summary") else f"scan of {len(plan.moves)} views planned")
+    else:
+        ctx.log(f"scan re-planned from the arm's joints: {len(plan.moves)} views left, {len(have)} on disk")
+    for s in getattr(plan, "skipped", []) or []:
+        ctx.log(f"view {s.index} skipped: {s.reason}", "warning")
+    on_frame = _truth_recorder(ctx)
 
-        n_planned = len(getattr(plan, "views", getattr(plan, "viewpoints", [])) or [])
-        n_have = len(load_dataset(ctx.run.scan_dir)) if (ctx.run.scan_dir / "transforms.json").is_file() else 0
-        complete = n_have >= n_planned if n_planned else not ctx.should_stop()
-    return bool(complete)
+    def progress(k: int, n: int, view_index: int | None = None, message: str = "") -> None:
+        image = None
+        if view_index is not None and message.startswith("captured"):
+            image = str(scan_dir / "images" / f"frame_{view_index:04d}.png")
+        ctx.progress(k, n, message, image, view_index=view_index)
+
+    result = run_scan(ctx.arm, ctx.camera, plan, scan_dir, progress=progress, should_stop=ctx.should_stop,
+                      on_frame=on_frame)
+    return bool(result.complete)
 
 
-def _write_truth(ctx: StageContext) -> None:
-    """In sim: the ground truth of the scene next to the dataset (scan/truth.json)."""
+def _truth_recorder(ctx: StageContext) -> Callable[..., None] | None:
+    """In sim: record the TRUE camera pose of each frame and the scene into scan/truth.json."""
     world = _sim_world(ctx)
-    if world is None or (ctx.run.scan_dir / "truth.json").is_file():
-        return
-    try:
-        from fitngp.sim import truth as simtruth
-    except ImportError:
-        return
-    ctx.run.scan_dir.mkdir(parents=True, exist_ok=True)
-    for name in ("write_scene_truth", "write_truth"):
-        fn = getattr(simtruth, name, None)
-        if fn is not None:
-            try:
-                fn(world, ctx.run.scan_dir)
-            except TypeError:
-                fn(world.scene, ctx.run.scan_dir)
-            return
+    if world is None or getattr(world, "scene", None) is None:
+        return None
+    from fitngp.sim.truth import TruthWriter
+
+    writer = TruthWriter(ctx.run.scan_dir, world.scene, sim={"truth": world.truth.as_dict()})
+
+    def on_frame(view_index: int, frame: Any, base_T_cam: Any) -> None:
+        true = frame.info.get("base_T_cam_true") if getattr(frame, "info", None) else None
+        if true is not None:
+            writer.add(view_index, true)
+
+    writer.flush()
+    return on_frame
 
 
 def field_stage(ctx: StageContext) -> bool:
-    """Train the field on the scan (continues from the checkpoint in field/ when there is one)."""
+    """Train the field on the scan; continues from the checkpoint in field/ when there is one
+    (elapsed time and steps count toward the budgets)."""
     from fitngp.dataset import load_dataset
     from fitngp.fitting.field import train_field
 
     dataset = load_dataset(ctx.run.scan_dir)
-    ctx.log(f"training the field on {len(dataset)} views (budget {ctx.config.field.budget_s:g} s)")
-    _field, report = train_field(dataset, ctx.config.field, ctx.run.field_dir,
-                                 progress=_call_progress_adapter(ctx), should_stop=ctx.should_stop)
-    rep = report if isinstance(report, dict) else getattr(report, "__dict__", {})
-    try:
-        atomic_write_json(ctx.run.field_dir / "cell_report.json", rep)
-    except TypeError:
-        pass
+    cfg = ctx.config.field
+    resume = (ctx.run.field_dir / "field.pt").is_file()
+    ctx.log(f"{'continuing' if resume else 'training'} the field on {len(dataset)} views "
+            f"(budget {cfg.budget_s:g} s, {cfg.max_steps} steps)")
+
+    def progress(p: Any) -> None:
+        # training ends on whichever budget comes first: show the larger fraction of the two
+        elapsed, step = float(getattr(p, "elapsed", 0.0)), int(getattr(p, "step", 0))
+        frac = min(1.0, max(elapsed / cfg.budget_s, step / cfg.max_steps))
+        metrics = {"step": step, "loss": getattr(p, "loss", None), "psnr": getattr(p, "psnr", None),
+                   "occupied": getattr(p, "occupied", None)}
+        ctx.progress(int(round(1000 * frac)), 1000, str(getattr(p, "phase", "")),
+                     **{k: v for k, v in metrics.items() if v is not None})
+
+    _field, report = train_field(dataset, cfg, ctx.run.field_dir, progress=progress, should_stop=ctx.should_stop,
+                                 resume=resume)
+    rep = report if isinstance(report, dict) else dict(getattr(report, "__dict__", {}))
     ctx.state["field_report"] = rep
-    stopped = rep.get("stopped", rep.get("interrupted"))
-    if stopped is None:
-        stopped = ctx.should_stop()
+    stopped = rep.get("stopped_by") == "stopped"
+    if not stopped:
+        psnr = rep.get("held_out_psnr")
+        ctx.log(f"field trained: {rep.get('steps')} steps in {rep.get('elapsed_s')} s"
+                + (f", held-out PSNR {psnr:.2f} dB" if isinstance(psnr, (int, float)) else ""))
     return not stopped
 
 
 def propose_stage(ctx: StageContext) -> bool:
-    """Find where the objects are from the field's density (no learned detector)."""
-    from fitngp.fitting import propose_from_density
+    """Find where the objects are from the field's density: occupied clusters above the table
+    plane (no learned detector). Writes proposals.json."""
     from fitngp.fitting.field import load_field
+    from fitngp.fitting.fitness import beta_length
+    from fitngp.fitting.proposals import estimate_table_z, propose_from_density
 
-    fld = load_field(ctx.run.field_dir)
-    proposals = propose_from_density(fld, ctx.config)
-    atomic_write_json(ctx.run.proposals_path, {"proposals": [_plain(p) for p in proposals]})
-    ctx.log(f"{len(proposals)} proposals")
+    fld = load_field(ctx.run.field_dir, device=ctx.config.field.device)
+    box_min, box_max = (np.asarray(b, float) for b in fld.box)
+    beta_len = beta_length(ctx.config.fit)
+    table_z = fld.table_z
+    try:  # the table as the field sees it (the configured plane may be off by a millimetre)
+        lo = box_min.copy()
+        hi = box_max.copy()
+        hi[2] = min(hi[2], table_z + 0.01)
+        lo[2] = max(lo[2], table_z - 0.01)
+        seen = estimate_table_z(fld, lo, hi, 0.001, beta_len) if hi[2] > lo[2] else None
+    except Exception:  # an estimate only: fall back on the configured plane
+        seen = None
+    if seen is not None and abs(seen - table_z) < 0.005:
+        table_z = seen
+    ctx.progress(0, 1, "baking the density")
+    proposals, small = propose_from_density(fld, box_min, box_max, table_z, beta_len=beta_len)
+    atomic_write_json(ctx.run.proposals_path, {
+        "table_z": table_z, "box_min": box_min.tolist(), "box_max": box_max.tolist(),
+        "proposals": [p.to_json() for p in proposals], "ignored": [p.to_json() for p in small]})
+    ctx.progress(1, 1, f"{len(proposals)} clusters")
+    ctx.log(f"{len(proposals)} object proposals above the table at z = {1000 * table_z:.1f} mm"
+            + (f" ({len(small)} small clusters ignored)" if small else ""))
     return True
 
 
 def fit_stage(ctx: StageContext) -> bool:
-    """Fit the catalogue's models, write poses.json (with errors in sim), overlays and the report."""
-    from fitngp.cell.report import write_report
-    from fitngp.fitting import fit_objects
+    """Fit the catalogue's models at the proposals; write poses.json (with the error of every
+    object against the truth in sim), the overlays and the report."""
+    from fitngp.cell.report import write_overlays, write_report
+    from fitngp.fitting.catalogue import load_catalogue
     from fitngp.fitting.field import load_field
+    from fitngp.fitting.optimise import fit_objects
+    from fitngp.fitting.proposals import Proposal
+    from fitngp.fitting.results import write_poses_json
 
-    fld = load_field(ctx.run.field_dir)
-    proposals = json.loads(ctx.run.proposals_path.read_text(encoding="utf-8"))["proposals"]
+    cfg = ctx.config
+    fld = load_field(ctx.run.field_dir, device=cfg.field.device)
+    doc = json.loads(ctx.run.proposals_path.read_text(encoding="utf-8"))
+    proposals = [Proposal(centre=np.asarray(p["centre_m"], float), extent=np.asarray(p["extent_m"], float),
+                          volume_mm3=float(p.get("volume_mm3", 0.0)), label=int(p.get("label", 0)))
+                 for p in doc["proposals"]]
+    catalogue = load_catalogue(cfg.resolve(cfg.objects.catalogue), n_points=cfg.fit.surface_points,
+                               seed=cfg.field.seed)
     t0 = time.time()
-    objects = fit_objects(fld, proposals, ctx.config, progress=_call_progress_adapter(ctx))
-    poses = {"frame": "base", "units": "m", "objects": [_plain(o) for o in objects]}
-    atomic_write_json(ctx.run.poses_path, poses)
-    ctx.log(f"fitted {len(poses['objects'])} objects in {time.time() - t0:.1f} s")
-    write_report(ctx.run, ctx.config)
+    report: dict[str, Any] = {}
+    n_obj = max(1, len(proposals))
+
+    def progress(phase: str = "", frac: float = 0.0, *args: Any, **kw: Any) -> None:
+        try:
+            f = float(frac)
+        except (TypeError, ValueError):
+            f = 0.0
+        ctx.progress(int(round(1000 * min(max(f, 0.0), 1.0))), 1000, str(phase), objects=n_obj)
+
+    results = fit_objects(fld, catalogue, proposals, cfg.fit, progress=progress, table_z=doc.get("table_z"),
+                          report=report)
+    truth_path = ctx.run.scan_dir / "truth.json"
+    if truth_path.is_file():
+        report["truth"] = attach_errors(results, truth_path, catalogue)
+    write_poses_json(ctx.run.poses_path, results)
+    atomic_write_json(ctx.run.root / "fit_report.json", report)
+    ctx.log(f"fitted {len(results)} objects at {len(proposals)} proposals in {time.time() - t0:.1f} s")
+    for r in results:
+        e = r.error or {}
+        err = (f"  error {e['translation_mm']:.2f} mm {e['rotation_deg']:.2f}°" if "translation_mm" in e else "")
+        ctx.log(f"  {r.name}: fitness {r.fitness:.3f} margin {r.margin:.3f}{err}")
+    for u in report.get("unexplained", []):
+        ctx.log(f"  unexplained cluster at {[round(1000 * v, 1) for v in u['centre_m']]} mm "
+                f"(best {u['best_model']} fitness {u['best_fitness']})", "warning")
+    try:
+        write_overlays(ctx.run, catalogue, results)
+    except Exception as e:  # overlays are for people: never fail the job over them
+        ctx.log(f"overlays not written: {type(e).__name__}: {e}", "warning")
+    write_report(ctx.run, cfg)
+    ctx.channel.progress("report", 1, 1, "report.md written")
     return True
+
+
+def attach_errors(results: list, truth_path: Path, catalogue: Any) -> dict[str, Any]:
+    """Set ``r.error`` (translation mm, symmetry-aware rotation deg) on every result matched to a
+    truth object (same model, nearest centre); returns a summary with the missed objects."""
+    from fitngp.fitting.metrics import match_to_truth, rotation_error_deg, translation_error_mm
+    from fitngp.fitting.results import load_truth
+
+    truth, _doc = load_truth(truth_path)
+    pairs = match_to_truth([(r.model, r.base_T_obj) for r in results], [(t.model, t.base_T_obj) for t in truth])
+    missed = []
+    for ti, ri in pairs:
+        t = truth[ti]
+        if ri is None:
+            missed.append(t.name)
+            continue
+        r = results[ri]
+        r.error = {"translation_mm": round(translation_error_mm(r.base_T_obj, t.base_T_obj), 4),
+                   "rotation_deg": round(rotation_error_deg(r.base_T_obj, t.base_T_obj, t.symmetry), 4),
+                   "truth": t.name}
+    matched = {ri for _, ri in pairs if ri is not None}
+    phantoms = [results[i].name for i in range(len(results)) if i not in matched]
+    errs = [r.error for r in results if r.error]
+    return {"objects": len(truth), "matched": len(errs), "missed": missed, "phantoms": phantoms,
+            "max_translation_mm": max((e["translation_mm"] for e in errs), default=None),
+            "max_rotation_deg": max((e["rotation_deg"] for e in errs), default=None)}
 
 
 def _plain(o: Any) -> Any:

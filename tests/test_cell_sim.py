@@ -1,0 +1,208 @@
+"""The cell on the simulated cell (SimArm + SimCamera + the real scan): injected faults end in
+the right state with nothing captured lost, and resume ends with the dataset an uninterrupted
+scan writes. One tiny end-to-end run goes through `fitngp run --headless --sim` with the real
+field, proposals and fit; one stops the real field training and resumes it.
+
+Sizes are tiny (8 views at 64×48, a few training steps on a coarse grid) so the module stays
+well under a minute on two shared cores; accuracy is tested by the field's and the fit's own
+tests and by the full `fitngp run --headless --sim` (see docs/cell.md).
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fitngp.cell.cell import Cell
+from fitngp.cell.machine import Stage, State
+from fitngp.cell.pipeline import Pipeline
+from fitngp.cell.progress import Progress
+from fitngp.config import load_config, with_overrides
+from fitngp.dataset import load_dataset
+from fitngp.drivers.base import ArmStatus
+
+TINY = {
+    "camera": {"width": 64, "height": 48},
+    "scan": {"views": 8, "min_views": 4, "seed": 1},
+    "field": {"max_steps": 8, "local_fields": False, "batch_rays": 256, "budget_s": 120,
+              "voxel_schedule": [0.008], "schedule_at": [0.0], "eval_every_s": 100, "warmup_steps": 4},
+    "fit": {"hypotheses": 8, "iterations": 10, "surface_points": 128},
+}
+K_FAULT = 3
+
+
+def tiny_config(**faults):
+    cfg = with_overrides(load_config(), **TINY)
+    if faults:
+        cfg = with_overrides(cfg, sim={"faults": faults})
+    return cfg
+
+
+def scan_only_pipeline() -> Pipeline:
+    """The real connect and scan stages; the later stages are the cheap fakes of test_cell_pipeline."""
+    from test_cell_pipeline import fake_field, fake_fit, fake_propose
+
+    p = Pipeline()
+    p.stages.update({Stage.FIELD: fake_field, Stage.PROPOSE: fake_propose, Stage.FIT: fake_fit})
+    return p
+
+
+def sim_cell(tmp_path: Path, name: str, pipeline: Pipeline | None = None, **faults) -> Cell:
+    return Cell.from_config(tiny_config(**faults), sim=True, runs_dir=tmp_path / name,
+                            pipeline=pipeline or scan_only_pipeline())
+
+
+def same_dataset(a: Path, b: Path) -> None:
+    da, db = load_dataset(a), load_dataset(b)
+    assert [f.view_index for f in da.frames] == [f.view_index for f in db.frames]
+    # same poses up to the encoder's reading noise (2e-5 rad): a few tens of micrometres
+    assert np.abs(da.poses()[:, :3, 3] - db.poses()[:, :3, 3]).max() < 2e-4
+    assert np.abs(da.poses()[:, :3, :3] - db.poses()[:, :3, :3]).max() < 1e-3
+    for i in range(len(da)):
+        diff = np.abs(da.image(i).astype(float) - db.image(i).astype(float)).mean()
+        assert diff < 6.0, f"view {da.frames[i].view_index}: images differ by {diff:.1f} levels"
+    # the sim's ground truth lists the same views
+    ta = json.loads((a / "truth.json").read_text())
+    assert [c["view_index"] for c in ta["cameras"]] == [f.view_index for f in da.frames]
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory) -> Path:
+    tmp = tmp_path_factory.mktemp("ref")
+    cell = sim_cell(tmp, "ref")
+    try:
+        cell.connect()
+        assert cell.run_job() is State.DONE
+        return cell.run_dir
+    finally:
+        cell.close()
+
+
+@pytest.mark.parametrize("fault", ["protective_stop", "disconnect", "stall", "camera_timeout"])
+def test_injected_fault_mid_scan_then_resume_matches_an_uninterrupted_scan(tmp_path, reference, fault):
+    cell = sim_cell(tmp_path, "runs", **{f"{fault}_at_view": K_FAULT})
+    try:
+        cell.connect()
+        assert cell.run_job() is State.FAULT
+        kind = {"protective_stop": "ProtectiveStop", "disconnect": "ArmDisconnected", "stall": "StaleState",
+                "camera_timeout": "CameraTimeout"}[fault]
+        assert cell.machine.last_fault.kind == kind
+        assert cell.machine.resume_to is State.SCANNING
+        # nothing captured is lost: the views before the fault are on disk, valid, with their truth
+        ds = load_dataset(cell.run_dir / "scan")
+        assert len(ds) == K_FAULT
+        meta = json.loads((cell.run_dir / "run.json").read_text())
+        assert meta["state"] == "fault" and meta["fault"]["kind"] == kind
+        if fault == "protective_stop":
+            assert cell.arm.status() is ArmStatus.PROTECTIVE_STOP
+            assert cell.resume() is State.FAULT  # software never clears it
+            assert cell.arm.status() is ArmStatus.PROTECTIVE_STOP
+            cell.arm.clear_protective_stop()  # the test plays the operator at the pendant
+        assert cell.resume() is State.DONE
+        same_dataset(cell.run_dir / "scan", reference / "scan")
+        a, b = (np.array(json.loads((r / "poses.json").read_text())["objects"][0]["base_T_obj"])
+                for r in (cell.run_dir, reference))
+        assert np.allclose(a, b, rtol=1e-4)  # the later stages ran on the resumed dataset
+    finally:
+        cell.close()
+
+
+def test_stop_mid_scan_from_the_ui_thread_then_resume(tmp_path, reference):
+    cell = sim_cell(tmp_path, "runs")
+    stopper = {}
+
+    def on_msg(m):
+        if isinstance(m, Progress) and m.stage == "scan" and m.k == 2 and "t" not in stopper:
+            stopper["t"] = threading.Thread(target=cell.stop)
+            stopper["t"].start()
+            stopper["t"].join()
+
+    cell.channel.subscribe(on_msg)
+    try:
+        cell.connect()
+        assert cell.run_job() is State.STOPPED
+        assert len(load_dataset(cell.run_dir / "scan")) == 2
+        assert cell.resume() is State.DONE
+        same_dataset(cell.run_dir / "scan", reference / "scan")
+    finally:
+        cell.close()
+
+
+@pytest.fixture(scope="module")
+def headless_run(tmp_path_factory) -> Path:
+    """`fitngp run --headless --sim` end to end with the real field, proposals and fit (tiny)."""
+    import yaml
+
+    from fitngp.cli import main
+
+    tmp = tmp_path_factory.mktemp("headless")
+    cfg = tmp / "tiny.yaml"
+    cfg.write_text(yaml.safe_dump({"extends": str(Path(__file__).resolve().parents[1] / "config" / "sim.yaml"),
+                                   **TINY}))
+    assert main(["run", "--headless", "--sim", "--config", str(cfg), "--out", str(tmp / "runs")]) == 0
+    (run,) = [p for p in (tmp / "runs").iterdir() if p.is_dir()]
+    return run
+
+
+def test_headless_sim_run_writes_the_whole_run_folder(headless_run):
+    run = headless_run
+    for name in ("config.yaml", "run.json", "log.jsonl", "scan/transforms.json", "scan/truth.json",
+                 "field/field.pt", "field/report.json", "proposals.json", "poses.json", "report.md"):
+        assert (run / name).exists(), name
+    poses = json.loads((run / "poses.json").read_text())
+    assert poses["frame"] == "base" and poses["units"] == "m" and isinstance(poses["objects"], list)
+    for o in poses["objects"]:  # in sim every matched object carries its error against the truth
+        assert {"name", "model", "base_T_obj", "position_m", "quaternion_xyzw", "fitness", "margin",
+                "symmetry"} <= set(o)
+    meta = json.loads((run / "run.json").read_text())
+    assert meta["state"] == "done"
+    assert all(meta["stages"][s]["status"] == "done" for s in ("scan", "field", "propose", "fit"))
+
+
+def test_stop_during_real_training_then_resume_from_the_checkpoint(tmp_path, headless_run):
+    from fitngp.cell.pipeline import DEFAULT_STAGES, field_stage
+
+    fired = []
+
+    def field_with_operator(ctx):
+        # the operator presses stop (from another thread, as the UI does) at the 3rd training step
+        polls = [0]
+        should_stop = ctx.should_stop
+
+        def poll():
+            polls[0] += 1
+            if polls[0] == 3 and not fired:
+                fired.append(True)
+                t = threading.Thread(target=cell.stop)
+                t.start()
+                t.join()
+            return should_stop()
+
+        ctx.should_stop = poll
+        return field_stage(ctx)
+
+    stages = dict(DEFAULT_STAGES)
+    stages[Stage.FIELD] = field_with_operator
+    cell = Cell.from_config(tiny_config(), sim=True, runs_dir=tmp_path / "runs", pipeline=Pipeline(stages))
+    try:
+        cell.connect()
+        assert cell.run_job() is State.STOPPED
+        assert cell.machine.resume_to is State.RECONSTRUCTING
+        rep_path = cell.run_dir / "field" / "report.json"
+        assert (cell.run_dir / "field" / "field.pt").is_file()  # the checkpoint is on disk
+        rep = json.loads(rep_path.read_text())
+        assert rep["stopped_by"] == "stopped" and 0 < rep["steps"] < TINY["field"]["max_steps"]
+        assert json.loads((cell.run_dir / "run.json").read_text())["stages"]["field"]["status"] == "interrupted"
+        assert cell.resume() is State.DONE
+        rep = json.loads(rep_path.read_text())
+        ref = json.loads((headless_run / "field" / "report.json").read_text())
+        assert rep["steps"] == ref["steps"] == TINY["field"]["max_steps"]
+        same_dataset(cell.run_dir / "scan", headless_run / "scan")
+        assert len(json.loads((cell.run_dir / "poses.json").read_text())["objects"]) == len(
+            json.loads((headless_run / "poses.json").read_text())["objects"])
+    finally:
+        cell.close()
