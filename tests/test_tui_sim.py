@@ -182,3 +182,24 @@ def test_full_real_job_reaches_results(tmp_path):
         asyncio.run(main())
     finally:
         cell.close()
+
+
+def test_the_sim_pendant_key_clears_a_protective_stop_for_rehearsals(tmp_path):
+    config = tiny_config(tmp_path, faults={"protective_stop_at_view": 1})
+    cell = Cell.from_config(config, sim=True, pipeline=quick_stages(Pipeline()))
+
+    async def main():
+        app = make_app(cell.config, cell, image_renderer="halfcell")
+        async with app.run_test(size=(120, 40)) as pilot:
+            assert app.operator.check_action("sim_pendant", ()) is False  # hidden while all is well
+            await pilot.press("c")
+            await wait_for(pilot, lambda: cell.state is State.READY)
+            await pilot.press("s")
+            await wait_for(pilot, lambda: cell.state is State.FAULT)
+            assert cell.arm.status() is ArmStatus.PROTECTIVE_STOP
+            await pilot.press("u", "r")
+            await wait_for(pilot, lambda: isinstance(app.screen, ResultsScreen), what="results")
+    try:
+        asyncio.run(main())
+    finally:
+        cell.close()

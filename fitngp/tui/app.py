@@ -174,11 +174,14 @@ def run_app(config: Any, cell: Any, image_renderer: str = "auto",
     if start is None:  # `fitngp calibrate` passes its flow: open the wizard
         start = "calibrate" if calibration_flow is not None else "operator"
     app = make_app(config, cell, image_renderer=image_renderer, calibration_flow=calibration_flow, start=start)
+    final = None
     try:
         app.run()
+        final = cell.machine.state
     finally:
         try:
-            cell.stop()
+            if cell.machine.state in ACTIVE:
+                cell.stop()
         finally:
             cell.close()
-    return 1 if cell.machine.state is State.FAULT else 0
+    return 1 if final is State.FAULT else 0

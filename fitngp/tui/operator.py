@@ -31,6 +31,7 @@ class OperatorScreen(Screen):
         Binding("a", "abort", "Abort"),
         Binding("v", "results", "Results"),
         Binding("k", "calibrate", "Calibrate"),
+        Binding("u", "sim_pendant", "Unlock (sim pendant)"),
     ]
 
     def compose(self) -> ComposeResult:
@@ -105,10 +106,17 @@ class OperatorScreen(Screen):
         text = device_lines(getattr(cell, "arm", None), getattr(cell, "camera", None),
                             getattr(cell, "gripper", None))
         self.query_one("#devices", Static).update(text)
+        arm_status = _status(getattr(cell, "arm", None))
+        if arm_status != getattr(self, "_arm_status", None):  # e.g. a protective stop cleared
+            self._arm_status = arm_status
+            self.refresh_bindings()
 
     # -- keys ---------------------------------------------------------------------------------
 
     def check_action(self, action: str, parameters: tuple[object, ...]) -> bool | None:
+        if action == "sim_pendant":  # only the simulated arm has a pendant in software
+            arm = self.app.cell.arm
+            return hasattr(arm, "clear_protective_stop") and _status(arm) == "protective_stop"
         event = ACTION_EVENTS.get(action)
         if event is None:
             return True
@@ -134,3 +142,19 @@ class OperatorScreen(Screen):
 
     def action_calibrate(self) -> None:
         self.app.show_wizard()
+
+    def action_sim_pendant(self) -> None:
+        """Rehearsal on the simulated cell: what the operator does on the real teach pendant."""
+        arm = self.app.cell.arm
+        if hasattr(arm, "clear_protective_stop"):
+            arm.clear_protective_stop()
+            self.app.note("simulated pendant: protective stop cleared; press r to resume")
+            self.refresh_devices()
+            self.refresh_bindings()
+
+
+def _status(arm: object) -> str:
+    try:
+        return getattr(arm.status(), "value", "")
+    except Exception:  # noqa: BLE001 - status() never raises by contract
+        return ""

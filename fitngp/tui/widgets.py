@@ -78,7 +78,7 @@ def progress_detail(p: Progress) -> str:
         if p.n:
             parts.append(f"view {p.k}/{p.n}")
         view = m.get("view_index", m.get("view"))
-        if view is not None and int(view) != p.k - 1:  # the plan's viewpoint, when not simply the k-th
+        if view is not None and int(view) != p.k - 1 and not p.message:  # the plan's viewpoint
             parts.append(f"viewpoint #{view}")
         if "elevation_deg" in m and "azimuth_deg" in m:
             parts.append(f"el {float(m['elevation_deg']):.0f}° az {float(m['azimuth_deg']):.0f}°")
