@@ -318,7 +318,7 @@ def test_no_send_while_control_connection_is_down(cell):
 # --- protective stop ------------------------------------------------------------------------
 
 
-def test_protective_stop_is_typed_latched_and_needs_the_operator(cell):
+def test_protective_stop_is_typed_and_holds_until_the_operator_clears_it(cell):
     c, arm = cell
     c.on_servo = lambda n: c.protective_stop() if n == 15 else None
     with pytest.raises(ProtectiveStop):
@@ -327,16 +327,15 @@ def test_protective_stop_is_typed_latched_and_needs_the_operator(cell):
     assert arm.status() is ArmStatus.PROTECTIVE_STOP
     c.on_servo = None
     q = arm.joint_positions()
-    with pytest.raises(ProtectiveStop):  # refused while stopped: nothing sent
-        arm.execute(ramp(q, np.full(6, 0.01), 0.2))
-    with pytest.raises(ProtectiveStop, match="pendant"):
-        arm.recover()  # the operator has not cleared it yet
-    assert c.servo_count == 15
+    for attempt in (lambda: arm.execute(ramp(q, np.full(6, 0.01), 0.2)), arm.recover):
+        with pytest.raises(ProtectiveStop, match="pendant"):  # refused while stopped: nothing sent
+            attempt()
+    assert c.servo_count == 15 and ("reuploadScript", ()) not in c.log
     c.operator_clears_protective_stop()
     assert arm.status() is ArmStatus.OK
-    arm.recover()
-    assert ("reuploadScript", ()) in c.log
-    arm.execute(ramp(q, np.full(6, 0.01), 0.2))
+    arm.execute(ramp(q, np.full(6, 0.01), 0.2))  # the cell's resume: the script is re-uploaded first
+    names = [n for n, _ in c.log]
+    assert "reuploadScript" in names and names.index("reuploadScript") < len(names) - names[::-1].index("servoJ")
     assert c.unlock_calls == 0  # software never unlocks a protective stop
 
 
@@ -401,12 +400,18 @@ def test_refused_set_tcp_fails_connect_and_cleans_up():
     assert "control.disconnect" in names and "receive.disconnect" in names
 
 
-def test_script_not_running_is_refused_before_sending_and_recover_reuploads(cell):
+def test_a_stopped_control_script_is_reuploaded_before_the_next_move(cell):
     c, arm = cell
     c.program_running = False  # e.g. stopped from the pendant or by the dashboard fallback
-    with pytest.raises(ArmFault, match="recover"):
+    arm.execute(ramp(HOME, np.full(6, 0.01), 0.2))
+    names = [n for n, _ in c.log]
+    assert names.index("reuploadScript") < names.index("servoJ")
+
+
+def test_script_that_cannot_be_reuploaded_is_a_fault_and_sends_no_motion(cell, monkeypatch):
+    c, arm = cell
+    c.program_running = False
+    monkeypatch.setattr(FakeRTDEControlInterface, "reuploadScript", lambda self: False)
+    with pytest.raises(ArmFault, match="could not be re-uploaded"):
         arm.execute(ramp(HOME, np.full(6, 0.01), 0.2))
     assert c.motion_commands() == []
-    arm.recover()
-    assert ("reuploadScript", ()) in c.log
-    arm.execute(ramp(HOME, np.full(6, 0.01), 0.2))

@@ -84,6 +84,7 @@ RECEIVE_VARIABLES = ["timestamp", "actual_q", "actual_qd", "actual_TCP_pose", "r
 SERVO_UNUSED_SPEED = 0.5
 SERVO_UNUSED_ACCELERATION = 0.5
 SERVO_STOP_DECELERATION = 10.0  # ur_rtde's default for servoStop
+SCRIPT_START_TIMEOUT_S = 5.0  # as ur_rtde's own waitForProgramRunning
 
 
 @dataclass(frozen=True)
@@ -327,7 +328,7 @@ class UrArm:
         self._stop_requested = threading.Event()
         self._stop_acked = threading.Event()
         self._executing = threading.Event()
-        self._stopped_by_safety = ""  # latched until recover(): why the last move was stopped
+        self._stopped_by_safety = ""  # why the last move ended in a safety stop (until the script is back)
         self._lower = np.asarray(cfg.joint_lower, float)
         self._upper = np.asarray(cfg.joint_upper, float)
 
@@ -497,8 +498,9 @@ class UrArm:
 
         Everything is checked before the first command: limits (LimitViolation), the plan's start
         against the measured joints, the controller's own safety limits for the goal, the safety
-        bits and the data's freshness. Raises ProtectiveStop / EmergencyStop (latched until
-        :meth:`recover`), ArmDisconnected / StaleState, or ArmFault when stopped by
+        bits and the data's freshness. Raises ProtectiveStop / EmergencyStop (and again on every
+        call until the operator has cleared it on the pendant; then the control script, which
+        stops with it, is re-uploaded), ArmDisconnected / StaleState, or ArmFault when stopped by
         :meth:`stop` or when the goal is not reached within ``settle_timeout_s``.
         """
         setpoints = self.check_trajectory(trajectory)
@@ -506,10 +508,9 @@ class UrArm:
         control = self.control
         if control is None or self._ctrl is None:
             raise ArmDisconnected("the arm is not connected", hint="connect first")
-        if self._stopped_by_safety:
-            receiver.raise_if_stopped()
-            raise ProtectiveStop(f"the last move ended in a safety stop ({self._stopped_by_safety}); "
-                                 "call recover() once the operator has cleared it")
+        # a safety stop still held: refuse, nothing is sent. Software never unlocks it; once the
+        # operator has cleared it on the pendant, the resumed move re-uploads the control script
+        # (it stops with every safety stop) below.
         receiver.raise_if_stopped()
         q_now = receiver.joint_state().q
         gap = np.abs(setpoints[0] - q_now)
@@ -520,9 +521,7 @@ class UrArm:
                                  hint="re-plan from the arm's current joints")
         goal = setpoints[-1]
         with self._cmd_lock:
-            if not control.query("isProgramRunning", self._ctrl.isProgramRunning):
-                raise ArmFault("the ur_rtde control script is not running on the controller (stopped from the "
-                               "pendant or the dashboard?)", hint="call recover() to re-upload it, then resume")
+            self._ensure_script(control)
             if not control.query("isJointsWithinSafetyLimits", self._ctrl.isJointsWithinSafetyLimits, goal.tolist()):
                 raise LimitViolation(f"the controller's safety limits refuse the goal {np.round(goal, 4).tolist()}",
                                      hint="re-plan within the safety configuration set on the pendant")
@@ -535,6 +534,25 @@ class UrArm:
                 self._executing.clear()
                 control.servo_stop()
                 self._stop_acked.set()
+
+    def _ensure_script(self, control: NoReplayControl) -> None:
+        """Re-upload ur_rtde's control script if it is not running: it stops with every safety
+        stop (cleared by the operator: :meth:`UrReceiver.raise_if_stopped` passed), with a program
+        stop from the pendant or the dashboard. Moves nothing. Call with ``_cmd_lock`` held."""
+        if control.query("isProgramRunning", self._ctrl.isProgramRunning):
+            return
+        log.warning("the ur_rtde control script is not running (%s): re-uploading it",
+                    self._stopped_by_safety or "stopped from the pendant or the dashboard?")
+        uploaded = control.query("reuploadScript", self._ctrl.reuploadScript)
+        deadline = time.monotonic() + SCRIPT_START_TIMEOUT_S  # the upload does not wait for the start
+        while uploaded and not control.query("isProgramRunning", self._ctrl.isProgramRunning):
+            if time.monotonic() > deadline:
+                uploaded = False
+            time.sleep(0.01)
+        if not uploaded:
+            raise ArmFault("the ur_rtde control script is not running and could not be re-uploaded",
+                           hint="is the robot in remote control mode with no popup on the pendant? then resume")
+        self._stopped_by_safety = ""
 
     def _stream(self, setpoints: np.ndarray, receiver: UrReceiver, control: NoReplayControl) -> None:
         cfg = self.cfg
@@ -614,20 +632,13 @@ class UrArm:
             log.error("dashboard stop failed: %s", e)
 
     def recover(self) -> None:
-        """Resume after a protective stop that the OPERATOR has cleared on the pendant.
-
-        Never unlocks the stop from software. Raises ProtectiveStop / EmergencyStop while the
-        controller still reports one; otherwise re-uploads ur_rtde's control script (it stops
-        with every safety stop) and clears the latch. Blocks up to a few seconds.
-        """
+        """Get ready to move after a safety stop that the OPERATOR has cleared on the pendant
+        (``execute()`` does the same by itself). Never unlocks the stop from software: raises
+        ProtectiveStop / EmergencyStop while the controller still reports one; otherwise
+        re-uploads ur_rtde's control script if it stopped. Blocks up to a few seconds."""
         receiver = self._receiver()
-        if self._ctrl is None:
+        if self.control is None or self._ctrl is None:
             raise ArmDisconnected("the arm is not connected", hint="connect first")
         receiver.raise_if_stopped()
         with self._cmd_lock:
-            if not _call("isProgramRunning", self._ctrl.isProgramRunning):
-                if not _call("reuploadScript", self._ctrl.reuploadScript):
-                    raise ArmFault("could not re-upload the ur_rtde control script",
-                                   hint="is the robot in remote control mode? then retry")
-        self._stopped_by_safety = ""
-
+            self._ensure_script(self.control)
