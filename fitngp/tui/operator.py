@@ -24,6 +24,8 @@ class OperatorScreen(Screen):
 
     BINDINGS = [
         STOP_BINDING,
+        # shown only on the simulated cell during a protective stop: second, so 80 columns show it
+        Binding("u", "sim_pendant", "Unlock (sim pendant)"),
         Binding("c", "connect", "Connect"),
         Binding("s", "start", "Start"),
         Binding("p", "pause", "Pause"),
@@ -31,7 +33,6 @@ class OperatorScreen(Screen):
         Binding("a", "abort", "Abort"),
         Binding("v", "results", "Results"),
         Binding("k", "calibrate", "Calibrate"),
-        Binding("u", "sim_pendant", "Unlock (sim pendant)"),
     ]
 
     def compose(self) -> ComposeResult:

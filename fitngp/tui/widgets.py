@@ -186,7 +186,7 @@ def banner_text(state: State, fault: Fault | None) -> tuple[str, str] | None:
     """(css class, text) of the banner for ``state``, or None when no banner is due."""
     if state is State.FAULT:
         cause = fault.cause if fault else "a device fault"
-        return ("fault", f"FAULT: {cause}\n{resume_hint(fault.hint if fault else '')}  (a aborts; what is saved stays)")
+        return ("fault", f"FAULT: {cause}\n{resume_hint(fault.hint if fault else '')} (a aborts)")
     if state is State.STOPPED:
         return ("stopped", "STOPPED by the operator: the arm is halted.\n"
                            "Press r to resume (re-plans from where the arm is) or a to abort.")
