@@ -133,3 +133,20 @@ def test_keys_not_allowed_in_the_state_are_disabled(fake_cell):
             await wait_for(pilot, lambda: fake_cell.machine.state is State.READY)
             assert op.check_action("start", ()) is True and op.check_action("connect", ()) is None
     asyncio.run(main())
+
+
+def test_progress_of_any_stage_shows_without_breaking_the_ui(fake_cell):
+    from fitngp.cell.progress import Progress
+
+    async def main():
+        app = make_app(fake_cell.config, fake_cell, image_renderer="halfcell")
+        async with app.run_test(size=(80, 24)) as pilot:
+            fake_cell.channel.publish(Progress("report", 1, 1, "report.md written"))
+            fake_cell.channel.publish(Progress("bake", 3, 10, "baking"))  # a stage with no row yet
+            fake_cell.channel.publish(Progress("scan", 2, 5, image="/nonexistent.png"))  # unreadable image
+            await pilot.pause(0.2)
+            assert app.operator.query_one("#stage-bake").query_one(".stage-detail").render()
+            assert "cannot show" in str(app.operator.query_one("#latest .image-empty").render())
+            await pilot.press("space")
+            assert app.is_running
+    asyncio.run(main())

@@ -71,10 +71,18 @@ class FitngpApp(App):
         self.post_message(CellUpdate(item))
 
     def on_cell_update(self, message: CellUpdate) -> None:
-        self.operator.cell_update(message.item)
-        screen = self.screen
-        if screen is not self.operator and hasattr(screen, "cell_update"):
-            screen.cell_update(message.item)
+        # a display error must never take the UI (and its STOP key) away while the arm moves
+        try:
+            self.operator.cell_update(message.item)
+            screen = self.screen
+            if screen is not self.operator and hasattr(screen, "cell_update"):
+                screen.cell_update(message.item)
+        except Exception as e:  # noqa: BLE001
+            log.exception("showing %r failed", message.item)
+            try:
+                self.operator.query_one("CellLog").add(LogLine(f"display error: {type(e).__name__}: {e}", "error"))
+            except Exception:  # noqa: BLE001
+                pass
 
     def note(self, message: str, level: str = "info") -> None:
         """A line in the operator's log from the UI itself."""

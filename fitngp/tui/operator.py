@@ -12,7 +12,7 @@ from textual.widgets import Footer, Static
 from fitngp.cell.machine import Abort, Connect, Pause, Resume, Stage, Start, State, Transition
 from fitngp.cell.progress import LogLine, Progress
 from fitngp.tui.images import ImagePane
-from fitngp.tui.widgets import STATE_STYLE, STOP_BINDING, CellLog, FaultBanner, StageBars, device_lines
+from fitngp.tui.widgets import LOGGED_STAGES, STATE_STYLE, STOP_BINDING, CellLog, FaultBanner, StageBars, device_lines
 
 # the machine event each key sends, so a key the state does not allow shows disabled in the footer
 ACTION_EVENTS = {"connect": Connect(), "start": Start(Stage.SCAN), "pause": Pause(), "resume": Resume(),
@@ -68,7 +68,10 @@ class OperatorScreen(Screen):
         if not self._ready:
             self._early.append(item)
             return
-        if isinstance(item, Progress):
+        if isinstance(item, Progress) and item.stage in LOGGED_STAGES:
+            self.query_one(CellLog).add(LogLine(f"{item.stage}: {item.message or f'{item.k}/{item.n}'}",
+                                                time=item.time))
+        elif isinstance(item, Progress):
             self.query_one(StageBars).show(item)
             if item.image:
                 self.query_one("#latest", ImagePane).show(item.image)

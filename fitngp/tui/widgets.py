@@ -21,6 +21,9 @@ STAGE_TITLES = {"calibrate": "calibrate", "scan": "scan", "field": "field", "pro
                 "fit": "fit", "report": "report"}
 """Stage rows in the order shown; a stage not named here gets a row when it first reports."""
 
+LOGGED_STAGES = ("report",)
+"""Stages too short for a bar: their progress goes to the log."""
+
 STATE_STYLE = {
     State.IDLE: "dim", State.CONNECTING: "yellow", State.READY: "green", State.CALIBRATING: "cyan",
     State.SCANNING: "cyan", State.PAUSED: "yellow", State.RECONSTRUCTING: "cyan", State.PROPOSING: "cyan",
@@ -125,6 +128,7 @@ class StageRow(Vertical):
     def __init__(self, stage: str, **kw) -> None:
         super().__init__(id=f"stage-{stage}", classes="stage-row", **kw)
         self.stage = stage
+        self._pending: Progress | None = None
 
     def compose(self) -> ComposeResult:
         with Horizontal():
@@ -133,13 +137,23 @@ class StageRow(Vertical):
             yield ProgressBar(total=1, show_eta=False, show_percentage=True)
         yield Static("waiting", classes="stage-detail")
 
+    def on_mount(self) -> None:
+        if self._pending is not None:  # progress that arrived before the row was composed
+            self.show(self._pending)
+
     def show(self, p: Progress) -> None:
+        if not self.is_mounted or not self.query(ProgressBar):
+            self._pending = p
+            return
+        self._pending = None
         bar = self.query_one(ProgressBar)
         if p.n:
             bar.update(total=p.n, progress=p.k)
         self.query_one(".stage-detail", Static).update(progress_detail(p) or "running")
 
     def reset(self) -> None:
+        if not self.query(ProgressBar):
+            return
         self.query_one(ProgressBar).update(total=1, progress=0)
         self.query_one(".stage-detail", Static).update("waiting")
 
@@ -151,7 +165,7 @@ class StageBars(Vertical):
 
     def __init__(self, stages: tuple[str, ...], **kw) -> None:
         super().__init__(**kw)
-        self.stages = tuple(s for s in stages if s not in ("report",))
+        self.stages = tuple(s for s in stages if s not in LOGGED_STAGES)
 
     def compose(self) -> ComposeResult:
         for s in self.stages:
