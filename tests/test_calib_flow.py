@@ -47,6 +47,10 @@ def test_tsai_within_half_a_millimetre_and_a_tenth_of_a_degree_of_the_truth(cali
     assert mm < 0.5 and deg < 0.1, (mm, deg)
     # the nominal hand-eye is 2 mm / 0.5° off: the calibration really did something
     assert pose_error(world.truth.tcp_T_cam_nominal, world.truth.tcp_T_cam_true)[0] > 1.9
+    # every method and the reprojection refinement are reported, and none is far from the truth
+    assert set(he.methods) == {"tsai", "park", "horaud", "andreff", "daniilidis", "refined"}
+    assert pose_error(he.methods["refined"], world.truth.tcp_T_cam_true)[0] < 1.0
+    assert "refined" in outcome.report and he.refined_rms_px < 0.5
 
 
 def test_intrinsics_within_half_a_percent_of_the_truth(calibrated):

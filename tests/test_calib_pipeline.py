@@ -84,3 +84,23 @@ def test_a_board_never_visible_is_refused(session):
         calibrate_intrinsics(views, (640, 480))
     text = format_report(views, None, None)
     assert "0 usable" in text and "view 19: rejected" in text
+
+
+def test_reprojection_refinement_stays_on_the_truth_and_can_replace_the_result(session):
+    from fitngp.calibration.handeye import refine_hand_eye, with_hand_eye
+
+    views, arm, _ = session
+    intr = calibrate_intrinsics(views, (640, 480))
+    posed = [with_pose(v, intr.intrinsics) for v in views]
+    C = np.array([v.cam_T_board for v in posed])
+    r = calibrate_hand_eye(arm, C)
+    k = intr.intrinsics
+    X, B, rms = refine_hand_eye(arm, [v.detection.corners for v in posed], [v.detection.object_points for v in posed],
+                                k.K, np.asarray(k.dist), r.tcp_T_cam, r.base_T_board)
+    assert rms < 0.5
+    mm, deg = pose_error(X, X_TRUE)
+    assert mm < 0.5 and deg < 0.1, (mm, deg)
+    assert pose_error(B, BOARD)[0] < 1.0
+    replaced = with_hand_eye(r, arm, C, X, "tsai+refined")
+    assert replaced.method == "tsai+refined" and np.array_equal(replaced.tcp_T_cam, X)
+    assert "tsai" in replaced.agreement and replaced.board_spread_mm < 1.0

@@ -54,3 +54,5 @@ class CalibrationConfig:
     max_disagreement_mm: float = option(2.0, "refuse when Park/Horaud differ from the chosen method by more, mm",
                                         gt=0)
     max_disagreement_deg: float = option(0.3, "the same, deg", gt=0)
+    refine: bool = option(False, "save the reprojection-refined hand-eye instead of the closed-form method's "
+                                 "(always reported as 'refined')")

@@ -167,7 +167,8 @@ def axxb_residuals(base_T_tcp, tcp_T_cam: np.ndarray, cam_T_board) -> tuple[np.n
 class HandEyeResult:
     """A solved hand-eye with the evidence for trusting it (mm and degrees where a person reads them).
 
-    ``tcp_T_cam``: the chosen method's result. ``axxb_rot_deg``/``axxb_trans_mm``: RMS A·X vs X·B
+    ``tcp_T_cam``: the chosen method's result. ``methods`` may hold "refined" (see
+    :func:`refine_hand_eye`), reported and never gating. ``axxb_rot_deg``/``axxb_trans_mm``: RMS A·X vs X·B
     over all pose pairs. ``board_spread_mm``/``_deg``: RMS scatter of the board's pose in the base
     across views (0 for perfect data). ``agreement``: each other method's difference from the chosen
     one, (mm, deg). ``held_out_mm``/``_deg``: RMS error predicting held-out views' board pose
@@ -188,6 +189,8 @@ class HandEyeResult:
     held_out_mm: float = float("nan")
     held_out_deg: float = float("nan")
     view_indices: list[int] = field(default_factory=list)
+    refined_rms_px: float = float("nan")
+    """Corner reprojection RMS of the refined hand-eye (``methods["refined"]``), when computed."""
 
     def summary(self) -> dict:
         """Plain numbers for the report and the saved file."""
@@ -195,9 +198,27 @@ class HandEyeResult:
                 "axxb_rotation_deg": self.axxb_rot_deg, "axxb_translation_mm": self.axxb_trans_mm,
                 "board_spread_mm": self.board_spread_mm, "board_spread_deg": self.board_spread_deg,
                 "held_out_mm": self.held_out_mm, "held_out_deg": self.held_out_deg,
+                "refined_reprojection_rms_px": self.refined_rms_px,
                 "max_rotation_between_poses_deg": self.diversity.max_rotation_deg,
                 "rotation_axis_spread_deg": self.diversity.axis_spread_deg,
                 "agreement": {k: {"mm": v[0], "deg": v[1]} for k, v in self.agreement.items()}}
+
+
+def with_hand_eye(result: HandEyeResult, base_T_tcp, cam_T_board, tcp_T_cam: np.ndarray, method: str,
+                  folds: int = 5) -> HandEyeResult:
+    """``result`` with its hand-eye replaced by ``tcp_T_cam`` (named ``method``) and every figure
+    recomputed for it; the comparison keeps all methods, now measured against the new one."""
+    T = _stack(base_T_tcp, "base_T_tcp")
+    C = _stack(cam_T_board, "cam_T_board")
+    rot, trans = axxb_residuals(T, tcp_T_cam, C)
+    boards = board_in_base(T, tcp_T_cam, C)
+    s_mm, s_deg = spread(boards)
+    methods = dict(result.methods)
+    methods[method] = tcp_T_cam
+    agreement = {m: pose_error(Xm, tcp_T_cam) for m, Xm in methods.items() if m != method}
+    return HandEyeResult(tcp_T_cam, method, result.n_poses, float(np.sqrt(np.mean(rot ** 2))),
+                         float(np.sqrt(np.mean(trans ** 2))), s_mm, s_deg, mean_pose(boards), result.diversity,
+                         methods, agreement, result.held_out_mm, result.held_out_deg, list(result.view_indices))
 
 
 def held_out_error(base_T_tcp, cam_T_board, method: str = "tsai", folds: int = 5) -> tuple[float, float]:
@@ -274,3 +295,47 @@ def calibrate_hand_eye(base_T_tcp, cam_T_board, method: str = "tsai", *, compare
         board_spread_mm=s_mm, board_spread_deg=s_deg, base_T_board=mean_pose(boards), diversity=diversity,
         methods=methods, agreement=agreement, held_out_mm=ho_mm, held_out_deg=ho_deg,
         view_indices=list(view_indices) if view_indices is not None else list(range(len(T))))
+
+
+# ---------------------------------------------------------------------------------------------
+# refinement on the image evidence
+
+
+def refine_hand_eye(base_T_tcp, corners: list[np.ndarray], object_points: list[np.ndarray], K: np.ndarray,
+                    dist: np.ndarray, tcp_T_cam: np.ndarray, base_T_board: np.ndarray) -> tuple[np.ndarray, np.ndarray,
+                                                                                                  float]:
+    """Joint least squares of ``tcp_T_cam`` and ``base_T_board`` on the corners' reprojection error.
+
+    Each view's camera is ``base_T_tcp[i] · X``; the board is one rigid pose; residuals are the
+    pixel differences of every detected corner (Huber-robust). Starts from a closed-form solution
+    (e.g. Tsai's) and returns ``(X, base_T_board, rms_px)``. Where the closed-form methods solve
+    rotation first and then translation, this weighs every corner once, so a small rotation error
+    does not become translation error over the 0.3 m lever arm to the board.
+    """
+    import cv2
+    from scipy.optimize import least_squares
+
+    T = _stack(base_T_tcp, "base_T_tcp")
+    K = np.asarray(K, float)
+    dist = np.asarray(dist, float).reshape(-1)
+
+    def unpack(p):
+        X = make_T(Rotation.from_rotvec(p[0:3]).as_matrix(), p[3:6]) @ tcp_T_cam
+        B = make_T(Rotation.from_rotvec(p[6:9]).as_matrix(), p[9:12]) @ base_T_board
+        return X, B
+
+    def residuals(p):
+        X, B = unpack(p)
+        out = []
+        for Ti, uv, obj in zip(T, corners, object_points):
+            cam_T_board = invert(Ti @ X) @ B
+            rvec, _ = cv2.Rodrigues(cam_T_board[:3, :3])
+            proj, _ = cv2.projectPoints(obj, rvec, cam_T_board[:3, 3], K, dist)
+            out.append((proj.reshape(-1, 2) - uv).ravel())
+        return np.concatenate(out)
+
+    # the corrections are left-multiplied in the TCP and base frames: X = δX · X0, B = δB · B0
+    sol = least_squares(residuals, np.zeros(12), loss="huber", f_scale=1.0, x_scale="jac")
+    X, B = unpack(sol.x)
+    r = residuals(sol.x)
+    return X, B, float(np.sqrt(np.mean(r ** 2)))

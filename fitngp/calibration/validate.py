@@ -98,7 +98,10 @@ def format_report(views: list[ViewResult], intrinsics: IntrinsicsResult | None, 
         if h.agreement:
             out.append(f"  other methods vs {h.method}:")
             for m, (mm, deg) in h.agreement.items():
-                out.append(f"    {m:<11s} {mm:8.3f} mm  {deg:8.4f}°")
+                note = ""
+                if m == "refined" and np.isfinite(h.refined_rms_px):
+                    note = f"   (corner reprojection RMS {h.refined_rms_px:.3f} px)"
+                out.append(f"    {m:<11s} {mm:8.3f} mm  {deg:8.4f}°{note}")
     if truth:
         out.append("")
         out.append("against the simulated truth:")

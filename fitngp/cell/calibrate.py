@@ -23,7 +23,7 @@ import numpy as np
 
 from fitngp.calibration.board import board_pose_on_table, board_size_m, board_texture, write_printable
 from fitngp.calibration.detect import CalibrationError, ViewResult, analyse_view, with_pose
-from fitngp.calibration.handeye import HandEyeResult, calibrate_hand_eye
+from fitngp.calibration.handeye import HandEyeResult, calibrate_hand_eye, refine_hand_eye, with_hand_eye
 from fitngp.calibration.intrinsics import IntrinsicsResult, calibrate_intrinsics, factory_intrinsics, intrinsics_error
 from fitngp.calibration.planning import PlannedPose, plan_calibration_poses
 from fitngp.calibration.validate import PoseErrorStats, camera_pose_errors, format_report
@@ -218,6 +218,17 @@ def solve_captures(config, captures: list[Capture], camera_intrinsics: Intrinsic
     he = calibrate_hand_eye(T, C, cal.method, max_disagreement_mm=cal.max_disagreement_mm,
                             max_disagreement_deg=cal.max_disagreement_deg, min_rotation_deg=cal.min_rotation_deg,
                             min_axis_spread_deg=cal.min_axis_spread_deg, view_indices=[v.index for v in usable])
+    # the closed-form result refined on the corners' reprojection error (reported; saved if calibration.refine)
+    k = intr.intrinsics
+    X_ref, _, rms = refine_hand_eye(T, [v.detection.corners for v in usable],
+                                    [v.detection.object_points for v in usable], k.K, np.asarray(k.dist),
+                                    he.tcp_T_cam, he.base_T_board)
+    he.methods["refined"] = X_ref
+    he.agreement["refined"] = pose_error(X_ref, he.tcp_T_cam)
+    he.refined_rms_px = rms
+    if cal.refine:
+        he = with_hand_eye(he, T, C, X_ref, f"{he.method}+refined")
+        he.refined_rms_px = rms
     return CalibrationSolution(views, intr, he, T)
 
 
@@ -622,7 +633,7 @@ def cmd_calibrate(args) -> int:
         from fitngp.tui.app import run_app
 
         cell = Cell.from_config(config, sim=bool(args.sim))
-        return int(run_app(config, cell, calibration_flow=wizard_flow) or 0)
+        return int(run_app(config, cell, calibration_flow=wizard_flow, start="calibrate") or 0)
     out = Path(args.out) if args.out else config.resolve(config.calibration.out)
     arm, camera, world = _drivers(config)
 
