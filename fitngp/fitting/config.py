@@ -17,6 +17,53 @@ class FieldConfig:
     seed: int = option(0, "seed for determinism", ge=0)
     refine_poses: bool = option(True, "learn a per-frame SE(3) correction of the camera poses")
     threads: int = option(0, "torch CPU threads (0 = all cores)", ge=0)
+    # --- the global field: bounded to the scan's workspace above the table plane
+    table_z: float = option(0.0, "table plane height in the base frame, m (rays end on it)", ge=-2, le=2)
+    half_extent_xy: float = option(0.15, "half size of the field's box in x and y around the scan centre, m",
+                                   gt=0.005, le=2)
+    height: float = option(0.08, "height of the field's box above the table, m", gt=0.002, le=2)
+    voxel_schedule: tuple[float, ...] = option(
+        (0.004, 0.002, 0.001), "coarse-to-fine density voxel sizes, m (first = start)")
+    schedule_at: tuple[float, ...] = option(
+        (0.0, 0.12, 0.35), "fraction of the budget at which each voxel size starts")
+    colour_voxel_ratio: float = option(2.0, "colour grid voxel / density voxel", ge=1, le=8)
+    colour_features: int = option(12, "features per colour voxel (decoded by a tiny view-dependent MLP)", ge=3)
+    table_texel: float = option(0.0005, "texel of the table plane's 2D colour texture, m", gt=0)
+    step_ratio: float = option(0.5, "ray-marching step / density voxel", gt=0.05, le=2)
+    downscale: int = option(2, "train the global field on images downscaled by this factor (area average)", ge=1)
+    batch_rays: int = option(4096, "rays per training step", ge=16)
+    lr_density: float = option(0.1, "Adam learning rate of the density grid", gt=0)
+    lr_colour: float = option(0.05, "Adam learning rate of the colour grid and table texture", gt=0)
+    lr_mlp: float = option(2e-3, "Adam learning rate of the colour MLP", gt=0)
+    density_scale: float = option(2000.0, "sigma = density_scale * softplus(raw), 1/m", gt=0)
+    occupancy_every: int = option(32, "steps between occupancy-grid updates (empty-space pruning)", ge=1)
+    occupancy_threshold: float = option(0.01, "a cell stays occupied while its opacity per step exceeds this",
+                                        gt=0, lt=1)
+    warmup_steps: int = option(64, "steps before the first pruning and before pose refinement", ge=0)
+    lambda_distortion: float = option(
+        0.0, "weight of the distortion loss on the normalised ray span (0: it hurt with the table plane)", ge=0)
+    lambda_sparsity: float = option(0.001, "weight of the mean opacity per ray of the objects (clears fog)", ge=0)
+    lambda_entropy: float = option(0.001, "weight of the binary entropy of each ray's object opacity", ge=0)
+    lambda_tv: float = option(1e-4, "weight of total variation of the density (sampled voxels)", ge=0)
+    holdout_every: int = option(10, "every N-th frame is held out for PSNR (0 = none)", ge=0)
+    eval_every_s: float = option(15.0, "seconds between held-out evaluations (and checkpoints)", gt=0)
+    eval_downscale: int = option(4, "held-out views are rendered at this downscale of the full image", ge=1)
+    # --- camera pose refinement and its guardrails
+    lr_pose_translation: float = option(5e-5, "Adam learning rate of the per-frame translation correction, m",
+                                        gt=0)
+    lr_pose_rotation: float = option(3e-4, "Adam learning rate of the per-frame rotation correction, rad", gt=0)
+    pose_start: float = option(0.15, "fraction of the budget before pose refinement starts", ge=0, lt=1)
+    pose_stop: float = option(0.85, "fraction of the budget after which poses are frozen", gt=0, le=1)
+    max_pose_translation: float = option(0.010, "clamp of each frame's translation correction, m", gt=0)
+    max_pose_rotation_deg: float = option(2.0, "clamp of each frame's rotation correction, deg", gt=0)
+    rollback_psnr_drop: float = option(0.5, "roll back pose refinement when held-out PSNR drops this much, dB",
+                                       gt=0)
+    # --- local fields around proposals
+    local_fields: bool = option(True, "train fine local fields around occupied clusters after the global field")
+    local_voxel: float = option(0.0005, "density voxel of the local fields, m", gt=0)
+    local_budget_fraction: float = option(0.45, "fraction of the budget spent on local fields", ge=0, lt=1)
+    local_margin: float = option(0.006, "margin around each cluster for its local box, m", ge=0)
+    max_local_fields: int = option(12, "at most this many local fields", ge=0)
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,129 @@
+"""Training rays from a posed-image dataset: pixels whose rays end on the table inside a box."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from fitngp.dataset import Dataset, DatasetError
+from fitngp.drivers.base import Intrinsics
+
+
+def camera_dirs(K: Intrinsics) -> np.ndarray:
+    """(H·W, 3) unit ray directions in the camera frame (OpenCV axes), pixel centres at integers,
+    undistorted when the camera has distortion."""
+    u, v = np.meshgrid(np.arange(K.width, dtype=np.float64), np.arange(K.height, dtype=np.float64))
+    pix = np.stack([u.ravel(), v.ravel()], 1)
+    if any(abs(c) > 0 for c in K.dist):
+        import cv2
+
+        und = cv2.undistortPoints(pix[:, None, :], K.K, np.asarray(K.dist, float))[:, 0, :]
+        x, y = und[:, 0], und[:, 1]
+    else:
+        x = (pix[:, 0] - K.cx) / K.fx
+        y = (pix[:, 1] - K.cy) / K.fy
+    d = np.stack([x, y, np.ones_like(x)], 1)
+    return (d / np.linalg.norm(d, axis=1, keepdims=True)).astype(np.float32)
+
+
+def downscale_image(img: np.ndarray, factor: int) -> np.ndarray:
+    """Area-average downscale of an (H, W, 3) uint8 image by an integer factor."""
+    if factor == 1:
+        return img
+    import cv2
+
+    h, w = img.shape[0] // factor, img.shape[1] // factor
+    return cv2.resize(img[:h * factor, :w * factor], (w, h), interpolation=cv2.INTER_AREA)
+
+
+@dataclass
+class RayTable:
+    """Rays of many frames: ``frame`` (R,) long index into the pose list, ``dirs_cam`` (R, 3),
+    ``rgb`` (R, 3) uint8, and ``pixel`` (R,) flat pixel index in its (scaled) image."""
+
+    frame: torch.Tensor
+    dirs_cam: torch.Tensor
+    rgb: torch.Tensor
+    pixel: torch.Tensor
+
+    def __len__(self) -> int:
+        return int(self.frame.shape[0])
+
+
+def intrinsics_at(K: Intrinsics, factor: int) -> Intrinsics:
+    return K if factor == 1 else K.scaled(K.width // factor, K.height // factor)
+
+
+def box_rays(dataset: Dataset, frames: list[int], poses: np.ndarray, box_min: np.ndarray, box_max: np.ndarray,
+             factor: int, device: torch.device, margin: float = 0.0, images: dict | None = None) -> RayTable:
+    """All pixels of ``frames`` (at 1/``factor`` resolution) whose ray under ``poses[i]``
+    enters the box and reaches the table plane (``box_min[2]``) inside its footprint shrunk by
+    ``margin`` — so every ray ends inside the box and no background model is needed."""
+    fr_l, dirs_l, rgb_l, pix_l = [], [], [], []
+    cache: dict[Intrinsics, np.ndarray] = {}
+    lo = np.asarray(box_min, float)
+    hi = np.asarray(box_max, float)
+    for i in frames:
+        f = dataset.frames[i]
+        K = intrinsics_at(f.intrinsics, factor)
+        if K not in cache:
+            cache[K] = camera_dirs(K)
+        dc = cache[K]
+        T = poses[i]
+        d = dc @ T[:3, :3].T
+        o = T[:3, 3]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tp = (lo[2] - o[2]) / d[:, 2]
+        hit = o[None, :2] + tp[:, None] * d[:, :2]
+        keep = (d[:, 2] < -1e-6) & np.all(hit >= lo[:2] + margin, 1) & np.all(hit <= hi[:2] - margin, 1)
+        # the ray must come from above the box top or through its sides before the plane: a ray
+        # whose plane hit is in the footprint necessarily crosses the box, so this suffices
+        idx = np.nonzero(keep)[0]
+        if not idx.size:
+            continue
+        key = (i, factor)
+        if images is not None and key in images:
+            img = images[key]
+        else:
+            try:
+                img = downscale_image(dataset.image(i), factor)
+            except (FileNotFoundError, ValueError) as e:
+                raise DatasetError(str(e)) from None
+            if img.shape[0] != K.height or img.shape[1] != K.width:
+                raise DatasetError(f"{dataset.root / f.file_path}: image is {img.shape[1]}×{img.shape[0]}, "
+                                   f"intrinsics say {K.width}×{K.height}")
+            if images is not None:
+                images[key] = img
+        fr_l.append(np.full(idx.size, i, np.int64))
+        dirs_l.append(dc[idx])
+        rgb_l.append(img.reshape(-1, 3)[idx])
+        pix_l.append(idx)
+    if not fr_l:
+        raise DatasetError(f"{dataset.root}: no pixel of the training views sees the table inside the field's box "
+                           f"{np.round(lo, 3).tolist()} – {np.round(hi, 3).tolist()}; check the box or the poses")
+    return RayTable(torch.from_numpy(np.concatenate(fr_l)).to(device),
+                    torch.from_numpy(np.concatenate(dirs_l)).to(device),
+                    torch.from_numpy(np.concatenate(rgb_l)).to(device),
+                    torch.from_numpy(np.concatenate(pix_l)).to(device))
+
+
+def scan_centre(poses: np.ndarray, table_z: float) -> np.ndarray:
+    """The point the cameras look at: least-squares intersection of the optical axes, dropped
+    onto the table plane (falls back to the mean of the axes' table hits)."""
+    A = np.zeros((3, 3))
+    b = np.zeros(3)
+    for T in poses:
+        c, z = T[:3, 3], T[:3, 2]
+        P = np.eye(3) - np.outer(z, z)
+        A += P
+        b += P @ c
+    try:
+        p = np.linalg.solve(A, b)
+    except np.linalg.LinAlgError:
+        hits = [T[:3, 3] + (table_z - T[2, 3]) / T[2, 2] * T[:3, 2] for T in poses if T[2, 2] < -1e-3]
+        p = np.mean(hits, 0) if hits else poses[:, :3, 3].mean(0)
+    p = np.asarray(p, float)
+    p[2] = table_z
+    return p

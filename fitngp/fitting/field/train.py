@@ -1,0 +1,629 @@
+"""Training: the global field with camera pose refinement, then fine local fields.
+
+Public entry points: :func:`train_field` (the pipeline's), :func:`train_local_field`.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from fitngp.dataset import Dataset, DatasetError, cam_to_gl
+from fitngp.fitting.config import FieldConfig
+from fitngp.fitting.field.data import RayTable, box_rays, camera_dirs, downscale_image, intrinsics_at, scan_centre
+from fitngp.fitting.field.field import Field, read_checkpoint, resolve_device
+from fitngp.fitting.field.model import FieldModel, RayBundle
+from fitngp.fitting.field.poses import DEG, PoseCorrections, predict_corrections
+from fitngp.geometry import pose_error
+from fitngp.io import atomic_write_json
+
+
+@dataclass(frozen=True)
+class FieldProgress:
+    """One progress event of field training (sent every few steps and at each evaluation)."""
+
+    phase: str
+    """``global`` or ``local i/n``."""
+    step: int
+    total: int
+    """The step budget of this phase (training may end earlier on its time budget)."""
+    loss: float
+    psnr: float | None
+    """Last held-out PSNR, dB (None before the first evaluation)."""
+    elapsed: float
+    """Seconds since training started (all phases)."""
+    samples_per_ray: float = 0.0
+    occupied: float = 1.0
+
+
+ProgressFn = Callable[[FieldProgress], None]
+
+
+def _make_optimiser(model: FieldModel, cfg: FieldConfig, lr_scale: float = 1.0) -> torch.optim.Optimizer:
+    groups = [
+        {"params": [model.density.data], "lr": cfg.lr_density * lr_scale},
+        {"params": [model.colour.data, *model.table.parameters()], "lr": cfg.lr_colour * lr_scale},
+        {"params": list(model.mlp.parameters()), "lr": cfg.lr_mlp * lr_scale},
+    ]
+    return _adam(groups, betas=(0.9, 0.99), eps=1e-15)
+
+
+def _adam(groups, **kw) -> torch.optim.Optimizer:
+    # fused Adam is 3–4× faster than foreach on this CPU (PROBES.md); older builds lack it
+    try:
+        return torch.optim.Adam(groups, fused=True, **kw)
+    except (RuntimeError, TypeError):
+        return torch.optim.Adam(groups, **kw)
+
+
+def _psnr(mse: float) -> float:
+    return float(-10.0 * math.log10(max(mse, 1e-10)))
+
+
+def _tv_loss(model: FieldModel, n: int, generator: torch.Generator) -> torch.Tensor:
+    """Total variation of the raw density at ``n`` random vertices (a full-grid TV per step
+    would cost more than the rendering)."""
+    X, Y, Z = model.density.shape
+    dev = model.device
+    i = torch.randint(0, X - 1, (n,), device=dev, generator=generator)
+    j = torch.randint(0, Y - 1, (n,), device=dev, generator=generator)
+    k = torch.randint(0, Z - 1, (n,), device=dev, generator=generator)
+    base = (i * Y + j) * Z + k
+    data = model.density.data[:, 0]
+    v = data[base]
+    return ((data[base + Y * Z] - v) ** 2 + (data[base + Z] - v) ** 2 + (data[base + 1] - v) ** 2).mean()
+
+
+class _Trainer:
+    """One field (global or local) trained on a ray table, with optional pose refinement."""
+
+    def __init__(self, model: FieldModel, rays: RayTable, poses: PoseCorrections, cfg: FieldConfig,
+                 voxels: tuple[float, ...], schedule_at: tuple[float, ...], refine: bool, seed: int,
+                 generator_device: torch.device):
+        self.model = model
+        self.rays = rays
+        self.poses = poses
+        self.cfg = cfg
+        self.voxels = voxels
+        self.schedule_at = schedule_at
+        self.refine = refine
+        self.gen = torch.Generator(device=generator_device)
+        self.gen.manual_seed(seed)
+        self.opt = _make_optimiser(model, cfg)
+        self.pose_lr_scale = 1.0
+        self.pose_opt = self._pose_opt()
+        self.step = 0
+        self.level = 0
+        self.losses: list[float] = []
+        self.samples_per_ray = 0.0
+        self.occupied = 1.0
+
+    def _pose_opt(self) -> torch.optim.Optimizer:
+        c = self.cfg
+        return _adam([{"params": [self.poses.rho], "lr": c.lr_pose_translation * self.pose_lr_scale},
+                      {"params": [self.poses.phi], "lr": c.lr_pose_rotation * self.pose_lr_scale}])
+
+    def set_level(self, frac: float) -> bool:
+        """Coarse-to-fine: move to the voxel size scheduled at ``frac`` of the budget."""
+        lvl = 0
+        for i, at in enumerate(self.schedule_at):
+            if frac >= at:
+                lvl = i
+        lvl = min(lvl, len(self.voxels) - 1)
+        if lvl <= self.level and self.step > 0:
+            return False
+        if lvl != self.level or abs(self.model.voxel - self.voxels[lvl]) > 1e-12:
+            self.level = lvl
+            self.model.set_voxel(self.voxels[lvl])
+            self.opt = _make_optimiser(self.model, self.cfg)
+            if self.step >= self.cfg.warmup_steps:
+                self.occupied = self.model.update_occupancy(self.cfg.occupancy_threshold)
+            return True
+        return False
+
+    def train_step(self, frac: float) -> float:
+        c = self.cfg
+        m = self.model
+        B = min(c.batch_rays, len(self.rays))
+        idx = torch.randint(0, len(self.rays), (B,), device=m.device, generator=self.gen)
+        fr = self.rays.frame[idx]
+        pose_on = self.refine and c.pose_start <= frac < c.pose_stop and self.step >= c.warmup_steps
+        with torch.set_grad_enabled(True):
+            if pose_on:
+                R, t = self.poses.rotation_translation()
+            else:
+                with torch.no_grad():
+                    R, t = self.poses.rotation_translation()
+            d = (R[fr] @ self.rays.dirs_cam[idx][:, :, None])[:, :, 0]
+            o = t[fr]
+            out = m.render(RayBundle(o, d), jitter=True, generator=self.gen, need_losses=True)
+            target = self.rays.rgb[idx].float() / 255.0
+            mse = ((out["rgb"] - target) ** 2).mean()
+            loss = mse
+            if c.lambda_distortion > 0:
+                loss = loss + c.lambda_distortion * out["distortion"].mean()
+            if c.lambda_sparsity > 0:
+                loss = loss + c.lambda_sparsity * out["opacity"].mean()
+            if c.lambda_entropy > 0:
+                loss = loss + c.lambda_entropy * out["entropy"].mean()
+            if c.lambda_tv > 0:
+                loss = loss + c.lambda_tv * _tv_loss(m, 16384, self.gen)
+            self.opt.zero_grad(set_to_none=True)
+            self.pose_opt.zero_grad(set_to_none=True)
+            loss.backward()
+            self.opt.step()
+            if pose_on:
+                self.pose_opt.step()
+                self.poses.clamp_(c.max_pose_translation, c.max_pose_rotation_deg * DEG)
+        self.step += 1
+        self.samples_per_ray = float(out["n_samples"]) / B
+        if self.step >= c.warmup_steps and self.step % c.occupancy_every == 0:
+            self.occupied = m.update_occupancy(c.occupancy_threshold)
+        v = float(mse.detach())
+        self.losses.append(v)
+        return v
+
+
+def _split(n: int, every: int) -> tuple[list[int], list[int]]:
+    if every <= 0 or n < 3:
+        return list(range(n)), []
+    hold = [i for i in range(n) if i % every == every // 2]
+    return [i for i in range(n) if i not in hold], hold
+
+
+def _load_truth(root: Path) -> dict[str, Any] | None:
+    p = root / "truth.json"
+    if not p.is_file():
+        return None
+    import json
+
+    try:
+        return json.loads(p.read_text())
+    except Exception:
+        return None
+
+
+def _truth_cameras(dataset: Dataset, truth: dict | None) -> dict[int, np.ndarray]:
+    """Frame index → TRUE base_T_cam, matched by view index."""
+    if not truth:
+        return {}
+    by_view = {int(c["view_index"]): np.asarray(c["base_T_cam"], float) for c in truth.get("cameras", [])}
+    out = {}
+    for i, f in enumerate(dataset.frames):
+        v = f.view_index if f.view_index is not None else i
+        if v in by_view:
+            out[i] = by_view[v]
+    return out
+
+
+def _pose_errors(poses: np.ndarray, truth_cams: dict[int, np.ndarray], frames: list[int]) -> dict[str, float] | None:
+    errs = [pose_error(poses[i], truth_cams[i]) for i in frames if i in truth_cams]
+    if not errs:
+        return None
+    e = np.asarray(errs)
+    return {"translation_mm_median": float(np.median(e[:, 0])), "translation_mm_mean": float(e[:, 0].mean()),
+            "rotation_deg_median": float(np.median(e[:, 1])), "rotation_deg_mean": float(e[:, 1].mean())}
+
+
+class _HoldOut:
+    """Held-out views at a low resolution, for PSNR (their pose corrections are predicted from
+    the nearest trained views)."""
+
+    def __init__(self, dataset: Dataset, frames: list[int], factor: int, device: torch.device):
+        self.frames = frames
+        self.dirs, self.rgb = [], []
+        for i in frames:
+            f = dataset.frames[i]
+            K = intrinsics_at(f.intrinsics, factor)
+            try:
+                img = downscale_image(dataset.image(i), factor)
+            except (FileNotFoundError, ValueError) as e:
+                raise DatasetError(str(e)) from None
+            self.dirs.append(torch.from_numpy(camera_dirs(K)).to(device))
+            self.rgb.append(torch.from_numpy(img[:K.height, :K.width].reshape(-1, 3).copy()).to(device).float() / 255)
+
+    @torch.no_grad()
+    def psnr(self, model: FieldModel, poses: PoseCorrections, train_frames: list[int]) -> float | None:
+        if not self.frames:
+            return None
+        nom = poses.nominal.cpu().numpy()
+        rho, phi = predict_corrections(nom[train_frames, :3, 3], poses.rho[train_frames].cpu().numpy(),
+                                       poses.phi[train_frames].cpu().numpy(), nom[self.frames, :3, 3])
+        tmp = PoseCorrections(nom[self.frames], device=model.device)
+        tmp.rho.data.copy_(torch.from_numpy(rho).float())
+        tmp.phi.data.copy_(torch.from_numpy(phi).float())
+        R, t = tmp.rotation_translation()
+        se, n = 0.0, 0
+        for k in range(len(self.frames)):
+            d = self.dirs[k] @ R[k].T
+            o = t[k].expand_as(d)
+            for s in range(0, d.shape[0], 1 << 13):
+                r = model.render(RayBundle(o[s:s + (1 << 13)], d[s:s + (1 << 13)]))
+                ok = r["on_table"]
+                se += float(((r["rgb"][ok] - self.rgb[k][s:s + (1 << 13)][ok]) ** 2).sum())
+                n += int(ok.sum()) * 3
+        return _psnr(se / max(n, 1))
+
+
+def _default_box(poses: np.ndarray, cfg: FieldConfig) -> tuple[np.ndarray, np.ndarray]:
+    c = scan_centre(poses, cfg.table_z)
+    h = cfg.half_extent_xy
+    return (np.array([c[0] - h, c[1] - h, cfg.table_z]), np.array([c[0] + h, c[1] + h, cfg.table_z + cfg.height]))
+
+
+def _check_region(region) -> tuple[np.ndarray, np.ndarray]:
+    from fitngp.errors import InputError
+
+    try:
+        lo, hi = (np.asarray(region[0], float), np.asarray(region[1], float))
+    except Exception:
+        raise InputError("region: expected (box_min, box_max), 3 numbers each, m") from None
+    if lo.shape != (3,) or hi.shape != (3,) or np.any(hi <= lo):
+        raise InputError("region: expected box_min < box_max, 3 numbers each, m")
+    return lo, hi
+
+
+def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, progress: ProgressFn | None = None,
+                should_stop: Callable[[], bool] | None = None, region=None, resume: bool = False,
+                ) -> tuple[Field, dict[str, Any]]:
+    """Train the field on ``dataset`` within ``config.budget_s`` seconds / ``config.max_steps`` steps.
+
+    ``region``: optional ``(box_min, box_max)`` (base, m) of the field's box; by default a box
+    of ``half_extent_xy`` around the point the cameras look at, from the table plane up to
+    ``height``. ``should_stop()`` → True ends training early, with a checkpoint. ``resume``
+    continues from ``out_dir/field.pt`` (elapsed time and steps count toward the budgets).
+
+    Writes into ``out_dir``: ``field.pt`` + ``field.json`` (the checkpoint, :func:`load_field`),
+    ``transforms_refined.json`` (the dataset with refined poses), ``pose_corrections.json``
+    (per frame, mm / deg) and ``report.json``. Returns the field and the report.
+    """
+    t_start = time.perf_counter()
+    out_dir = Path(out_dir)
+    if len(dataset) < 2:
+        raise DatasetError(f"{dataset.root}: need at least 2 frames to train a field, found {len(dataset)}")
+    cfg = config
+    dev = resolve_device(cfg.device)
+    if cfg.threads > 0:
+        torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    nominal = dataset.poses()
+    box_min, box_max = _check_region(region) if region is not None else _default_box(nominal, cfg)
+    box_min = box_min.copy()
+    box_min[2] = max(box_min[2], cfg.table_z) if region is None else box_min[2]
+    train_frames, hold_frames = _split(len(dataset), cfg.holdout_every)
+    images: dict = {}
+    rays = box_rays(dataset, train_frames, nominal, box_min, box_max, cfg.downscale, dev, images=images)
+    hold = _HoldOut(dataset, hold_frames, cfg.eval_downscale, dev)
+    truth = _load_truth(dataset.root)
+    truth_cams = _truth_cameras(dataset, truth)
+
+    model = FieldModel(box_min, box_max, cfg.voxel_schedule[0], cfg.colour_voxel_ratio, cfg.colour_features,
+                       cfg.table_texel, cfg.density_scale, cfg.step_ratio, device=dev)
+    poses = PoseCorrections(nominal, device=dev)
+    local_frac = cfg.local_budget_fraction if cfg.local_fields else 0.0
+    global_budget = cfg.budget_s * (1.0 - local_frac)
+    tr = _Trainer(model, rays, poses, cfg, tuple(cfg.voxel_schedule), tuple(cfg.schedule_at), cfg.refine_poses,
+                  cfg.seed, dev)
+    state: dict[str, Any] = {"elapsed": 0.0, "rollbacks": 0, "events": [], "best_psnr": None, "phase": "global",
+                             "pose_lr_scale": 1.0, "refine": cfg.refine_poses, "psnr_history": []}
+    if resume and (out_dir / "field.pt").is_file():
+        doc = read_checkpoint(out_dir)
+        ts = doc.get("train_state")
+        if ts is None:
+            raise DatasetError(f"{out_dir}: checkpoint has no training state to resume")
+        model.load_grid_state(doc["model"]["state"])
+        poses.rho.data.copy_(ts["rho"].to(dev))
+        poses.phi.data.copy_(ts["phi"].to(dev))
+        tr.step = int(ts["step"])
+        tr.level = cfg.voxel_schedule.index(model.voxel) if model.voxel in cfg.voxel_schedule else 0
+        tr.opt = _make_optimiser(model, cfg)
+        state.update({k: ts[k] for k in ("elapsed", "rollbacks", "events", "best_psnr", "pose_lr_scale", "refine",
+                                         "psnr_history") if k in ts})
+        tr.refine = bool(state["refine"])
+        tr.pose_lr_scale = float(state["pose_lr_scale"])
+        tr.pose_opt = tr._pose_opt()
+        tr.occupied = model.update_occupancy(cfg.occupancy_threshold)
+        state["events"].append({"step": tr.step, "event": "resumed"})
+    elapsed0 = float(state["elapsed"])
+
+    def elapsed() -> float:
+        return elapsed0 + time.perf_counter() - t_start
+
+    def save(final: bool = False) -> None:
+        f = Field(model, [], {"phase": "global", "step": tr.step}, poses.refined())
+        ts = {"step": tr.step, "rho": poses.rho.detach().cpu(), "phi": poses.phi.detach().cpu(),
+              **{k: state[k] for k in ("rollbacks", "events", "best_psnr", "pose_lr_scale", "refine",
+                                        "psnr_history")}, "elapsed": elapsed()}
+        f.save(out_dir, {"train_state": ts})
+
+    snapshot = None
+    snapshot_has_pose_steps = False
+    last_eval = time.perf_counter()
+    loss_ema = None
+    stopped_by = "budget"
+    psnr = state["best_psnr"]
+    t_loop0 = time.perf_counter()
+    steps0 = tr.step
+    samples_total = 0.0
+    while True:
+        frac = max(tr.step / cfg.max_steps, elapsed() / global_budget) if global_budget > 0 else 1.0
+        if frac >= 1.0:
+            stopped_by = "budget" if tr.step < cfg.max_steps else "max_steps"
+            break
+        if should_stop is not None and should_stop():
+            stopped_by = "stopped"
+            break
+        tr.set_level(frac)
+        pose_was_on = tr.refine and cfg.pose_start <= frac < cfg.pose_stop and tr.step >= cfg.warmup_steps
+        loss = tr.train_step(frac)
+        samples_total += tr.samples_per_ray * min(cfg.batch_rays, len(rays))
+        if pose_was_on:
+            snapshot_has_pose_steps = True
+        spike = False
+        if not math.isfinite(loss):
+            spike = True
+        elif loss_ema is None:
+            loss_ema = loss
+        else:
+            spike = pose_was_on and loss > 3.0 * loss_ema and tr.step > cfg.warmup_steps + 20
+            loss_ema = 0.95 * loss_ema + 0.05 * loss
+        if progress is not None and tr.step % 10 == 0:
+            progress(FieldProgress("global", tr.step, cfg.max_steps, loss, psnr, elapsed(), tr.samples_per_ray,
+                                   tr.occupied))
+        if spike or time.perf_counter() - last_eval >= cfg.eval_every_s:
+            last_eval = time.perf_counter()
+            psnr = hold.psnr(model, poses, train_frames) if hold.frames else _psnr(float(np.mean(tr.losses[-50:])))
+            state["psnr_history"].append([round(elapsed(), 2), tr.step, psnr])
+            best = state["best_psnr"]
+            if (snapshot is not None and snapshot_has_pose_steps and best is not None
+                    and (psnr < best - cfg.rollback_psnr_drop or spike)):
+                # guardrail: pose refinement made the held-out views worse → restore and slow down
+                model.load_grid_state(snapshot["model"])
+                poses.rho.data.copy_(snapshot["rho"])
+                poses.phi.data.copy_(snapshot["phi"])
+                tr.opt = _make_optimiser(model, cfg)
+                tr.occupied = model.update_occupancy(cfg.occupancy_threshold)
+                state["rollbacks"] += 1
+                tr.pose_lr_scale *= 0.1
+                state["pose_lr_scale"] = tr.pose_lr_scale
+                if state["rollbacks"] >= 2:
+                    tr.refine = False
+                    state["refine"] = False
+                tr.pose_opt = tr._pose_opt()
+                state["events"].append({"step": tr.step, "event": "pose_rollback", "psnr": psnr, "best_psnr": best,
+                                        "loss_spike": bool(spike), "pose_refinement_on": tr.refine})
+                loss_ema = None
+                snapshot_has_pose_steps = False
+                psnr = best
+            elif best is None or psnr >= best:
+                state["best_psnr"] = psnr
+                snapshot = {"model": copy.deepcopy(model.grid_state()), "rho": poses.rho.detach().clone(),
+                            "phi": poses.phi.detach().clone()}
+                snapshot_has_pose_steps = False
+            if progress is not None:
+                progress(FieldProgress("global", tr.step, cfg.max_steps, loss, psnr, elapsed(), tr.samples_per_ray,
+                                       tr.occupied))
+            save()
+    global_time = time.perf_counter() - t_loop0
+    global_steps = tr.step - steps0
+    final_psnr = hold.psnr(model, poses, train_frames)
+    best = state["best_psnr"]
+    if (snapshot is not None and snapshot_has_pose_steps and best is not None and final_psnr is not None
+            and final_psnr < best - cfg.rollback_psnr_drop):
+        model.load_grid_state(snapshot["model"])
+        poses.rho.data.copy_(snapshot["rho"])
+        poses.phi.data.copy_(snapshot["phi"])
+        state["rollbacks"] += 1
+        state["events"].append({"step": tr.step, "event": "pose_rollback", "psnr": final_psnr, "best_psnr": best})
+        final_psnr = hold.psnr(model, poses, train_frames)
+    model.update_occupancy(cfg.occupancy_threshold, dilate=False)
+    refined = poses.refined()
+    field = Field(model, [], {"phase": "global", "step": tr.step}, refined)
+
+    # ---- local fields around what the global field found
+    local_reports: list[dict[str, Any]] = []
+    if cfg.local_fields and stopped_by != "stopped" and cfg.max_local_fields > 0:
+        boxes = propose_boxes(field, cfg)
+        remaining = cfg.budget_s - elapsed()
+        if boxes and remaining > 2.0:
+            per = remaining / len(boxes)
+            for bi, (lo, hi) in enumerate(boxes):
+                if should_stop is not None and should_stop():
+                    stopped_by = "stopped"
+                    break
+                lm, rep = train_local_field(dataset, lo, hi, cfg, poses=refined, init_from=model,
+                                            budget_s=max(1.0, min(per, cfg.budget_s - elapsed())),
+                                            frames=train_frames, images=images, progress=progress,
+                                            phase=f"local {bi + 1}/{len(boxes)}", t0=elapsed(),
+                                            should_stop=should_stop)
+                field.local_models.append(lm)
+                local_reports.append(rep)
+
+    # ---- outputs
+    report: dict[str, Any] = {
+        "device": str(dev), "stopped_by": stopped_by, "elapsed_s": round(elapsed(), 2), "steps": tr.step,
+        "box_min": box_min.tolist(), "box_max": box_max.tolist(), "voxel_m": model.voxel,
+        "train_frames": len(train_frames), "held_out_frames": len(hold_frames), "train_rays": len(rays),
+        "held_out_psnr": final_psnr, "psnr_history": state["psnr_history"],
+        "rays_per_s": round(global_steps * min(cfg.batch_rays, len(rays)) / max(global_time, 1e-9), 1),
+        "samples_per_s": round(samples_total / max(global_time, 1e-9), 1),
+        "samples_per_ray": round(tr.samples_per_ray, 2), "occupied_fraction": float(model.occupancy.float().mean()),
+        "pose_refinement": {"enabled": cfg.refine_poses, "active_at_end": tr.refine, "rollbacks": state["rollbacks"],
+                            "events": state["events"]},
+        "local_fields": local_reports, "config": asdict(cfg),
+    }
+    tmm, rdeg = poses.sizes()
+    report["pose_refinement"]["correction_translation_mm_median"] = float(np.median(tmm[train_frames]))
+    report["pose_refinement"]["correction_rotation_deg_median"] = float(np.median(rdeg[train_frames]))
+    if truth_cams:
+        report["camera_error_before"] = _pose_errors(nominal, truth_cams, train_frames)
+        report["camera_error_after"] = _pose_errors(refined, truth_cams, train_frames)
+    field.meta = {"phase": "done", "steps": tr.step, "held_out_psnr": final_psnr, "dataset": str(dataset.root)}
+    save_final(field, dataset, out_dir, poses, train_frames, report, state, tr.step, elapsed())
+    return field, report
+
+
+def save_final(field: Field, dataset: Dataset, out_dir: Path, poses: PoseCorrections, train_frames: list[int],
+               report: dict, state: dict, step: int, elapsed: float) -> None:
+    ts = {"step": step, "rho": poses.rho.detach().cpu(), "phi": poses.phi.detach().cpu(),
+          **{k: state[k] for k in ("rollbacks", "events", "best_psnr", "pose_lr_scale", "refine", "psnr_history")},
+          "elapsed": elapsed}
+    field.save(out_dir, {"train_state": ts})
+    refined = poses.refined()
+    write_refined_transforms(dataset, refined, out_dir / "transforms_refined.json")
+    tmm, rdeg = poses.sizes()
+    atomic_write_json(out_dir / "pose_corrections.json", {"frame": "camera", "units": {"translation": "mm",
+                                                                                        "rotation": "deg"},
+                      "frames": [{"index": i, "view_index": f.view_index, "file_path": f.file_path,
+                                  "trained": i in train_frames, "translation_mm": float(tmm[i]),
+                                  "rotation_deg": float(rdeg[i]),
+                                  "rho_m": poses.rho[i].tolist(), "phi_rad": poses.phi[i].tolist()}
+                                 for i, f in enumerate(dataset.frames)]})
+    atomic_write_json(out_dir / "report.json", report)
+
+
+def write_refined_transforms(dataset: Dataset, refined: np.ndarray, path: Path) -> None:
+    """The dataset's transforms.json with refined poses; image paths point back at the dataset."""
+    import json
+    import os
+
+    src = json.loads((dataset.root / "transforms.json").read_text())
+    rel = os.path.relpath(dataset.root, path.parent)
+    for i, fr in enumerate(src.get("frames", [])):
+        if i < len(refined):
+            fr["transform_matrix"] = cam_to_gl(refined[i]).tolist()
+            fr["file_path"] = str(Path(rel) / dataset.frames[i].file_path)
+    src.setdefault("fitngp", {})["poses"] = "refined by fitngp field"
+    atomic_write_json(path, src)
+
+
+# ---------------------------------------------------------------------------------------------
+# local fields
+
+
+def propose_boxes(field: Field, cfg: FieldConfig, min_voxels: int = 8) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Boxes around the clusters of solid density above the table (connected components of
+    cells whose opacity per voxel exceeds ½), grown so that rays that graze the object at the
+    scan's lowest elevation still end on the table inside the box."""
+    from scipy import ndimage
+
+    m = field.model
+    s = m.vertex_sigma().cpu().numpy()
+    solid = (1 - np.exp(-s * m.voxel)) > 0.5
+    solid[:, :, 0] = False  # the plane itself is not an object
+    lab, n = ndimage.label(solid, structure=np.ones((3, 3, 3)))
+    if n == 0:
+        return []
+    vox = m.density.voxel.cpu().numpy()
+    lo0 = m.box_min.cpu().numpy()
+    hi0 = m.box_max.cpu().numpy()
+    boxes = []
+    sizes = ndimage.sum(np.ones_like(lab), lab, index=np.arange(1, n + 1))
+    for sl, size in zip(ndimage.find_objects(lab), sizes):
+        if sl is None or size < min_voxels:
+            continue
+        a = np.array([sl[0].start, sl[1].start, sl[2].start]) * vox + lo0
+        b = np.array([sl[0].stop - 1, sl[1].stop - 1, sl[2].stop - 1]) * vox + lo0
+        top = b[2] + cfg.local_margin
+        grow = max(cfg.local_margin, 1.0 * (top - m.table_z))
+        lo = np.array([a[0] - grow, a[1] - grow, m.table_z])
+        hi = np.array([b[0] + grow, b[1] + grow, top])
+        boxes.append((np.maximum(lo, lo0), np.minimum(hi, hi0), size))
+    # merge overlapping boxes
+    merged = True
+    while merged:
+        merged = False
+        for i in range(len(boxes)):
+            for j in range(i + 1, len(boxes)):
+                (a0, a1, sa), (b0, b1, sb) = boxes[i], boxes[j]
+                if np.all(a0 <= b1) and np.all(b0 <= a1):
+                    boxes[i] = (np.minimum(a0, b0), np.maximum(a1, b1), sa + sb)
+                    del boxes[j]
+                    merged = True
+                    break
+            if merged:
+                break
+    boxes.sort(key=lambda b: -b[2])
+    return [(b[0], b[1]) for b in boxes[:cfg.max_local_fields]]
+
+
+def train_local_field(dataset: Dataset, box_min, box_max, config: FieldConfig, poses: np.ndarray | None = None,
+                      init_from: FieldModel | None = None, budget_s: float = 20.0, max_steps: int | None = None,
+                      frames: list[int] | None = None, images: dict | None = None,
+                      progress: ProgressFn | None = None, phase: str = "local", t0: float = 0.0,
+                      should_stop: Callable[[], bool] | None = None) -> tuple[FieldModel, dict[str, Any]]:
+    """A fine field (``config.local_voxel``) in ``[box_min, box_max]`` trained only on the
+    full-resolution rays that end on the table inside the box, with the (refined) ``poses``
+    fixed. ``init_from``: a coarser model to start from (resampled), so the local field starts
+    where the global one ended. The box's bottom must be the table plane."""
+    cfg = config
+    dev = init_from.device if init_from is not None else resolve_device(cfg.device)
+    lo = np.asarray(box_min, float)
+    hi = np.asarray(box_max, float)
+    poses = dataset.poses() if poses is None else np.asarray(poses)
+    frames = list(range(len(dataset))) if frames is None else frames
+    t_start = time.perf_counter()
+    rays = box_rays(dataset, frames, poses, lo, hi, 1, dev, images=images)
+    v1 = cfg.local_voxel
+    model = FieldModel(lo, hi, 2 * v1, cfg.colour_voxel_ratio, cfg.colour_features, cfg.table_texel,
+                       cfg.density_scale, cfg.step_ratio, device=dev)
+    if init_from is not None:
+        _init_from(model, init_from)
+    corr = PoseCorrections(poses, device=dev)
+    lcfg = _local_cfg(cfg)
+    tr = _Trainer(model, rays, corr, lcfg, (2 * v1, v1), (0.0, 0.3), False, cfg.seed + 1, dev)
+    if init_from is not None:
+        tr.occupied = model.update_occupancy(cfg.occupancy_threshold)
+    steps = max_steps or cfg.max_steps
+    samples = 0.0
+    while True:
+        el = time.perf_counter() - t_start
+        frac = max(tr.step / steps, el / budget_s)
+        if frac >= 1.0 or (should_stop is not None and should_stop()):
+            break
+        tr.set_level(frac)
+        loss = tr.train_step(frac)
+        samples += tr.samples_per_ray * min(cfg.batch_rays, len(rays))
+        if progress is not None and tr.step % 10 == 0:
+            progress(FieldProgress(phase, tr.step, steps, loss, None, t0 + el, tr.samples_per_ray, tr.occupied))
+    el = time.perf_counter() - t_start
+    model.update_occupancy(cfg.occupancy_threshold, dilate=False)
+    rep = {"box_min": lo.tolist(), "box_max": hi.tolist(), "voxel_m": model.voxel, "rays": len(rays),
+           "steps": tr.step, "seconds": round(el, 2), "train_psnr": _psnr(float(np.mean(tr.losses[-50:])))
+           if tr.losses else None, "rays_per_s": round(tr.step * min(cfg.batch_rays, len(rays)) / max(el, 1e-9), 1),
+           "samples_per_s": round(samples / max(el, 1e-9), 1)}
+    return model, rep
+
+
+def _local_cfg(cfg: FieldConfig) -> FieldConfig:
+    from dataclasses import replace
+
+    # a warm-started local field needs no warm-up before pruning
+    return replace(cfg, warmup_steps=min(cfg.warmup_steps, 16))
+
+
+@torch.no_grad()
+def _init_from(model: FieldModel, src: FieldModel) -> None:
+    for dst_grid, src_grid in ((model.density, src.density), (model.colour, src.colour)):
+        pts = dst_grid.vertex_points()
+        for s in range(0, pts.shape[0], 1 << 18):
+            dst_grid.data.data[s:s + (1 << 18)] = src_grid(pts[s:s + (1 << 18)])
+    # the local table: the global table's logits in the finest level, the coarse levels zero
+    fine = model.table.levels[-1]
+    X, Y = fine.shape
+    step = (fine.xy_max - fine.xy_min) / (torch.tensor(fine.shape, device=model.device) - 1)
+    gx = torch.arange(X, device=model.device) * step[0] + fine.xy_min[0]
+    gy = torch.arange(Y, device=model.device) * step[1] + fine.xy_min[1]
+    xy = torch.stack(torch.meshgrid(gx, gy, indexing="ij"), -1).reshape(-1, 2)
+    for lv in model.table.levels:
+        lv.data.data.zero_()
+    fine.data.data.copy_(src.table(xy))
+    model.mlp.load_state_dict(src.mlp.state_dict())

@@ -1,0 +1,92 @@
+"""The field's building blocks: trilinear grid, resampling, SE(3) corrections, renderer sums."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from scipy.spatial.transform import Rotation
+
+from fitngp.fitting.field.grid import DenseGrid
+from fitngp.fitting.field.model import FieldModel, RayBundle, _distortion
+from fitngp.fitting.field.poses import PoseCorrections, predict_corrections, rotvec_to_matrix
+
+
+def test_trilinear_grid_reproduces_a_linear_function_and_resamples_exactly():
+    lo, hi = torch.tensor([0.0, -0.1, 0.0]), torch.tensor([0.2, 0.1, 0.05])
+    g = DenseGrid(lo, hi, 0.01, 2)
+    p = g.vertex_points()
+    coef = torch.tensor([[1.0, -2.0], [3.0, 0.5], [-1.0, 4.0]])
+    g.data.data.copy_(p @ coef + torch.tensor([0.1, -0.2]))
+    q = torch.rand(1000, 3) * (hi - lo) + lo
+    assert torch.allclose(g(q), q @ coef + torch.tensor([0.1, -0.2]), atol=1e-5)
+    fine = g.resampled(0.004)
+    assert torch.allclose(fine(q), g(q), atol=1e-5)
+
+
+def test_grid_gradient_matches_finite_differences():
+    g = DenseGrid(torch.zeros(3), torch.ones(3) * 0.1, 0.02, 1, init_std=1.0)
+    q = torch.rand(50, 3) * 0.1
+    g(q).sum().backward()
+    grad = g.data.grad.clone()
+    # the gradient of a sum of interpolations w.r.t. each vertex is the sum of its weights
+    idx, w = g._corners(q)
+    expect = torch.zeros_like(grad[:, 0]).index_add(0, idx.reshape(-1), w.reshape(-1))
+    assert torch.allclose(grad[:, 0], expect, atol=1e-6)
+
+
+def test_rotvec_matches_scipy_and_is_smooth_at_zero():
+    v = np.random.default_rng(0).normal(size=(20, 3)) * 0.5
+    v[0] = 0.0
+    v[1] = 1e-5
+    R = rotvec_to_matrix(torch.tensor(v, dtype=torch.float64)).numpy()
+    assert np.allclose(R, Rotation.from_rotvec(v).as_matrix(), atol=1e-9)
+    phi = torch.zeros(1, 3, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda x: rotvec_to_matrix(x), (phi,))
+
+
+def test_pose_clamp_and_prediction():
+    T = np.tile(np.eye(4), (3, 1, 1))
+    pc = PoseCorrections(T)
+    pc.rho.data[:] = torch.tensor([[0.05, 0, 0], [0.001, 0, 0], [0, 0, 0]])
+    pc.phi.data[:] = torch.tensor([[0, 0, 0.2], [0, 0, 0.001], [0, 0, 0]])
+    hits = pc.clamp_(0.01, np.radians(2.0))
+    assert hits == 2
+    t_mm, r_deg = pc.sizes()
+    assert np.allclose(t_mm, [10.0, 1.0, 0.0], atol=1e-4) and np.allclose(r_deg[:2], [2.0, np.degrees(0.001)])
+    rho, phi = predict_corrections(np.array([[0, 0, 0], [1, 0, 0.0]]), np.array([[1, 0, 0], [3, 0, 0.0]]),
+                                   np.zeros((2, 3)), np.array([[0.0, 0, 0], [0.5, 0, 0]]), k=2)
+    assert np.allclose(rho[0], [1, 0, 0], atol=1e-4) and np.allclose(rho[1], [2, 0, 0])
+
+
+def test_distortion_matches_brute_force():
+    torch.manual_seed(0)
+    B = 3
+    rid = torch.tensor([0, 0, 0, 1, 1, 2])
+    t = torch.tensor([0.1, 0.2, 0.4, 0.3, 0.5, 0.2])
+    w = torch.rand(6) * 0.3
+    t0 = torch.tensor([0.0, 0.1, 0.0])
+    t_end = torch.tensor([1.0, 1.0, 0.5])
+    t_final = 1 - torch.zeros(B).index_add(0, rid, w)
+    got = _distortion(rid, t, w, t_final, t_end, 0.05, B, t0)
+    for r in range(B):
+        sel = rid == r
+        span = t_end[r] - t0[r]
+        m = torch.cat([(t[sel] - t0[r]) / span, torch.ones(1)])
+        ww = torch.cat([w[sel], t_final[r:r + 1]])
+        dl = torch.cat([torch.full((int(sel.sum()),), 0.05 / span), torch.zeros(1)])
+        brute = (ww[:, None] * ww[None, :] * (m[:, None] - m[None, :]).abs()).sum() + (ww ** 2 * dl).sum() / 3
+        assert abs(float(brute) - float(got[r])) < 1e-5
+
+
+def test_empty_field_renders_the_table_at_the_plane_and_pruning_skips_samples():
+    m = FieldModel([0, -0.05, 0.0], [0.1, 0.05, 0.04], 0.004, density_init=-20.0)
+    o = torch.tensor([[0.05, 0.0, 0.3], [0.02, 0.01, 0.2]])
+    d = torch.tensor([[0.0, 0.0, -1.0], [0.1, 0.0, -1.0]])
+    d = d / d.norm(dim=1, keepdim=True)
+    r = m.render(RayBundle(o, d))
+    assert bool(r["on_table"].all())
+    assert torch.allclose(r["t"], (o[:, 2] / -d[:, 2]), atol=1e-4)  # depth = the table plane
+    assert torch.allclose(r["rgb"], torch.full((2, 3), 0.5), atol=1e-4)
+    assert int(r["n_samples"]) > 0
+    assert m.update_occupancy(0.01) == 0.0
+    assert int(m.render(RayBundle(o, d))["n_samples"]) == 0
