@@ -75,10 +75,46 @@ class FitConfig:
     lr_rotation: float = option(2.5e-2, "Adam learning rate on the rotation tangent", gt=0)
     lr_translation: float = option(1e-3, "Adam learning rate on the translation, m", gt=0)
     surface_points: int = option(1280, "surface samples per model", ge=16)
-    beta: float = option(0.01, "occupancy s = 1 - exp(-exp(sigma) * beta) (paper)", gt=0)
+    beta: float = option(0.01, "occupancy s = 1 - exp(-exp(sigma) * beta) (paper); with our sigma in 1/m: "
+                               "s = 1 - exp(-sigma * beta * beta_unit_m), see docs/fit.md", gt=0)
+    beta_unit_m: float = option(0.1, "length of one unit of the paper's (instant-ngp, normalised) scene "
+                                     "coordinates, m: beta * beta_unit_m is the occupancy length (1 mm)", gt=0)
     delta_s: float = option(0.0, "half-width of the surface band, m (0 = on the surface)", ge=0)
     delta_n: float = option(0.005, "offset of the normal band beyond the surface band, m", gt=0)
+    samples_per_band: int = option(1, "samples along the normal in each band (1: the paper's practice)", ge=1)
     use_normal_samples: bool = option(True, "ablation switch: samples along the normal")
+    fast: bool = option(True, "analytic gradients, coarse-to-fine point counts and pruning (False: the plain "
+                              "autograd fit with every point and hypothesis, as the probe measured)")
+    voxel_m: float = option(0.0005, "voxel of the occupancy bake around each proposal, m", gt=0, le=0.0005)
+    box_slack_m: float = option(0.006, "bake box margin beyond the model and the normal band, m", ge=0)
+    coarse_points: tuple[int, ...] = option((256, 640), "points per band in the coarse stages (fast fit)")
+    stage_iterations: tuple[float, ...] = option((0.25, 0.6), "fraction of iterations at which each coarse "
+                                                             "stage ends (fast fit)")
+    keep_fraction: tuple[float, ...] = option((0.34, 0.34), "fraction of each (proposal, model) group's "
+                                                          "hypotheses kept at the end of each coarse stage")
+    final_lr_scale: float = option(0.1, "fast fit: the last stage's learning rates anneal (cosine) to this "
+                                        "fraction (1 = constant, as the paper)", gt=0, le=1)
+    keep_min: int = option(8, "never prune a group below this many hypotheses", ge=1)
+    chunk_points: int = option(2_000_000, "point lookups per evaluation chunk (memory bound)", ge=10_000)
+    min_fitness: float = option(0.3, "a cluster whose best fitness is below this is reported, not fitted",
+                                ge=-1, le=1)
+    nms_translation_m: float = option(0.002, "poses closer than this (and nms_rotation_deg) are the same", gt=0)
+    nms_rotation_deg: float = option(10.0, "symmetry-aware rotation threshold of the same pose", gt=0)
+    nms_overlap: float = option(0.5, "two objects whose centres are closer than this × the smaller "
+                                     "diameter overlap: only the fitter one is kept", ge=0, le=2)
+    seed: int = option(0, "seed of the surface samples", ge=0)
+    device: str = option("auto", "torch device for the fit: auto (the density field's), cpu, cuda")
+    # detector-free proposals
+    proposal_voxel_m: float = option(0.001, "voxel of the workspace density bake for proposals, m", gt=0)
+    proposal_occupancy: float = option(0.5, "occupancy that counts as matter in the proposal bake", gt=0, lt=1)
+    table_mask_m: float = option(0.001, "samples below the table plane + this are ignored (the table is matter "
+                                        "there whatever the pose), m", ge=-1)
+    table_clearance_m: float = option(0.0006, "matter this far above the table plane belongs to objects, m", ge=0)
+    min_cluster_mm3: float = option(20.0, "clusters smaller than this are noise, mm^3", ge=0)
+    search_half_xy_m: float = option(0.15, "half size of the proposal search box around the scan centre, m", gt=0)
+    search_height_m: float = option(0.08, "height of the proposal search box above the table, m", gt=0)
+    table_from_density: bool = option(True, "estimate the table plane from the density (near cell.table_z)")
+    overlay_views: int = option(4, "captured views to draw the fitted silhouettes on (0 = none)", ge=0)
 
 
 @dataclass(frozen=True)

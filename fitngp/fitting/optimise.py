@@ -1,0 +1,351 @@
+"""Batched multi-hypothesis SE(3) optimisation of the Fit-NGP fitness.
+
+Every hypothesis of every (proposal, model) group is one row of one batch: rotations (H, 3, 3),
+translations (H, 3), a model index and a grid (proposal) index per row. Adam maximises the
+fitness on the rotation tangent (lr 2.5e-2 rad) and the translation (lr 1e-3 m), 200 steps.
+
+Two implementations of the same optimisation:
+
+- ``plain`` (``FitConfig.fast = False``): autograd through the trilinear lookups with all
+  surface and normal points and all hypotheses every step (what the probe measured at 85 ms
+  per step, 16–18 s per object on 2 cores).
+- ``fast`` (default): the value and its gradient come from the same 8-corner gather
+  (:func:`fitngp.fitting.fitness.trilinear`), so there is no autograd graph; the rotation is
+  updated on the left, ``R ← exp(Δ) R``, with the analytic tangent gradient
+  ``Σ_k w_k (R x_k) × ∇s``; coarse-to-fine point counts (256 → 640 → 1280 per band); and after
+  each coarse stage only the fittest third of each group's hypotheses carry on (never fewer
+  than ``keep_min``). bench/fit_bench.py checks that pruning never changes the winner.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from fitngp.fitting.config import FitConfig
+from fitngp.fitting.fitness import OccupancyGrids, SampleSet, trilinear
+
+Progress = Callable[[str, float], None]
+
+
+def hat(w: torch.Tensor) -> torch.Tensor:
+    """(…, 3) → (…, 3, 3) skew-symmetric matrices."""
+    z = torch.zeros_like(w[..., 0])
+    return torch.stack([torch.stack([z, -w[..., 2], w[..., 1]], -1),
+                        torch.stack([w[..., 2], z, -w[..., 0]], -1),
+                        torch.stack([-w[..., 1], w[..., 0], z], -1)], -2)
+
+
+def so3_exp(w: torch.Tensor) -> torch.Tensor:
+    """Rodrigues: rotation vectors (…, 3) → rotations (…, 3, 3), exact near zero."""
+    theta2 = (w * w).sum(-1, keepdim=True)[..., None]
+    small = theta2 < 1e-8
+    # the unused branch must stay finite too, or autograd turns 0 · inf into NaN at w = 0
+    t2 = torch.where(small, torch.ones_like(theta2), theta2)
+    theta = t2.sqrt()
+    a = torch.where(small, 1 - theta2 / 6, torch.sin(theta) / theta)
+    b = torch.where(small, 0.5 - theta2 / 24, (1 - torch.cos(theta)) / t2)
+    K = hat(w)
+    eye = torch.eye(3, dtype=w.dtype, device=w.device).expand(K.shape)
+    return eye + a * K + b * (K @ K)
+
+
+@dataclass
+class Batch:
+    """The hypotheses to optimise: one row each."""
+
+    R: torch.Tensor          # (H, 3, 3) initial rotations base_R_obj
+    t: torch.Tensor          # (H, 3) initial translations, m
+    model: torch.Tensor      # (H,) int64 index into the SampleSet
+    grid: torch.Tensor       # (H,) int64 index into the OccupancyGrids
+    group: torch.Tensor      # (H,) int64 (proposal, model) group, for pruning
+
+    def __len__(self) -> int:
+        return int(self.R.shape[0])
+
+
+@dataclass
+class Optimised:
+    """Surviving hypotheses after the optimisation (rows of the input batch named by ``ids``)."""
+
+    R: np.ndarray            # (H', 3, 3)
+    t: np.ndarray            # (H', 3)
+    fitness: np.ndarray      # (H',) with every point
+    ids: np.ndarray          # (H',) row of the input batch
+    seconds: float = 0.0
+    point_lookups: int = 0
+    pruned_at: list[tuple[int, np.ndarray]] = field(default_factory=list)  # (iteration, ids kept)
+
+
+def _evaluate(grids: OccupancyGrids, samples: SampleSet, R: torch.Tensor, t: torch.Tensor, model: torch.Tensor,
+              grid: torch.Tensor, n: int, chunk_points: int, grad: bool,
+              ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
+    """Fitness (H,), and when ``grad`` its gradients w.r.t. a left rotation increment and t."""
+    H = R.shape[0]
+    B = samples.points.shape[2]
+    w = (samples.weights / n).repeat(n)  # (n·B,) point-major: point i's bands are adjacent
+    per = max(1, chunk_points // (n * B))
+    f_all, gw_all, gt_all = [], [], []
+    for s in range(0, H, per):
+        sl = slice(s, min(H, s + per))
+        Q = samples.points[model[sl], :n].reshape(-1, n * B, 3)
+        RQ = torch.bmm(Q, R[sl].transpose(1, 2))
+        Y = RQ + t[sl, None, :]
+        val, g = trilinear(grids, Y, grid[sl], grad=grad)
+        if grids.floor_z is not None:
+            # samples inside the table say nothing about the object (the table is matter there
+            # whatever the pose): left in, the normal samples push every part up by a fraction
+            # of a mm, and dropping only those lets a part sink into the table
+            # a surface point and its normal samples are dropped together, by the surface
+            # point's height: every way of treating them apart biases the pose
+            zs = torch.bmm(samples.surface[model[sl], :n], R[sl, 2:3, :].transpose(1, 2))[..., 0] + t[sl, 2:3]
+            drop = (zs < grids.floor_z[grid[sl]][:, None]).repeat_interleave(B, dim=1)
+            wk = w.expand(Y.shape[0], -1).masked_fill(drop, 0.0)
+        else:
+            wk = w.expand(Y.shape[0], -1)
+        f_all.append((val * wk).sum(-1))
+        if grad:
+            assert g is not None
+            wg = g * wk[..., None]
+            gt_all.append(wg.sum(1))
+            gw_all.append(torch.linalg.cross(RQ, wg, dim=-1).sum(1))
+    f = torch.cat(f_all)
+    if not grad:
+        return f, None, None
+    return f, torch.cat(gw_all), torch.cat(gt_all)
+
+
+def _stages(cfg: FitConfig, n_max: int) -> list[tuple[int, int, float | None]]:
+    """[(end iteration, points per band, keep fraction after the stage or None)]."""
+    its = cfg.iterations
+    if not cfg.fast:
+        return [(its, n_max, None)]
+    out = []
+    ends = [int(round(f * its)) for f in cfg.stage_iterations]
+    for k, (end, n) in enumerate(zip(ends, cfg.coarse_points)):
+        keep = cfg.keep_fraction[k] if k < len(cfg.keep_fraction) else None
+        if 0 < end < its:
+            out.append((end, min(n, n_max), keep))
+    out.append((its, n_max, None))
+    return out
+
+
+def _prune(f: torch.Tensor, group: torch.Tensor, frac: float, keep_min: int) -> torch.Tensor:
+    """Indices (into the current rows) of the fittest ``frac`` of each group (≥ keep_min)."""
+    keep = []
+    for g in torch.unique(group):
+        rows = torch.nonzero(group == g).flatten()
+        k = min(len(rows), max(keep_min, math.ceil(frac * len(rows))))
+        keep.append(rows[torch.topk(f[rows], k).indices])
+    return torch.sort(torch.cat(keep)).values
+
+
+def optimise_fast(grids: OccupancyGrids, samples: SampleSet, batch: Batch, cfg: FitConfig,
+                  progress: Progress | None = None, prune: bool = True) -> Optimised:
+    """Adam with analytic gradients, coarse-to-fine points and pruning (see the module doc)."""
+    t0 = time.perf_counter()
+    R, t = batch.R.clone(), batch.t.clone()
+    model, grid, group = batch.model, batch.grid, batch.group
+    ids = torch.arange(len(batch), device=R.device)
+    m_w = torch.zeros_like(t)
+    v_w = torch.zeros_like(t)
+    m_t = torch.zeros_like(t)
+    v_t = torch.zeros_like(t)
+    b1, b2, eps = 0.9, 0.999, 1e-8
+    lookups = 0
+    pruned_at: list[tuple[int, np.ndarray]] = []
+    it = 0
+    B = samples.points.shape[2]
+    stages = _stages(cfg, samples.n_points)
+    last_start = stages[-2][0] if len(stages) > 1 else 0
+    for end, n, keep in stages:
+        while it < end:
+            # the last stage anneals the step (cosine to final_lr_scale): a constant Adam step
+            # of 1.4° rattles about the optimum where the fitness is flat (a socket screw's axis)
+            scale = 1.0
+            if end == cfg.iterations and cfg.final_lr_scale < 1.0 and end > last_start:
+                x = (it - last_start) / (end - last_start)
+                scale = cfg.final_lr_scale + (1 - cfg.final_lr_scale) * 0.5 * (1 + math.cos(math.pi * x))
+            f, gw, gt = _evaluate(grids, samples, R, t, model, grid, n, cfg.chunk_points, grad=True)
+            assert gw is not None and gt is not None
+            lookups += R.shape[0] * n * B
+            it += 1
+            # Adam ascent on both tangents
+            m_w.mul_(b1).add_(gw, alpha=1 - b1)
+            v_w.mul_(b2).addcmul_(gw, gw, value=1 - b2)
+            m_t.mul_(b1).add_(gt, alpha=1 - b1)
+            v_t.mul_(b2).addcmul_(gt, gt, value=1 - b2)
+            c1, c2 = 1 - b1 ** it, 1 - b2 ** it
+            step_w = scale * cfg.lr_rotation * (m_w / c1) / ((v_w / c2).sqrt() + eps)
+            step_t = scale * cfg.lr_translation * (m_t / c1) / ((v_t / c2).sqrt() + eps)
+            R = so3_exp(step_w) @ R
+            t = t + step_t
+            if progress is not None and it % 20 == 0:
+                progress("fit", it / cfg.iterations)
+        if keep is not None and prune and it < cfg.iterations:
+            f, _, _ = _evaluate(grids, samples, R, t, model, grid, n, cfg.chunk_points, grad=False)
+            rows = _prune(f, group, keep, cfg.keep_min)
+            R, t, model, grid, group, ids = R[rows], t[rows], model[rows], grid[rows], group[rows], ids[rows]
+            m_w, v_w, m_t, v_t = m_w[rows], v_w[rows], m_t[rows], v_t[rows]
+            pruned_at.append((it, ids.cpu().numpy()))
+    # re-orthonormalise (float32 products drift slowly) and score with every point
+    U, _, Vh = torch.linalg.svd(R)
+    R = U @ Vh
+    f, _, _ = _evaluate(grids, samples, R, t, model, grid, samples.n_points, cfg.chunk_points, grad=False)
+    return Optimised(R.cpu().double().numpy(), t.cpu().double().numpy(), f.cpu().double().numpy(),
+                     ids.cpu().numpy(), time.perf_counter() - t0, lookups, pruned_at)
+
+
+def optimise_plain(grids: OccupancyGrids, samples: SampleSet, batch: Batch, cfg: FitConfig,
+                   progress: Progress | None = None) -> Optimised:
+    """The baseline: autograd through the lookups, torch Adam, every point, every hypothesis."""
+    t0 = time.perf_counter()
+    R0 = batch.R.clone()
+    omega = torch.zeros_like(batch.t, requires_grad=True)
+    t = batch.t.clone().requires_grad_(True)
+    opt = torch.optim.Adam([{"params": [omega], "lr": cfg.lr_rotation},
+                            {"params": [t], "lr": cfg.lr_translation}], maximize=True)
+    n = samples.n_points
+    B = samples.points.shape[2]
+    w = (samples.weights / n).repeat(n)
+    Q = samples.points[batch.model, :n].reshape(-1, n * B, 3)
+    for it in range(cfg.iterations):
+        opt.zero_grad(set_to_none=True)
+        R = so3_exp(omega) @ R0
+        Y = torch.bmm(Q, R.transpose(1, 2)) + t[:, None, :]
+        val, _ = trilinear(grids, Y, batch.grid, grad=False)
+        if grids.floor_z is not None:
+            zs = torch.bmm(samples.surface[batch.model], R[:, 2:3, :].transpose(1, 2))[..., 0] + t[:, 2:3]
+            drop = (zs < grids.floor_z[batch.grid][:, None]).repeat_interleave(B, dim=1)
+            f = (val * w.expand(Y.shape[0], -1).masked_fill(drop.detach(), 0.0)).sum(-1)
+        else:
+            f = val @ w
+        f.sum().backward()
+        opt.step()
+        if progress is not None and (it + 1) % 20 == 0:
+            progress("fit", (it + 1) / cfg.iterations)
+    with torch.no_grad():
+        R = so3_exp(omega) @ R0
+        U, _, Vh = torch.linalg.svd(R)
+        R = U @ Vh
+        f, _, _ = _evaluate(grids, samples, R, t, batch.model, batch.grid, n, cfg.chunk_points, grad=False)
+    return Optimised(R.cpu().double().numpy(), t.detach().cpu().double().numpy(), f.cpu().double().numpy(),
+                     np.arange(len(batch)), time.perf_counter() - t0, cfg.iterations * len(batch) * n * B)
+
+
+def optimise(grids: OccupancyGrids, samples: SampleSet, batch: Batch, cfg: FitConfig,
+             progress: Progress | None = None) -> Optimised:
+    """The configured optimiser (fast unless ``cfg.fast`` is False)."""
+    if cfg.fast:
+        return optimise_fast(grids, samples, batch, cfg, progress)
+    return optimise_plain(grids, samples, batch, cfg, progress)
+
+
+# ---------------------------------------------------------------------------------------------
+# the pipeline's entry point
+
+
+def plausible_models(models: list, proposal: object, factor: float = 1.5, slack: float = 0.003) -> list[int]:
+    """Indices of the models that can fit a proposal: no model much bigger than its cluster."""
+    ext = np.asarray(getattr(proposal, "extent", np.zeros(3)), float)
+    if not np.any(ext > 0):
+        return list(range(len(models)))
+    size = float(np.linalg.norm(ext))
+    return [k for k, m in enumerate(models) if m.diameter <= factor * size + slack]
+
+
+def fit_objects(density_field, catalogue, proposals: list, config: FitConfig | None = None,
+                progress: Progress | None = None, table_z: float | None = None,
+                report: dict | None = None) -> list:
+    """Fit the catalogue's models to a density field at the proposals: the fitted instances.
+
+    ``density_field``: any :class:`~fitngp.fitting.density.DensityField` (its device is used);
+    ``catalogue``: a :class:`~fitngp.fitting.catalogue.Catalogue` (with expected counts) or a
+    list of :class:`~fitngp.fitting.models.ObjectModel`; ``proposals``: objects with ``centre``
+    (3,) m and optionally ``extent``; ``table_z``: the table plane (samples under it are
+    ignored), or None. Every catalogue model that fits a proposal's size is tried there; all
+    hypotheses of all proposals and models are optimised as ONE batch; the fitness, the
+    symmetry-aware NMS and the expected counts decide which object is where. Proposals that
+    nothing explains (best fitness under ``config.min_fitness``) are listed in ``report``
+    ("unexplained"), not forced. Returns :class:`~fitngp.fitting.results.FitResult`s, fittest
+    first.
+    """
+    from fitngp.fitting.bake import bake_occupancy_boxes, proposal_boxes
+    from fitngp.fitting.fitness import beta_length
+    from fitngp.fitting.hypotheses import rotation_hypotheses
+    from fitngp.fitting.results import Candidate, select
+
+    cfg = config or FitConfig()
+    t_start = time.perf_counter()
+    if hasattr(catalogue, "entries"):
+        models = catalogue.models
+        counts = [e.count for e in catalogue.entries]
+    else:
+        models = list(catalogue)
+        counts = [None] * len(models)
+    if not models:
+        raise ValueError("fit_objects: the catalogue is empty")
+    report = report if report is not None else {}
+    report.update({"proposals": len(proposals), "results": 0, "unexplained": [], "seconds": {}})
+    if not proposals:
+        return []
+    dev = density_field.device if cfg.device == "auto" else torch.device(cfg.device)
+    samples = SampleSet.build(models, cfg, dev)
+    centres = np.stack([np.asarray(p.centre, float) for p in proposals])
+    extents = np.stack([np.asarray(getattr(p, "extent", np.zeros(3)), float) for p in proposals])
+    if progress:
+        progress("bake", 0.0)
+    floor = None if table_z is None else table_z + cfg.table_mask_m
+    # one box per proposal: its cluster plus the normal band and some slack (a cube of the
+    # largest model where the proposal has no extent); 4x less memory than a common cube, and
+    # the random gathers stay in cache
+    lo, hi = proposal_boxes(centres, extents, max(m.radius for m in models),
+                            cfg.delta_s + cfg.delta_n + cfg.box_slack_m,
+                            None if table_z is None else table_z - cfg.voxel_m * 2)
+    grids = bake_occupancy_boxes(density_field, lo, hi, cfg.voxel_m, beta_length(cfg), device=dev, floor_z=floor)
+    t_bake = time.perf_counter()
+    R_h = torch.as_tensor(rotation_hypotheses(cfg.hypotheses), dtype=torch.float32, device=dev)
+    Rs, ts, ms, gs, grs = [], [], [], [], []
+    group = 0
+    for p, prop in enumerate(proposals):
+        for k in plausible_models(models, prop):
+            Rs.append(R_h)
+            ts.append(torch.as_tensor(centres[p], dtype=torch.float32, device=dev).expand(cfg.hypotheses, 3))
+            ms.append(torch.full((cfg.hypotheses,), k, dtype=torch.int64, device=dev))
+            gs.append(torch.full((cfg.hypotheses,), p, dtype=torch.int64, device=dev))
+            grs.append(torch.full((cfg.hypotheses,), group, dtype=torch.int64, device=dev))
+            group += 1
+    batch = Batch(torch.cat(Rs), torch.cat(ts).contiguous(), torch.cat(ms), torch.cat(gs), torch.cat(grs))
+    res = optimise(grids, samples, batch, cfg, progress)
+    m_idx = batch.model.cpu().numpy()[res.ids]
+    p_idx = batch.grid.cpu().numpy()[res.ids]
+    cands = [Candidate(int(m_idx[k]), make_pose(res.R[k], res.t[k]), float(res.fitness[k]), int(p_idx[k]),
+                       models[int(m_idx[k])])
+             for k in range(len(res.ids))]
+    results, unexplained = select(cands, [m.name for m in models], counts, cfg.min_fitness,
+                                  cfg.nms_translation_m, cfg.nms_rotation_deg, cfg.nms_overlap)
+    report["results"] = len(results)
+    report["hypotheses"] = len(batch)
+    report["groups"] = group
+    report["point_lookups"] = res.point_lookups
+    report["bake_mb"] = round(grids.nbytes / 2**20, 1)
+    report["unexplained"] = [{"proposal": c.proposal, "centre_m": [float(v) for v in centres[c.proposal]],
+                              "best_model": models[c.model_index].name, "best_fitness": round(c.fitness, 4)}
+                             for c in unexplained]
+    report["seconds"] = {"bake": t_bake - t_start, "optimise": res.seconds,
+                         "total": time.perf_counter() - t_start}
+    if progress:
+        progress("fit", 1.0)
+    return results
+
+
+def make_pose(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = t
+    return T

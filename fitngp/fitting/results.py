@@ -1,0 +1,209 @@
+"""Fit results: selection (symmetry-aware NMS, expected counts, margins), poses.json, BOP CSV, errors.
+
+``poses.json`` (docs/DESIGN.md)::
+
+    {"frame": "base", "units": "m",
+     "objects": [{"name": "m8_nut_1", "model": "m8_nut", "base_T_obj": [[...]], "position_m": [...],
+                  "quaternion_xyzw": [...], "fitness": 0.83, "margin": 0.12, "symmetry": "dihedral:6",
+                  "error": {"translation_mm": 0.4, "rotation_deg": 0.9}}]}
+
+``base_T_obj`` there is the canonical representative of the pose under the model's symmetry
+(the equivalent rotation closest to the identity), so that repeated runs report the same
+matrix for the same physical pose; ``error`` only where the truth is known.
+The BOP CSV (``scene_id,im_id,obj_id,score,R,t,time``) gives the poses in the reference view's
+camera frame, t in mm, R row-major, obj_id = catalogue index + 1.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from fitngp.errors import InputError
+from fitngp.fitting.models import ObjectModel
+from fitngp.fitting.symmetry import Symmetry, parse_symmetry
+from fitngp.geometry import invert, make_T, to_xyz_quat
+from fitngp.io import atomic_write_json, atomic_write_text
+
+
+@dataclass
+class FitResult:
+    """One fitted object instance."""
+
+    name: str                 # instance name, e.g. m8_nut_1
+    model: str                # catalogue model name
+    model_index: int          # index in the catalogue (BOP obj_id − 1)
+    base_T_obj: np.ndarray    # (4, 4) as fitted
+    fitness: float
+    margin: float             # fitness − best distinct runner-up's fitness at the same place
+    symmetry: Symmetry
+    proposal: int = -1        # index of the proposal it grew from
+    runner_up: str = ""       # what the runner-up was ("m8x30_hex_bolt", "m8_nut (other pose)")
+    error: dict | None = None
+
+    @property
+    def canonical_T(self) -> np.ndarray:
+        """The pose's canonical representative under the symmetry (BOP convention)."""
+        return make_T(self.symmetry.canonical(self.base_T_obj[:3, :3]), self.base_T_obj[:3, 3])
+
+    @property
+    def position(self) -> np.ndarray:
+        return self.base_T_obj[:3, 3].copy()
+
+    @property
+    def quaternion_xyzw(self) -> np.ndarray:
+        return to_xyz_quat(self.canonical_T)[3:]
+
+    def to_json(self) -> dict:
+        T = self.canonical_T
+        d = {"name": self.name, "model": self.model, "base_T_obj": T.tolist(),
+             "position_m": [float(v) for v in T[:3, 3]],
+             "quaternion_xyzw": [float(v) for v in to_xyz_quat(T)[3:]],
+             "fitness": round(float(self.fitness), 6), "margin": round(float(self.margin), 6),
+             "symmetry": self.symmetry.name}
+        if self.error is not None:
+            d["error"] = self.error
+        return d
+
+
+@dataclass
+class Candidate:
+    """An optimised hypothesis, before selection."""
+
+    model_index: int
+    T: np.ndarray
+    fitness: float
+    proposal: int
+    model: ObjectModel
+
+    @property
+    def symmetry(self) -> Symmetry:
+        return self.model.symmetry
+
+    @property
+    def diameter(self) -> float:
+        return self.model.diameter
+
+
+def same_pose(a: Candidate, b: Candidate, t_thr: float, r_thr_deg: float) -> bool:
+    """Same model and the same pose under its symmetry (SE(3), symmetry-aware)."""
+    if a.model_index != b.model_index:
+        return False
+    if np.linalg.norm(a.T[:3, 3] - b.T[:3, 3]) > t_thr:
+        return False
+    return a.symmetry.rotation_error_deg(a.T[:3, :3], b.T[:3, :3]) <= r_thr_deg
+
+
+def _inside_fraction(a: Candidate, b: Candidate, shrink: float = 0.0005, n: int = 256) -> float:
+    """Fraction of a's surface points inside b's (slightly shrunk) model bounding box."""
+    P = a.model.points[:n].astype(float) @ a.T[:3, :3].T + a.T[:3, 3]
+    local = (P - b.T[:3, 3]) @ b.T[:3, :3]
+    lo, hi = b.model.mesh.bounds[0] + shrink, b.model.mesh.bounds[1] - shrink
+    return float(np.all((local > lo) & (local < hi), axis=1).mean())
+
+
+def overlaps(a: Candidate, b: Candidate, factor: float, max_inside: float = 0.25) -> bool:
+    """Two objects cannot both be there: their centres are closer than factor × the smaller
+    diameter, or a quarter of one's surface lies inside the other's bounding box (a nut fitted
+    into a bolt's hex head)."""
+    d = float(np.linalg.norm(a.T[:3, 3] - b.T[:3, 3]))
+    if d < factor * min(a.diameter, b.diameter):
+        return True
+    if d > 0.5 * (a.diameter + b.diameter):
+        return False
+    return _inside_fraction(a, b) > max_inside or _inside_fraction(b, a) > max_inside
+
+
+def select(cands: list[Candidate], names: list[str], counts: list[int | None], min_fitness: float,
+           t_thr: float, r_thr_deg: float, overlap: float) -> tuple[list[FitResult], list[Candidate]]:
+    """Greedy SE(3) non-maximum suppression with expected counts; margins to distinct runners-up.
+
+    Returns (accepted results, the best candidate of every proposal that nothing explains).
+    """
+    order = sorted(range(len(cands)), key=lambda k: -cands[k].fitness)
+    kept: list[int] = []
+    used = [0] * len(names)
+    for k in order:
+        c = cands[k]
+        if c.fitness < min_fitness:
+            break
+        cap = counts[c.model_index]
+        if cap is not None and used[c.model_index] >= cap:
+            continue
+        if any(overlaps(c, cands[j], overlap) or same_pose(c, cands[j], t_thr, r_thr_deg) for j in kept):
+            continue
+        kept.append(k)
+        used[c.model_index] += 1
+    results = []
+    seq = [0] * len(names)
+    for k in kept:
+        c = cands[k]
+        runner, rname = None, ""
+        for j in order:
+            o = cands[j]
+            if j == k or not overlaps(c, o, overlap) or same_pose(c, o, t_thr, r_thr_deg):
+                continue
+            runner = o.fitness
+            rname = names[o.model_index] + (" (other pose)" if o.model_index == c.model_index else "")
+            break
+        seq[c.model_index] += 1
+        results.append(FitResult(name=f"{names[c.model_index]}_{seq[c.model_index]}", model=names[c.model_index],
+                                 model_index=c.model_index, base_T_obj=c.T, fitness=c.fitness,
+                                 margin=c.fitness - runner if runner is not None else c.fitness,
+                                 symmetry=c.symmetry, proposal=c.proposal, runner_up=rname))
+    explained = {cands[k].proposal for k in kept}
+    unexplained = []
+    for p in sorted({c.proposal for c in cands} - explained):
+        best = max((c for c in cands if c.proposal == p), key=lambda c: c.fitness)
+        unexplained.append(best)
+    return results, unexplained
+
+
+def write_poses_json(path: str | Path, results: list[FitResult]) -> None:
+    atomic_write_json(path, {"frame": "base", "units": "m", "objects": [r.to_json() for r in results]})
+
+
+def write_bop_csv(path: str | Path, results: list[FitResult], base_T_cam: np.ndarray | None = None,
+                  scene_id: int = 0, im_id: int = 0, seconds: float = -1.0) -> None:
+    """BOP 19 results CSV; poses in the camera frame of ``base_T_cam`` (base frame when None)."""
+    lines = ["scene_id,im_id,obj_id,score,R,t,time"]
+    cam_T_base = np.eye(4) if base_T_cam is None else invert(np.asarray(base_T_cam, float))
+    for r in results:
+        T = cam_T_base @ r.canonical_T
+        R = " ".join(f"{v:.8f}" for v in T[:3, :3].reshape(-1))
+        t = " ".join(f"{v:.5f}" for v in T[:3, 3] * 1000.0)
+        lines.append(f"{scene_id},{im_id},{r.model_index + 1},{r.fitness:.6f},{R},{t},{seconds:.3f}")
+    atomic_write_text(path, "\n".join(lines) + "\n")
+
+
+@dataclass
+class TruthObject:
+    name: str
+    model: str
+    base_T_obj: np.ndarray
+    symmetry: Symmetry
+
+
+def load_truth(path: str | Path) -> tuple[list[TruthObject], dict]:
+    """The objects of a truth.json (docs/dev/CONTRACTS.md) and the whole document."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: truth file not found")
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as e:
+        raise InputError(f"{path}:{e.lineno}: not valid JSON ({e.msg})") from None
+    objs = []
+    for i, o in enumerate(doc.get("objects", [])):
+        try:
+            T = np.asarray(o["base_T_obj"], float)
+            if T.shape != (4, 4):
+                raise ValueError("base_T_obj must be 4×4")
+            objs.append(TruthObject(str(o.get("name", f"object_{i}")), str(o["model"]), T,
+                                    parse_symmetry(o.get("symmetry", "none"))))
+        except (KeyError, ValueError, TypeError) as e:
+            raise InputError(f"{path}: objects[{i}]: {e}") from None
+    return objs, doc
