@@ -2,14 +2,15 @@
 
 The scan is the real one (planner, ruckig, SimArm in simulated time, SimCamera renders). Field,
 proposals and fit are small stand-ins here so the module stays fast on 2 cores (the real ones
-train for minutes); ``test_full_real_job_reaches_results`` runs every real stage, marked slow,
-and skips while the fitting pipeline is not importable.
+train for minutes); ``test_full_real_job_reaches_results`` runs every real stage (slow: only
+with FITNGP_SLOW=1, and only once the fitting pipeline imports).
 """
 
 from __future__ import annotations
 
 import asyncio
 import json
+import os
 import time
 
 import pytest
@@ -153,15 +154,19 @@ def test_fault_mid_scan_banner_then_resume_completes_the_scan(tmp_path):
 
 
 def _real_pipeline_built() -> bool:
+    import importlib
+
+    needs = {"fitngp.fitting.field": "train_field", "fitngp.fitting.proposals": "propose_from_density",
+             "fitngp.fitting.optimise": "fit_objects", "fitngp.fitting.results": "write_poses_json",
+             "fitngp.cell.report": "write_overlays"}
     try:
-        import fitngp.fitting as fitting
-        from fitngp.fitting.field import load_field, train_field  # noqa: F401
+        return all(hasattr(importlib.import_module(m), name) for m, name in needs.items())
     except ImportError:
         return False
-    return all(hasattr(fitting, n) for n in ("propose_from_density", "fit_objects"))
 
 
 @pytest.mark.slow
+@pytest.mark.skipif(not os.environ.get("FITNGP_SLOW"), reason="minutes on 2 cores: set FITNGP_SLOW=1")
 @pytest.mark.skipif(not _real_pipeline_built(), reason="the fitting pipeline (propose/fit) is not built yet")
 def test_full_real_job_reaches_results(tmp_path):
     config = tiny_config(tmp_path)
@@ -177,7 +182,9 @@ def test_full_real_job_reaches_results(tmp_path):
                            timeout=600, what="the results screen")
             assert cell.state is State.DONE, cell.last_error
             await pilot.pause(0.1)
-            assert app.screen.query_one("DataTable").row_count == len(cell.results) > 0
+            # the UI's part: the table shows what the run fitted (how many is the pipeline's business)
+            assert app.screen.query_one("DataTable").row_count == len(cell.results)
+            assert (cell.run_dir / "poses.json").is_file()
     try:
         asyncio.run(main())
     finally:

@@ -135,6 +135,8 @@ class ResultsScreen(Screen):
             table.add_row(*row, *((truth_text(obj),) if truth else ()), str(obj.get("model", "")), key=str(i))
         n = len(objects)
         title = f" results: {n} object{'s' if n != 1 else ''} "
+        if not objects:
+            title += "— nothing was fitted; the report in the run folder says why "
         self.query_one("#results-title", Static).update(Text(title, style="bold reverse"))
         self.query_one("#files", Static).update(run_files(getattr(cell, "run_dir", None)))
         self.show_overlay(0 if objects else None)
