@@ -131,3 +131,17 @@ def test_cli_headless_sim(tmp_path, capsys):
     text = capsys.readouterr().out
     assert "hand-eye tcp_T_cam (tsai, 8 poses)" in text and "AX=XB residual" in text
     assert (tmp_path / "out" / "hand_eye.yaml").is_file()
+
+
+def test_cli_refuses_inconsistent_data_with_exit_2(tmp_path, capsys):
+    from fitngp.cli import main
+    from fitngp.config import DEFAULT_CONFIG
+
+    cfg = tmp_path / "strict.yaml"
+    # thresholds no real data meets: the methods "disagree", and the CLI says what to check
+    cfg.write_text(f"extends: {DEFAULT_CONFIG}\ncalibration:\n  poses: 6\n  max_disagreement_mm: 0.00001\n"
+                   "  max_disagreement_deg: 0.000001\n")
+    assert main(["calibrate", "--config", str(cfg), "--headless", "--sim", "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert "hand-eye methods disagree" in err and "board did not move" in err
+    assert not (tmp_path / "out" / "hand_eye.yaml").exists()

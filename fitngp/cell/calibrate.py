@@ -29,7 +29,7 @@ from fitngp.calibration.planning import PlannedPose, plan_calibration_poses
 from fitngp.calibration.validate import PoseErrorStats, camera_pose_errors, format_report
 from fitngp.drivers.base import Intrinsics
 from fitngp.errors import InputError, JobFailed
-from fitngp.geometry import from_xyz_quat, pose_error
+from fitngp.geometry import pose_error
 
 Progress = Callable[[int, int, str], None]
 
@@ -92,7 +92,10 @@ def plan_motion(config, start_q: np.ndarray, intr: Intrinsics, tcp_T_cam: np.nda
     from fitngp.cell.scan.viewpoints import Viewpoint
 
     cal = config.calibration
-    tcp_T_cam = from_xyz_quat(config.camera.tcp_T_cam) if tcp_T_cam is None else tcp_T_cam
+    if tcp_T_cam is None:
+        from fitngp.cell.scan.plan import nominal_tcp_T_cam
+
+        tcp_T_cam = nominal_tcp_T_cam(config)
     B = board_pose(config) if base_T_board is None else base_T_board
     limits = motion_limits(config.arm)
     ik = IKSolver(config.arm.model, limits.lower, limits.upper,
@@ -366,7 +369,11 @@ class CalibrationFlow:
         self.log = log
         self._stop_requested = False
         self._external_stop = should_stop or (lambda: False)
-        self.tcp_T_cam_nominal = from_xyz_quat(config.camera.tcp_T_cam)
+        from fitngp.cell.scan.plan import nominal_tcp_T_cam
+
+        # what the cell believes now: a previous calibration (camera.hand_eye_file) or the nominal mount
+        self.tcp_T_cam_nominal = nominal_tcp_T_cam(config)
+        self.before_name = "previous" if config.camera.hand_eye_file else "nominal"
         self.calibration_plan: CalibrationPlan | None = None
         self.captures: list[Capture] = []
         self.solution: CalibrationSolution | None = None
@@ -459,7 +466,7 @@ class CalibrationFlow:
         if self.sim_world is not None:
             t = time.perf_counter()
             self.scan_errors = scan_pose_errors(self.config, self.sim_world,
-                                                {"nominal": self.tcp_T_cam_nominal,
+                                                {self.before_name: self.tcp_T_cam_nominal,
                                                  "calibrated": self.solution.hand_eye.tcp_T_cam})
             truth = truth_lines(self.config, self.sim_world, self.solution, self.captures, self.scan_errors)
             self.timings["validate_s"] = time.perf_counter() - t
