@@ -128,9 +128,10 @@ def test_wizard_needs_a_connected_cell_and_a_stop_is_cleared_with_a(tmp_path):
             await pilot.press("k")
             wiz = app.screen
             assert wiz.check_action("run_step", ()) is None  # not connected
-            await pilot.press("x", "c")
+            await pilot.press("c")  # the wizard connects too
             await wait_for(pilot, lambda: cell.state.value == "ready")
-            await pilot.press("k", "space")  # STOP in the wizard
+            assert wiz.check_action("connect", ()) is False and wiz.check_action("run_step", ()) is True
+            await pilot.press("space")  # STOP in the wizard
             await wait_for(pilot, lambda: cell.state.value == "stopped")
             wiz = app.screen
             assert wiz.check_action("run_step", ()) is None and wiz.check_action("clear_stop", ()) is True

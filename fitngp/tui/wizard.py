@@ -97,6 +97,7 @@ class CalibrationWizard(Screen):
         Binding("u", "previous_step", "Previous"),
         Binding("x", "abandon", "Abandon"),
         Binding("a", "clear_stop", "Clear stop"),
+        Binding("c", "connect", "Connect"),
     ]
 
     def __init__(self, flow: WizardFlow | None = None) -> None:
@@ -160,8 +161,7 @@ class CalibrationWizard(Screen):
             summary.append(f"the cell is {self.app.cell.machine.state.value}: the arm is halted. "
                            "Press a to clear it, then repeat the step.\n", style="bold red")
         if self.cell_unconnected():
-            summary.append("the cell is not connected: press x, then c on the operator screen.\n",
-                           style="bold yellow")
+            summary.append("the cell is not connected: press c to connect.\n", style="bold yellow")
         if self.running == name:
             summary.append("running… (space/esc stops the arm)\n", style="yellow")
         if name in self.errors:
@@ -201,7 +201,14 @@ class CalibrationWizard(Screen):
         if isinstance(item, Transition):
             self.refresh_view()
 
+    def job_ended(self, message: object) -> None:
+        self.refresh_view()
+
     def check_action(self, action: str, parameters: tuple[object, ...]) -> bool | None:
+        if action == "connect":
+            from fitngp.cell.machine import State
+
+            return self.app.cell.machine.state is State.IDLE  # shown only while it is needed
         if action == "clear_stop":
             from fitngp.cell.machine import Abort
 
@@ -273,6 +280,9 @@ class CalibrationWizard(Screen):
         if self.check_action("previous_step", ()) is True:
             self.index -= 1
             self.refresh_view()
+
+    def action_connect(self) -> None:
+        self.app.cell_call("connect")
 
     def action_clear_stop(self) -> None:
         """After a STOP in the wizard: back to ready (the cell's abort), so steps can run again."""
