@@ -451,3 +451,16 @@ def test_run_without_headless_needs_the_ui(monkeypatch, capsys):
     monkeypatch.setitem(sys.modules, "fitngp.tui.app", None)  # as if the UI were not built
     assert main(["run", "--sim"]) == 2
     assert "UI is not built" in capsys.readouterr().err
+
+
+def test_calibration_is_a_job_of_its_own(make_cell):
+    cell = make_cell()
+    with pytest.raises(TransitionError):
+        cell.run_calibration()
+    cell.connect()
+    seen = []
+    cell.pipeline.stages[Stage.CALIBRATE] = lambda ctx: seen.append(ctx.run.root) or True
+    assert cell.run_calibration() is State.READY
+    assert seen and seen[0].is_dir()
+    assert cell.run_job() is State.DONE  # a scan job afterwards gets its own run folder
+    assert cell.run_dir != seen[0]

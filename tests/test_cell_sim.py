@@ -134,7 +134,8 @@ def test_stop_mid_scan_from_the_ui_thread_then_resume(tmp_path, reference):
 
 @pytest.fixture(scope="module")
 def headless_run(tmp_path_factory) -> Path:
-    """`fitngp run --headless --sim` end to end with the real field, proposals and fit (tiny)."""
+    """`fitngp run --headless --sim` end to end with the real field, proposals and fit (tiny),
+    through a rehearsed protective stop (exit 1) and `fitngp run --headless --resume RUN` (exit 0)."""
     import yaml
 
     from fitngp.cli import main
@@ -142,9 +143,14 @@ def headless_run(tmp_path_factory) -> Path:
     tmp = tmp_path_factory.mktemp("headless")
     cfg = tmp / "tiny.yaml"
     cfg.write_text(yaml.safe_dump({"extends": str(Path(__file__).resolve().parents[1] / "config" / "sim.yaml"),
-                                   **TINY}))
-    assert main(["run", "--headless", "--sim", "--config", str(cfg), "--out", str(tmp / "runs")]) == 0
+                                   **TINY, "sim": {"faults": {"protective_stop_at_view": K_FAULT}}}))
+    assert main(["run", "--headless", "--sim", "--config", str(cfg), "--out", str(tmp / "runs")]) == 1
     (run,) = [p for p in (tmp / "runs").iterdir() if p.is_dir()]
+    meta = json.loads((run / "run.json").read_text())
+    assert meta["state"] == "fault" and meta["fault"]["kind"] == "ProtectiveStop"
+    assert len(load_dataset(run / "scan")) == K_FAULT
+    # a new process: the operator cleared the stop at the pendant; the run continues where it stopped
+    assert main(["run", "--headless", "--sim", "--resume", str(run)]) == 0
     return run
 
 
@@ -160,6 +166,10 @@ def test_headless_sim_run_writes_the_whole_run_folder(headless_run):
                 "symmetry"} <= set(o)
     meta = json.loads((run / "run.json").read_text())
     assert meta["state"] == "done"
+    assert len(load_dataset(run / "scan")) == TINY["scan"]["views"]
+    log = [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines()]
+    faults = [r for r in log if r.get("kind") == "transition" and r["event"] == "Fault"]
+    assert len(faults) == 1 and faults[0]["fault"] == "ProtectiveStop" and faults[0]["hint"]
     assert all(meta["stages"][s]["status"] == "done" for s in ("scan", "field", "propose", "fit"))
 
 

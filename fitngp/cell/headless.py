@@ -8,6 +8,7 @@ ends at its next safe point and the run folder stays resumable (``fitngp run --r
 from __future__ import annotations
 
 import threading
+import time
 from pathlib import Path
 from typing import Any
 
@@ -23,15 +24,17 @@ class _Display:
 
     def __init__(self, console: Any = None):
         from rich.console import Console
-        from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+        from rich.progress import BarColumn, TaskProgressColumn, TextColumn, TimeElapsedColumn, TimeRemainingColumn
         from rich.progress import Progress as RichProgress
 
         self.console = console or Console(stderr=False, highlight=False)
         self.bars = RichProgress(TextColumn("[bold]{task.fields[stage]:<9}"), BarColumn(),
-                                 MofNCompleteColumn(), TimeElapsedColumn(), TextColumn("eta"),
+                                 TaskProgressColumn(), TimeElapsedColumn(), TextColumn("eta"),
                                  TimeRemainingColumn(), TextColumn("{task.fields[info]}"),
                                  console=self.console, transient=False)
         self.tasks: dict[str, Any] = {}
+        self._printed: dict[str, float] = {}
+        self._printed_done: dict[str, bool] = {}
         self._lock = threading.Lock()
 
     def __call__(self, msg: object) -> None:
@@ -51,6 +54,19 @@ class _Display:
         info = "  ".join(_fmt_metric(k, v) for k, v in p.metrics.items() if isinstance(v, (int, float)))
         if p.message:
             info = f"{p.message}  {info}".strip()
+        if not self.console.is_terminal:
+            # a log file or a pipe: a plain line per stage every few seconds instead of bars
+            now = time.monotonic()
+            last = self._printed.get(p.stage)
+            done = bool(p.n) and p.k >= p.n
+            if last is None or now - last >= 10.0 or (done and self._printed_done.get(p.stage) is None):
+                self._printed[p.stage] = now
+                if done:
+                    self._printed_done[p.stage] = True
+                pct = f"{100.0 * p.fraction:5.1f}%" if p.n else "     "
+                eta = f"  eta {p.eta_s:.0f} s" if p.eta_s is not None and not done else ""
+                self.console.print(f"[{p.stage}] {pct}{eta}  {info}", markup=False, highlight=False)
+            return
         task = self.tasks.get(p.stage)
         if task is None:
             task = self.bars.add_task(p.stage, total=p.n or None, stage=p.stage, info=info)
@@ -58,11 +74,13 @@ class _Display:
         self.bars.update(task, completed=p.k, total=p.n or None, info=info)
 
     def __enter__(self) -> _Display:
-        self.bars.start()
+        if self.console.is_terminal:
+            self.bars.start()
         return self
 
     def __exit__(self, *exc: object) -> None:
-        self.bars.stop()
+        if self.console.is_terminal:
+            self.bars.stop()
 
 
 def _fmt_metric(k: str, v: float) -> str:
@@ -134,6 +152,7 @@ def _finish(cell: Cell, con: Any, interrupted: bool) -> int:
     where = f" (run folder {cell.run_dir})" if cell.run_dir else ""
     if state is State.DONE:
         print_results(cell.results, con)
+        print_truth_summary(cell.run_dir, con)
         con.print(f"done{where}: poses.json, overlays/ and report.md are written")
         return EXIT_DONE
     resume = f"  resume with: fitngp run --headless --resume {cell.run_dir}" if cell.run_dir else ""
@@ -180,3 +199,17 @@ def print_results(objects: list[dict], con: Any) -> None:
     con.print(table)
     if has_err:
         con.print(f"worst error vs ground truth: {worst_t:.2f} mm, {worst_r:.2f}° (symmetry-aware)")
+
+
+def print_truth_summary(run_dir: Path | None, con: Any) -> None:
+    """In sim: how many of the true objects were found, which were missed, which results match none."""
+    import json
+
+    if run_dir is None or not (Path(run_dir) / "fit_report.json").is_file():
+        return
+    truth = json.loads((Path(run_dir) / "fit_report.json").read_text(encoding="utf-8")).get("truth")
+    if not truth:
+        return
+    con.print(f"ground truth: {truth['matched']} of {truth['objects']} objects found"
+              + (f"; missed: {', '.join(truth['missed'])}" if truth.get("missed") else "")
+              + (f"; phantoms: {', '.join(truth['phantoms'])}" if truth.get("phantoms") else ""))

@@ -72,6 +72,16 @@ def write_report(run: RunFolder, config: Any = None) -> Path:
                           f"{max(e.get('rotation_deg', 0) for e in errs):.2f}° (symmetry-aware)."]
     else:
         lines.append("No objects were fitted.")
+    fit_rep = _read_json(run.root / "fit_report.json") or {}
+    truth = fit_rep.get("truth") if isinstance(fit_rep, dict) else None
+    if truth:
+        lines += ["", f"Ground truth: {truth['matched']} of {truth['objects']} objects found"
+                      + (f"; missed: {', '.join(truth['missed'])}" if truth.get("missed") else "")
+                      + (f"; results matching no true object: {', '.join(truth['phantoms'])}"
+                         if truth.get("phantoms") else "") + "."]
+    for u in (fit_rep.get("unexplained") or []) if isinstance(fit_rep, dict) else []:
+        lines.append(f"- unexplained cluster at {[round(1000 * v, 1) for v in u['centre_m']]} mm "
+                     f"(best: {u['best_model']}, fitness {u['best_fitness']})")
     lines.append("")
 
     images = sorted(run.overlays_dir.glob("*.png")) if run.overlays_dir.is_dir() else []
