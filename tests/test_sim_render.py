@@ -132,6 +132,14 @@ def test_part_mask_matches_projected_mesh():
     assert ref.sum() > 800
     diff = ref ^ rendered
     assert diff.sum() <= 2, np.argwhere(diff)
+    # truth normals are the hit faces' normals: unit, facing the camera, one of the mesh's
+    v, u = np.nonzero(rendered)
+    rays = pixel_rays(u.astype(float), v.astype(float), K) @ T[:3, :3].T
+    n = out.normals[v, u]
+    np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-5)
+    assert np.all(np.einsum("ij,ij->i", n, rays) < 0)
+    face_n = mesh.face_normals @ T_obj[:3, :3].T
+    assert np.all((n @ face_n.T).max(axis=1) > 1 - 1e-5)
 
 
 def test_board_corners_land_where_opencv_projects_them():

@@ -179,7 +179,7 @@ class Renderer:
             TriangleMesh(self.embree, v.astype(np.float32), sm.faces.astype(np.int32))
             self.vnormals.append(sm.vertex_normals @ T[:3, :3].T)
             self.faces.append(np.asarray(sm.faces))
-            self.fnormals.append(obj.mesh.face_normals @ T[:3, :3].T)
+            self.fnormals.append(sm.face_normals @ T[:3, :3].T)  # primID indexes sm.faces
             lo, hi = obj.mesh.bounds
             c = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
             self.corners.append(c @ T[:3, :3].T + T[:3, 3] - self.origin)
@@ -192,8 +192,12 @@ class Renderer:
         self.colours = np.array([o.colour for o in scene.objects], float).reshape(-1, 3)
 
     # ---------------------------------------------------------------------------------------
-    def _shadow_boxes(self) -> np.ndarray:
-        """(M, 4) [xmin, ymin, xmax, ymax] on the table (origin-relative) where a shadow may fall."""
+    def _shadow_boxes(self) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """Where on the table a shadow may fall: per object and shadow-casting light, the convex
+        hull of the object's footprint and its bounding box's shadow, padded by the penumbra, as
+        (AABB [xmin, ymin, xmax, ymax], edge normals (E, 2), offsets (E,)) (origin-relative)."""
+        from scipy.spatial import ConvexHull
+
         boxes = []
         for L, li in self.lights:
             if not li.shadows:
@@ -204,9 +208,25 @@ class Renderer:
                 q = L[None, :2] + (c[:, :2] - L[None, :2]) * s[:, None]
                 pts = np.vstack([q, c[:, :2]])
                 pad = li.radius * float(np.max(c[:, 2] - self.table_h)) / max(L[2] - np.max(c[:, 2]), 1e-3) + 2e-3
-                boxes.append([pts[:, 0].min() - pad, pts[:, 1].min() - pad, pts[:, 0].max() + pad,
-                              pts[:, 1].max() + pad])
-        return np.asarray(boxes, float).reshape(-1, 4)
+                hull = pts[ConvexHull(pts).vertices]  # counter-clockwise
+                e = np.roll(hull, -1, axis=0) - hull
+                nrm = np.c_[e[:, 1], -e[:, 0]]
+                nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)  # outward
+                off = np.einsum("ij,ij->i", nrm, hull) + pad
+                aabb = np.r_[pts.min(axis=0) - pad, pts.max(axis=0) + pad]
+                boxes.append((aabb, nrm, off))
+        return boxes
+
+    def _in_shadow_region(self, P: np.ndarray) -> np.ndarray:
+        """(N,) bool: table points (origin-relative) where some object's shadow may fall."""
+        out = np.zeros(len(P), bool)
+        for aabb, nrm, off in self.shadow_boxes:
+            cand = np.nonzero((P[:, 0] >= aabb[0]) & (P[:, 0] <= aabb[2]) & (P[:, 1] >= aabb[1])
+                              & (P[:, 1] <= aabb[3]))[0]
+            if len(cand):
+                inside = np.all(P[cand, :2] @ nrm.T <= off[None, :], axis=1)
+                out[cand[inside]] = True
+        return out
 
     def _rays(self, K: Intrinsics) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Pixel-centre rays (H·W, 3) and their derivatives along u and v (camera frame)."""
@@ -250,8 +270,8 @@ class Renderer:
         which = np.full(n, -1, np.int64)
         with np.errstate(divide="ignore", invalid="ignore"):
             tt = (self.table_h - o[2]) / d[:, 2]
-        P = o + tt[:, None] * d
-        ok = (tt > 0) & (np.abs(P[:, 0]) < TABLE_EXTENT) & (np.abs(P[:, 1]) < TABLE_EXTENT)
+        px, py = o[0] + tt * d[:, 0], o[1] + tt * d[:, 1]
+        ok = (tt > 0) & (np.abs(px) < TABLE_EXTENT) & (np.abs(py) < TABLE_EXTENT)
         t[ok] = tt[ok]
         which[ok] = 0
         local = []
@@ -267,18 +287,22 @@ class Renderer:
             local.append((Pl, nd))
         albedo = np.zeros((n, 3))
         normal = np.zeros((n, 3))
-        sel = np.nonzero(which == 0)[0]
-        if len(sel):
-            tz = t[sel]
-            ds, dus, dvs = d[sel], du[sel], dv[sel]
+        table = which == 0
+        if table.all():
+            sel = slice(None)
+            tz, ds, dus, dvs, x, y = t, d, du, dv, px, py
+        else:
+            sel = np.nonzero(table)[0]
+            tz, ds, dus, dvs, x, y = t[sel], d[sel], du[sel], dv[sel], px[sel], py[sel]
+        if len(tz):
             # footprint of the (sub)pixel on the table: dP = t (d' − (n·d')/(n·d) d), n = z
-            Pu = tz[:, None] * (dus - (dus[:, 2] / ds[:, 2])[:, None] * ds) * scale
-            Pv = tz[:, None] * (dvs - (dvs[:, 2] / ds[:, 2])[:, None] * ds) * scale
-            wx = np.hypot(Pu[:, 0], Pv[:, 0])
-            wy = np.hypot(Pu[:, 1], Pv[:, 1])
-            P = o + tz[:, None] * ds + self.origin
-            albedo[sel] = paper_albedo(P[:, 0], P[:, 1], wx, wy, self.scene.paper)
-            normal[sel] = (0.0, 0.0, 1.0)
+            rz = 1.0 / ds[:, 2]
+            ts = tz * scale
+            ru, rv = dus[:, 2] * rz, dvs[:, 2] * rz
+            wx = np.hypot(ts * (dus[:, 0] - ru * ds[:, 0]), ts * (dvs[:, 0] - rv * ds[:, 0]))
+            wy = np.hypot(ts * (dus[:, 1] - ru * ds[:, 1]), ts * (dvs[:, 1] - rv * ds[:, 1]))
+            albedo[sel] = paper_albedo(x + self.origin[0], y + self.origin[1], wx, wy, self.scene.paper)
+            normal[sel, 2] = 1.0
         for k, p in enumerate(self.patches):
             sel = np.nonzero(which == k + 1)[0]
             if not len(sel):
@@ -313,6 +337,14 @@ class Renderer:
                 vis[occ != -1] = 0.0
             out.append(vis)
         return out
+
+    def _shade_table(self, P: np.ndarray, albedo: np.ndarray, vis: list[np.ndarray]) -> np.ndarray:
+        """Linear radiance (N, 3) of table points (normal +z, Lambertian)."""
+        irr = np.full(len(P), AMBIENT)
+        for (L, li), v in zip(self.lights, vis):
+            dx, dy, dz = L[0] - P[:, 0], L[1] - P[:, 1], L[2] - P[:, 2]
+            irr += li.intensity * np.clip(dz, 0, None) / np.sqrt(dx * dx + dy * dy + dz * dz) * v
+        return albedo * (irr * EXPOSURE)[:, None]
 
     def _shade(self, P, n_s, view, albedo, metal, vis, spec_strength):
         """Linear radiance (N, 3). ``view``: unit vectors from the point to the camera."""
@@ -361,9 +393,11 @@ class Renderer:
         mask = np.zeros(H * W, np.uint16)
         normals = np.where(hit[:, None], nrm, 0.0)
 
-        # 2) objects: pixel-centre rays inside their projected boxes give the truth and show
-        #    which pixels to supersample (every object pixel and its neighbours: edges, glints)
+        # 2) objects: pixel-centre rays inside their projected boxes give the truth, the colour of
+        #    object interiors, and show which pixels to supersample: silhouettes, creases (hex
+        #    edges, the hole's rim) and their neighbours
         ss = np.zeros(0, np.int64)
+        centre_hits = None
         if self.scene.objects:
             op = np.nonzero(self._object_pixels(cam_T_o, K).ravel())[0]
             if len(op):
@@ -376,13 +410,8 @@ class Renderer:
                 depth[px] = tf[closer]
                 mask[px] = g[closer] + 1
                 normals[px] = self._geo_normals(g[closer], res["primID"][closer])
-            if S > 1 or self.cfg.shadows:
-                import cv2
-
-                near = cv2.dilate((mask > 0).reshape(H, W).astype(np.uint8), np.ones((3, 3), np.uint8))
-                ss = np.nonzero(near.ravel())[0]
-            else:
-                ss = np.nonzero(mask)[0]
+                centre_hits = (px, g[closer], res["primID"][closer], res["u"][closer], res["v"][closer])
+            ss = self._detail_pixels(mask.reshape(H, W), normals.reshape(H, W, 3), S)
 
         # 3) the planes' shading; soft shadows where an object's shadow may fall (the pixel's
         #    centre point against S×S points of the light: the penumbra is wider than a pixel)
@@ -393,11 +422,7 @@ class Renderer:
         P = o + t[hs, None] * d[hs]
         vis = [np.ones(len(hs), np.float32) for _ in self.lights]
         if self.cfg.shadows and len(self.shadow_boxes) and len(hs):
-            b = self.shadow_boxes
-            inbox = np.zeros(len(hs), bool)
-            for bx in b:
-                inbox |= (P[:, 0] >= bx[0]) & (P[:, 0] <= bx[2]) & (P[:, 1] >= bx[1]) & (P[:, 1] <= bx[3])
-            nz = np.nonzero(inbox)[0]
+            nz = np.nonzero(self._in_shadow_region(P))[0]
             if len(nz):
                 S2 = S * S
                 Pn = np.repeat(P[nz], S2, axis=0)
@@ -406,7 +431,20 @@ class Renderer:
                     v_all[nz] = v_n.reshape(len(nz), S2).mean(axis=1)
         img = np.empty((H * W, 3))
         img[:] = WALL_RGB
-        img[hs] = self._shade(P, nrm[hs], None, alb[hs], None, vis, 0.0)
+        on_table = which[hs] == 0
+        if on_table.all():
+            img[hs] = self._shade_table(P, alb[hs], vis)
+        else:
+            img[hs] = self._shade(P, nrm[hs], None, alb[hs], None, vis, 0.0)
+        if centre_hits is not None:
+            px, g, prim, bu, bv = centre_hits
+            interior = np.ones(len(px), bool)
+            if len(ss):
+                interior[np.isin(px, ss)] = False
+            if interior.any():
+                sel = px[interior]
+                img[sel] = self._shade_objects(o, d[sel], depth[sel], g[interior], prim[interior], bu[interior],
+                                               bv[interior], None)
         if len(ss):
             img[ss] = self._supersample(ss, o, R, K, S)
 
@@ -444,10 +482,6 @@ class Renderer:
         t, which, alb, nrm = self._planes(o, d, du, dv, 1.0 / S)
         col = np.empty((n, 3))
         col[:] = WALL_RGB
-        metal = np.zeros(n, bool)
-        spec = np.zeros(n)
-        n_geo = nrm.copy()
-        n_s = nrm.copy()
         if self.scene.objects:
             res = self.embree.run(np.broadcast_to(o, (n, 3)).astype(np.float32), d.astype(np.float32), output=1)
             g = res["geomID"]
@@ -455,48 +489,77 @@ class Renderer:
             oh = np.nonzero((g >= 0) & (tf < t))[0]
             if len(oh):
                 go, pr = g[oh], res["primID"][oh]
-                bu, bv = res["u"][oh].astype(float), res["v"][oh].astype(float)
-                ns = np.zeros((len(oh), 3))
-                for k in np.unique(go):
-                    s = go == k
-                    f = self.faces[k][pr[s]]
-                    vn = self.vnormals[k]
-                    ns[s] = ((1 - bu[s] - bv[s])[:, None] * vn[f[:, 0]] + bu[s, None] * vn[f[:, 1]]
-                             + bv[s, None] * vn[f[:, 2]])
-                ns /= np.linalg.norm(ns, axis=1, keepdims=True) + 1e-12
-                ng = self._geo_normals(go, pr)
-                back = np.einsum("ij,ij->i", ng, d[oh]) > 0  # seen from inside (never for closed meshes)
-                ng[back] *= -1
-                ns[back] *= -1
-                t[oh] = tf[oh]
+                col[oh] = self._shade_objects(o, d[oh], tf[oh], go, pr, res["u"][oh], res["v"][oh], sub[oh])
                 which[oh] = 1000 + go
-                alb[oh] = self.colours[go]
-                n_geo[oh] = ng
-                n_s[oh] = ns
-                metal[oh] = self.materials[go]
-                spec[oh] = self.cfg.specular
-        hit = which >= 0
-        hs = np.nonzero(hit)[0]
-        if len(hs):
-            P = o + t[hs, None] * d[hs]
-            view = -d[hs] / np.linalg.norm(d[hs], axis=1, keepdims=True)
-            vis = [np.ones(len(hs), np.float32) for _ in self.lights]
-            if self.cfg.shadows and self.scene.objects:
-                need = which[hs] >= 1000
-                onplane = ~need
-                if len(self.shadow_boxes):
-                    inbox = np.zeros(len(hs), bool)
-                    for b in self.shadow_boxes:
-                        inbox |= (P[:, 0] >= b[0]) & (P[:, 0] <= b[2]) & (P[:, 1] >= b[1]) & (P[:, 1] <= b[3])
-                    need |= onplane & inbox
-                nz = np.nonzero(need)[0]
+        planes = np.nonzero((which >= 0) & (which < 1000))[0]
+        if len(planes):
+            P = o + t[planes, None] * d[planes]
+            vis = [np.ones(len(planes), np.float32) for _ in self.lights]
+            if self.cfg.shadows and self.scene.objects and len(self.shadow_boxes):
+                nz = np.nonzero(self._in_shadow_region(P))[0]
                 if len(nz):
-                    vv = self._visibility(P[nz], n_geo[hs][nz], sub[hs][nz])
+                    vv = self._visibility(P[nz], nrm[planes][nz], sub[planes][nz])
                     for v_all, v_need in zip(vis, vv):
                         v_all[nz] = v_need
-            col[hs] = self._shade(P, n_s[hs], view, alb[hs], metal[hs], vis, spec[hs][:, None]
-                                  if np.any(metal[hs]) else 0.0)
+            if np.all(which[planes] == 0):
+                col[planes] = self._shade_table(P, alb[planes], vis)
+            else:
+                col[planes] = self._shade(P, nrm[planes], None, alb[planes], None, vis, 0.0)
         return col.reshape(len(px), S2, 3).mean(axis=1)
+
+    def _detail_pixels(self, mask: np.ndarray, normals: np.ndarray, S: int) -> np.ndarray:
+        """Flat indices of the pixels to supersample: every pixel next to a change of instance
+        (silhouettes) or of surface normal by more than 20° (creases), dilated by one pixel."""
+        import cv2
+
+        if S <= 1:
+            return np.zeros(0, np.int64)
+        edge = np.zeros(mask.shape, bool)
+        cos_crease = np.cos(np.radians(20.0))
+        for dy, dx in ((0, 1), (1, 0), (1, 1), (1, -1)):
+            a = mask[max(dy, 0):, max(dx, 0):mask.shape[1] + min(dx, 0)]
+            b = mask[:mask.shape[0] - dy, max(-dx, 0):mask.shape[1] - max(dx, 0)]
+            na = normals[max(dy, 0):, max(dx, 0):mask.shape[1] + min(dx, 0)]
+            nb = normals[:mask.shape[0] - dy, max(-dx, 0):mask.shape[1] - max(dx, 0)]
+            diff = (a != b) | (((a > 0) | (b > 0)) & (np.einsum("ijk,ijk->ij", na, nb) < cos_crease))
+            edge[max(dy, 0):, max(dx, 0):mask.shape[1] + min(dx, 0)] |= diff
+            edge[:mask.shape[0] - dy, max(-dx, 0):mask.shape[1] - max(dx, 0)] |= diff
+        if not edge.any():
+            return np.zeros(0, np.int64)
+        near = cv2.dilate(edge.astype(np.uint8), np.ones((3, 3), np.uint8))
+        return np.flatnonzero(near)
+
+    def _shade_objects(self, o: np.ndarray, d: np.ndarray, tf: np.ndarray, g: np.ndarray, prim: np.ndarray,
+                       bu: np.ndarray, bv: np.ndarray, sub: np.ndarray | None) -> np.ndarray:
+        """Linear colour (N, 3) of object hits along rays ``d`` at ``tf``. ``sub``: the subsample
+        index of each ray (picks its point on the light), or None for one ray per pixel, whose
+        shadow is then the mean over S×S light points."""
+        bu, bv = bu.astype(float), bv.astype(float)
+        ns = np.zeros((len(g), 3))
+        for k in np.unique(g):
+            s = g == k
+            f = self.faces[k][prim[s]]
+            vn = self.vnormals[k]
+            ns[s] = ((1 - bu[s] - bv[s])[:, None] * vn[f[:, 0]] + bu[s, None] * vn[f[:, 1]]
+                     + bv[s, None] * vn[f[:, 2]])
+        ns /= np.linalg.norm(ns, axis=1, keepdims=True) + 1e-12
+        ng = self._geo_normals(g, prim)
+        back = np.einsum("ij,ij->i", ng, d) > 0  # seen from inside (never for closed meshes)
+        ng[back] *= -1
+        ns[back] *= -1
+        P = o + tf[:, None] * d
+        view = -d / np.linalg.norm(d, axis=1, keepdims=True)
+        if not self.cfg.shadows:
+            vis = [np.ones(len(g), np.float32) for _ in self.lights]
+        elif sub is not None:
+            vis = self._visibility(P, ng, sub)
+        else:
+            S2 = self.cfg.supersample ** 2
+            vv = self._visibility(np.repeat(P, S2, axis=0), np.repeat(ng, S2, axis=0),
+                                  np.tile(np.arange(S2), len(g)))
+            vis = [v.reshape(len(g), S2).mean(axis=1) for v in vv]
+        metal = self.materials[g]
+        return self._shade(P, ns, view, self.colours[g], metal, vis, self.cfg.specular)
 
 
 def render_view(scene: Scene, base_T_cam: np.ndarray, K: Intrinsics, cfg: RenderConfig | None = None,

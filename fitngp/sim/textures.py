@@ -83,15 +83,17 @@ class MipTexture:
         frac = (lod - l0).astype(np.float32)
         u = (x - self.origin[0]) / self.texel[0]
         v = (y - self.origin[1]) / self.texel[1]
-        for level in np.unique(l0):
-            for lv, wgt in ((level, None), (level + 1, True)):
+        lo, hi = int(l0.min()), int(l0.max())
+        for level in range(lo, hi + 1):
+            idx = np.arange(n) if lo == hi else np.nonzero(l0 == level)[0]
+            if not len(idx):
+                continue
+            f = frac[idx, None]
+            for lv, wgt in ((level, 1.0 - f), (level + 1, f)):
                 if lv >= len(self.levels):
                     continue
-                idx = np.nonzero(l0 == level)[0]
                 sc = 2.0 ** lv
-                val = _remap(self.levels[lv], u[idx] / sc - 0.5, v[idx] / sc - 0.5, border)
-                f = frac[idx, None]
-                out[idx] += val * (f if wgt else 1.0 - f)
+                out[idx] += _remap(self.levels[lv], u[idx] / sc - 0.5, v[idx] / sc - 0.5, border) * wgt
         return out
 
 
