@@ -88,6 +88,7 @@ def test_wizard_runs_every_step_to_a_saved_result(tmp_path):
                     await pilot.press("enter")
                     await wait_for(pilot, lambda: wiz.running is None)
                 assert wiz.status[name] == "ok", (name, wiz.errors)
+                await pilot.press("n")  # reviewed: next
             assert (tmp_path / "hand_eye.yaml").exists()
             assert flow.calls == ["board", "plan", "capture", "capture", "solve", "report", "save"]
             assert cell.arm.steps > 0
@@ -175,6 +176,7 @@ def test_wizard_on_the_simulated_cell_saves_a_calibration(tmp_path):
                 await pilot.press("enter")
                 await wait_for(pilot, lambda: wiz.running is None, timeout=120)
                 assert wiz.status[name] == "ok", (name, wiz.errors, wiz.results.get(name))
+                await pilot.press("n")
             assert (out / "hand_eye.yaml").is_file()
             assert "saved" in wiz.results["save"].summary
             await pilot.press("x")

@@ -20,7 +20,7 @@ from rich.text import Text
 from textual import work
 from textual.app import ComposeResult
 from textual.binding import Binding
-from textual.containers import Horizontal, Vertical
+from textual.containers import Horizontal, VerticalScroll
 from textual.message import Message
 from textual.screen import Screen
 from textual.widgets import DataTable, Footer, Static
@@ -37,7 +37,7 @@ STEPS: tuple[tuple[str, str], ...] = (
     ("save", "Save"),
 )
 STEP_HELP = {
-    "board": "Point the camera at the board: corners are detected live. Enter checks again.",
+    "board": "Point the camera at the board: its corners are detected. Enter checks again.",
     "plan": "Poses around the board, checked against the arm's limits and the workspace.",
     "capture": "The arm visits each planned pose; each view's corners and reprojection error.",
     "solve": "Intrinsics, then hand-eye (Tsai), compared with the other methods.",
@@ -124,7 +124,7 @@ class CalibrationWizard(Screen):
         yield Static(Text(" calibration wizard ", style="bold reverse"), id="wizard-title")
         with Horizontal(id="wizard-main"):
             yield Static(id="wizard-steps")
-            with Vertical(id="wizard-body"):
+            with VerticalScroll(id="wizard-body"):  # a long report scrolls (up/down, pgup/pgdn)
                 yield Static(id="wizard-help")
                 yield Static(id="wizard-summary")
                 table = DataTable(id="wizard-table", cursor_type="row", zebra_stripes=True)
@@ -168,7 +168,11 @@ class CalibrationWizard(Screen):
             summary.append(f"{self.errors[name]}\n", style="bold red")
         if result is not None:
             summary.append(result.summary, style="" if result.ok else "red")
-        elif self.running != name and name not in self.errors:
+            if result.final and self.status[name] == "ok" and self.index < len(STEPS) - 1:
+                summary.append("\n\nn: next step · enter: repeat this one", style="dim")
+            elif result.final and self.status[name] == "ok":
+                summary.append("\n\ncalibration saved · x: back to the operator screen", style="dim")
+        elif self.running != name and name not in self.errors and self.check_action("run_step", ()):
             summary.append("press enter to run this step", style="dim")
         self.query_one("#wizard-summary", Static).update(summary)
         table = self.query_one(DataTable)
@@ -178,7 +182,14 @@ class CalibrationWizard(Screen):
             for row in result.rows:
                 table.add_row(*[r if isinstance(r, Text) else str(r) for r in row])
         table.display = bool(result is not None and result.columns)
-        self.query_one("#wizard-image", ImagePane).show(result.image if result is not None else None)
+        # the step's own image, else the latest one of an earlier step (the board stays in view)
+        images = [self.results[n].image for n, _ in STEPS[: self.index + 1]
+                  if n in self.results and self.results[n].image is not None]
+        image = result.image if result is not None and result.image is not None else (images[-1] if images else None)
+        pane = self.query_one("#wizard-image", ImagePane)
+        pane.show(image)
+        # a long text (the report) gets the whole width
+        pane.display = not (result is not None and result.image is None and result.summary.count("\n") > 6)
         self.refresh_bindings()
 
     # -- keys --------------------------------------------------------------------------------------
@@ -268,8 +279,6 @@ class CalibrationWizard(Screen):
             self.refresh_view()
         if message.result is not None and message.result.final and message.result.ok:
             self.app.note(f"calibration: {dict(STEPS)[name].lower()} done")
-            if name != STEPS[-1][0]:
-                self.action_next_step()
 
     def action_next_step(self) -> None:
         if self.check_action("next_step", ()) is True:
