@@ -127,3 +127,14 @@ def test_unknown_scene_name_and_missing_file(tmp_path):
         load_scene("nope")
     with pytest.raises(InputError, match=r"gone\.yaml: scene file not found"):
         load_scene(tmp_path / "gone.yaml")
+
+
+def test_sim_imports_no_torch_textual_or_calibration():
+    import subprocess
+    import sys
+
+    code = ("import sys, fitngp.sim.scene, fitngp.sim.render, fitngp.sim.truth, fitngp.sim.camera, "
+            "fitngp.sim.parts; bad = [m for m in ('torch', 'textual', 'fitngp.calibration', 'fitngp.tui', "
+            "'fitngp.fitting', 'fitngp.cell') if m in sys.modules]; print(bad); sys.exit(1 if bad else 0)")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stdout + r.stderr
