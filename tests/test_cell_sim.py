@@ -216,3 +216,45 @@ def test_stop_during_real_training_then_resume_from_the_checkpoint(tmp_path, hea
             json.loads((headless_run / "poses.json").read_text())["objects"])
     finally:
         cell.close()
+
+
+def test_propose_and_fit_stages_on_an_ideal_field_write_poses_with_errors(tmp_path, reference, monkeypatch):
+    """The propose and fit stages with the real proposals, fit, scoring and overlays, on the ideal
+    density of the scene's true meshes (the fit's test control) instead of a trained field."""
+    import shutil
+
+    import fitngp.fitting.field as fieldpkg
+    from fitngp.cell.pipeline import StageContext, fit_stage, propose_stage
+    from fitngp.cell.progress import Channel
+    from fitngp.cell.runs import RunFolder
+    from fitngp.fitting.catalogue import load_catalogue
+    from fitngp.fitting.ideal import IdealDensity
+    from fitngp.sim.truth import load_truth
+
+    cfg = with_overrides(tiny_config(), fit={"hypotheses": 24, "iterations": 40, "overlay_views": 2})
+    run = RunFolder.create(tmp_path / "runs", cfg)
+    shutil.copytree(reference / "scan", run.scan_dir)
+    truth = load_truth(run.scan_dir)
+    models = {m.name: m for m in load_catalogue(cfg.resolve(cfg.objects.catalogue), 128).models}
+    objs = truth["objects"][:2]  # two objects keep it quick
+    ideal = IdealDensity([models[o["model"]].mesh for o in objs], [o["base_T_obj"] for o in objs],
+                         table_z=None, voxel=4e-4, eps=4e-4)
+    doc = json.loads((run.scan_dir / "truth.json").read_text())
+    doc["objects"] = doc["objects"][:2]
+    (run.scan_dir / "truth.json").write_text(json.dumps(doc))
+    monkeypatch.setattr(fieldpkg, "load_field", lambda *a, **k: ideal)
+    ch = Channel()
+    for stage, fn in ((Stage.PROPOSE, propose_stage), (Stage.FIT, fit_stage)):
+        assert fn(StageContext(cfg, run, None, None, None, ch, stage)) is True
+    props = json.loads(run.proposals_path.read_text())["proposals"]
+    assert len(props) == 2
+    poses = json.loads(run.poses_path.read_text())
+    assert poses["objects"], "nothing fitted on the ideal density"
+    for o in poses["objects"]:
+        assert set(o["error"]) >= {"translation_mm", "rotation_deg"}
+        assert o["error"]["translation_mm"] < 5.0
+    rep = json.loads((run.root / "fit_report.json").read_text())
+    assert rep["truth"]["objects"] == 2 and "missed" in rep["truth"]
+    assert list(run.overlays_dir.glob("*.png"))
+    text = run.report_path.read_text()
+    assert "error mm" in text and "Ground truth: " in text and "overlays/" in text

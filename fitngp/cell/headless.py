@@ -15,6 +15,7 @@ from typing import Any
 from fitngp.cell.cell import Cell
 from fitngp.cell.machine import Fault, Stage, State, Transition
 from fitngp.cell.progress import LogLine, Progress
+from fitngp.cell.report import truth_summary
 
 EXIT_DONE, EXIT_FAILED, EXIT_INTERRUPTED = 0, 1, 130
 
@@ -208,8 +209,5 @@ def print_truth_summary(run_dir: Path | None, con: Any) -> None:
     if run_dir is None or not (Path(run_dir) / "fit_report.json").is_file():
         return
     truth = json.loads((Path(run_dir) / "fit_report.json").read_text(encoding="utf-8")).get("truth")
-    if not truth:
-        return
-    con.print(f"ground truth: {truth['matched']} of {truth['objects']} objects found"
-              + (f"; missed: {', '.join(truth['missed'])}" if truth.get("missed") else "")
-              + (f"; phantoms: {', '.join(truth['phantoms'])}" if truth.get("phantoms") else ""))
+    if truth:
+        con.print(truth_summary(truth), markup=False, highlight=False)

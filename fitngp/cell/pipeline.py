@@ -203,40 +203,46 @@ def field_stage(ctx: StageContext) -> bool:
 
 def propose_stage(ctx: StageContext) -> bool:
     """Find where the objects are from the field's density: occupied clusters above the table
-    plane (no learned detector). Writes proposals.json."""
+    plane in the fit's search box (no learned detector), as ``fitngp fit`` does. Writes
+    proposals.json."""
+    import torch
+
     from fitngp.fitting.field import load_field
+    from fitngp.fitting.fit_commands import search_box
     from fitngp.fitting.fitness import beta_length
     from fitngp.fitting.proposals import estimate_table_z, propose_from_density
 
-    fld = load_field(ctx.run.field_dir, device=ctx.config.field.device)
-    box_min, box_max = (np.asarray(b, float) for b in fld.box)
-    beta_len = beta_length(ctx.config.fit)
-    table_z = fld.table_z
-    try:  # the table as the field sees it (the configured plane may be off by a millimetre)
-        lo = box_min.copy()
-        hi = box_max.copy()
-        hi[2] = min(hi[2], table_z + 0.01)
-        lo[2] = max(lo[2], table_z - 0.01)
-        seen = estimate_table_z(fld, lo, hi, 0.001, beta_len) if hi[2] > lo[2] else None
-    except Exception:  # an estimate only: fall back on the configured plane
-        seen = None
-    if seen is not None and abs(seen - table_z) < 0.005:
-        table_z = seen
+    cfg = ctx.config
+    fc = cfg.fit
+    fld = load_field(ctx.run.field_dir, device=cfg.field.device)
+    known = getattr(fld, "table_z", None)  # a trained field knows its table plane
+    table_z = float(known) if known is not None else float(cfg.cell.table_z)
+    if fc.table_from_density and known is None:
+        c = np.asarray(cfg.scan.centre, float)
+        est = estimate_table_z(fld, [c[0] - 0.05, c[1] - 0.05, table_z - 0.02],
+                               [c[0] + 0.05, c[1] + 0.05, table_z + 0.02], 0.0005, beta_length(fc))
+        table_z = est if est is not None else table_z
+    lo, hi = search_box(fld, cfg, table_z)
     ctx.progress(0, 1, "baking the density")
-    proposals, small = propose_from_density(fld, box_min, box_max, table_z, beta_len=beta_len)
+    with torch.no_grad():
+        proposals, small = propose_from_density(fld, lo, hi, table_z, voxel=fc.proposal_voxel_m,
+                                                beta_len=beta_length(fc), occupied=fc.proposal_occupancy,
+                                                clearance=fc.table_clearance_m, min_volume_mm3=fc.min_cluster_mm3)
     atomic_write_json(ctx.run.proposals_path, {
-        "table_z": table_z, "box_min": box_min.tolist(), "box_max": box_max.tolist(),
-        "proposals": [p.to_json() for p in proposals], "ignored": [p.to_json() for p in small]})
+        "table_z": table_z, "search_box": [lo.tolist(), hi.tolist()],
+        "proposals": [p.to_json() for p in proposals], "specks": [p.to_json() for p in small]})
     ctx.progress(1, 1, f"{len(proposals)} clusters")
     ctx.log(f"{len(proposals)} object proposals above the table at z = {1000 * table_z:.1f} mm"
-            + (f" ({len(small)} small clusters ignored)" if small else ""))
+            + (f" ({len(small)} specks ignored)" if small else ""))
     return True
 
 
 def fit_stage(ctx: StageContext) -> bool:
     """Fit the catalogue's models at the proposals; write poses.json (with the error of every
-    object against the truth in sim), the overlays and the report."""
-    from fitngp.cell.report import write_overlays, write_report
+    object against the truth in sim), fit_report.json, the overlays and the report."""
+    import torch
+
+    from fitngp.cell.report import write_report
     from fitngp.fitting.catalogue import load_catalogue
     from fitngp.fitting.field import load_field
     from fitngp.fitting.optimise import fit_objects
@@ -244,31 +250,32 @@ def fit_stage(ctx: StageContext) -> bool:
     from fitngp.fitting.results import write_poses_json
 
     cfg = ctx.config
+    fc = cfg.fit
     fld = load_field(ctx.run.field_dir, device=cfg.field.device)
     doc = json.loads(ctx.run.proposals_path.read_text(encoding="utf-8"))
     proposals = [Proposal(centre=np.asarray(p["centre_m"], float), extent=np.asarray(p["extent_m"], float),
-                          volume_mm3=float(p.get("volume_mm3", 0.0)), label=int(p.get("label", 0)))
+                          volume_mm3=float(p.get("volume_mm3", 0.0)), source=p.get("source", "density"),
+                          label=int(p.get("label", 0)))
                  for p in doc["proposals"]]
-    catalogue = load_catalogue(cfg.resolve(cfg.objects.catalogue), n_points=cfg.fit.surface_points,
-                               seed=cfg.field.seed)
+    catalogue = load_catalogue(cfg.resolve(cfg.objects.catalogue), fc.surface_points, fc.seed)
+    models = {m.name: m for m in catalogue.models}
     t0 = time.time()
     report: dict[str, Any] = {}
-    n_obj = max(1, len(proposals))
 
     def progress(phase: str = "", frac: float = 0.0, *args: Any, **kw: Any) -> None:
         try:
-            f = float(frac)
+            f = min(max(float(frac), 0.0), 1.0)
         except (TypeError, ValueError):
             f = 0.0
-        ctx.progress(int(round(1000 * min(max(f, 0.0), 1.0))), 1000, str(phase), objects=n_obj)
+        ctx.progress(int(round(1000 * f)), 1000, str(phase), proposals=len(proposals))
 
-    results = fit_objects(fld, catalogue, proposals, cfg.fit, progress=progress, table_z=doc.get("table_z"),
-                          report=report)
+    with torch.no_grad():
+        results = fit_objects(fld, catalogue, proposals, fc, progress=progress, table_z=doc.get("table_z"),
+                              report=report)
     truth_path = ctx.run.scan_dir / "truth.json"
     if truth_path.is_file():
-        report["truth"] = attach_errors(results, truth_path, catalogue)
+        score_against_truth(results, truth_path, report, models)
     write_poses_json(ctx.run.poses_path, results)
-    atomic_write_json(ctx.run.root / "fit_report.json", report)
     ctx.log(f"fitted {len(results)} objects at {len(proposals)} proposals in {time.time() - t0:.1f} s")
     for r in results:
         e = r.error or {}
@@ -277,13 +284,54 @@ def fit_stage(ctx: StageContext) -> bool:
     for u in report.get("unexplained", []):
         ctx.log(f"  unexplained cluster at {[round(1000 * v, 1) for v in u['centre_m']]} mm "
                 f"(best {u['best_model']} fitness {u['best_fitness']})", "warning")
-    try:
-        write_overlays(ctx.run, catalogue, results)
-    except Exception as e:  # overlays are for people: never fail the job over them
-        ctx.log(f"overlays not written: {type(e).__name__}: {e}", "warning")
+    if results and fc.overlay_views > 0:
+        try:
+            report["overlays"] = [str(p) for p in _overlays(ctx, results, models, catalogue)]
+        except Exception as e:  # overlays are for people: never fail the job over them
+            ctx.log(f"overlays not written: {type(e).__name__}: {e}", "warning")
+    atomic_write_json(ctx.run.root / "fit_report.json", report)
     write_report(ctx.run, cfg)
     ctx.channel.progress("report", 1, 1, "report.md written")
     return True
+
+
+def _overlays(ctx: StageContext, results: list, models: dict, catalogue: Any) -> list[Path]:
+    """The fit's silhouette overlays over a few captured views (the most top-down one first)."""
+    from fitngp.dataset import load_dataset
+
+    dataset = load_dataset(ctx.run.scan_dir)
+    try:
+        from fitngp.fitting.overlay import write_overlays
+    except ImportError:  # the fit's overlays are not built: surface samples, drawn here
+        from fitngp.cell.report import write_overlays as points_overlays
+
+        return points_overlays(ctx.run, catalogue, results)
+    n = len(dataset)
+    ref = int(np.argmax([f.base_T_cam[2, 3] for f in dataset.frames]))
+    views = sorted({ref, *[int(round(k)) for k in np.linspace(0, n - 1, max(ctx.config.fit.overlay_views - 1, 1))]})
+    return write_overlays(ctx.run.overlays_dir, dataset, results, models, views)
+
+
+def score_against_truth(results: list, truth_path: Path, report: dict, models: dict) -> None:
+    """Errors of every result matched to a true object (``r.error``: translation mm, symmetry-aware
+    rotation deg), and the summary in ``report["truth"]`` — the fit's own scoring (``fitngp fit
+    --truth``), plus the names of the objects missed and the results matching nothing."""
+    from fitngp.fitting.results import load_truth
+
+    truth, _doc = load_truth(truth_path)
+    try:
+        from fitngp.fitting.fit_commands import _score
+    except ImportError:
+        _score = None
+    if _score is not None:
+        _score(results, truth, report, models)
+    else:
+        report["truth"] = attach_errors(results, truth_path, None)
+    per = report["truth"].get("per_object", [])
+    report["truth"].setdefault("matched", sum(1 for p in per if p.get("found")))
+    report["truth"]["missed"] = [p["truth"] for p in per if not p.get("found")]
+    matched = {p.get("found") for p in per if p.get("found")}
+    report["truth"]["phantom_names"] = [r.name for r in results if r.name not in matched]
 
 
 def attach_errors(results: list, truth_path: Path, catalogue: Any) -> dict[str, Any]:
@@ -307,7 +355,7 @@ def attach_errors(results: list, truth_path: Path, catalogue: Any) -> dict[str, 
     matched = {ri for _, ri in pairs if ri is not None}
     phantoms = [results[i].name for i in range(len(results)) if i not in matched]
     errs = [r.error for r in results if r.error]
-    return {"objects": len(truth), "matched": len(errs), "missed": missed, "phantoms": phantoms,
+    return {"objects": len(truth), "found": len(errs), "missed": missed, "phantom_names": phantoms,
             "max_translation_mm": max((e["translation_mm"] for e in errs), default=None),
             "max_rotation_deg": max((e["rotation_deg"] for e in errs), default=None)}
 

@@ -20,6 +20,27 @@ def _read_json(path: Path) -> Any:
         return None
 
 
+def truth_summary(truth: dict) -> str:
+    """One line: found / missed / phantoms and the median and worst errors (fit_report.json's truth)."""
+    found = truth.get("found", truth.get("matched", 0))
+    phantoms = truth.get("phantom_names")
+    if phantoms is None:
+        phantoms = truth["phantoms"] if isinstance(truth.get("phantoms"), list) else []
+    line = f"ground truth: {found} of {truth.get('objects', 0)} objects found"
+    if truth.get("wrong_model"):
+        line += f", {truth['wrong_model']} with the wrong model"
+    if truth.get("missed"):
+        line += f"; missed: {', '.join(truth['missed'])}"
+    if phantoms:
+        line += f"; results matching no true object: {', '.join(phantoms)}"
+    med_t, med_r = truth.get("median_translation_mm"), truth.get("median_rotation_deg")
+    if isinstance(med_t, (int, float)) and med_t == med_t:
+        line += (f"; median {med_t:.2f} mm / {med_r:.2f}°, worst {truth['max_translation_mm']:.2f} mm / "
+                 f"{truth['max_rotation_deg']:.2f}°")
+    return line
+
+
+
 def write_report(run: RunFolder, config: Any = None) -> Path:
     """Write ``report.md`` from what the run folder holds; returns its path."""
     lines = [f"# fitngp run {run.root.name}", ""]
@@ -75,10 +96,7 @@ def write_report(run: RunFolder, config: Any = None) -> Path:
     fit_rep = _read_json(run.root / "fit_report.json") or {}
     truth = fit_rep.get("truth") if isinstance(fit_rep, dict) else None
     if truth:
-        lines += ["", f"Ground truth: {truth['matched']} of {truth['objects']} objects found"
-                      + (f"; missed: {', '.join(truth['missed'])}" if truth.get("missed") else "")
-                      + (f"; results matching no true object: {', '.join(truth['phantoms'])}"
-                         if truth.get("phantoms") else "") + "."]
+        lines += ["", truth_summary(truth)[0].upper() + truth_summary(truth)[1:] + "."]
     for u in (fit_rep.get("unexplained") or []) if isinstance(fit_rep, dict) else []:
         lines.append(f"- unexplained cluster at {[round(1000 * v, 1) for v in u['centre_m']]} mm "
                      f"(best: {u['best_model']}, fitness {u['best_fitness']})")
