@@ -14,6 +14,7 @@ import time
 
 
 def _render_chunk(args: tuple) -> float:
+    """Render one worker's share of the views; returns the seconds spent rendering."""
     import numpy as np
 
     from fitngp.sim.config import RenderConfig
@@ -38,6 +39,13 @@ def bench_render(scene: str = "default", views: int = 78, width: int = 640, heig
 
     sc = load_scene(scene)
     poses = hemisphere_look_at_poses(sc.centre3, radius, views, jitter_m=0.01, seed=0)
+    import resource
+
+    def cpu() -> float:
+        own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+        return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+    c0 = cpu()
     t0 = time.perf_counter()
     if workers <= 1:
         _render_chunk((scene, poses, width, height, supersample))
@@ -48,7 +56,9 @@ def bench_render(scene: str = "default", views: int = 78, width: int = 640, heig
         with ProcessPoolExecutor(workers) as ex:
             list(ex.map(_render_chunk, [(scene, c, width, height, supersample) for c in chunks]))
     total = time.perf_counter() - t0
-    return {"scene": scene, "views": views, "resolution": f"{width}x{height}", "supersample": supersample,
+    cpu_s = cpu() - c0
+    return {"cpu_s": round(cpu_s, 2), "cpu_per_view_s": round(cpu_s / views, 3),
+            "scene": scene, "views": views, "resolution": f"{width}x{height}", "supersample": supersample,
             "workers": workers, "total_s": round(total, 2), "per_view_s": round(total / views, 3)}
 
 

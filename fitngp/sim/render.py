@@ -41,6 +41,7 @@ WALL_RGB = np.array([0.18, 0.18, 0.2])
 METAL_SHININESS = 60.0
 MATTE_SHININESS = 20.0
 SHADOW_EPS = 2e-5        # m: shadow rays start this far off the surface
+_GAMMA_LUT = (np.linspace(0.0, 1.0, 16384) ** (1 / 2.2) * 255.0).astype(np.float32)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -391,7 +392,7 @@ class Renderer:
         hit = which >= 0
         depth = np.where(hit, t, np.inf)
         mask = np.zeros(H * W, np.uint16)
-        normals = np.where(hit[:, None], nrm, 0.0)
+        normals = nrm  # zero where nothing was hit
 
         # 2) objects: pixel-centre rays inside their projected boxes give the truth, the colour of
         #    object interiors, and show which pixels to supersample: silhouettes, creases (hex
@@ -449,10 +450,11 @@ class Renderer:
             img[ss] = self._supersample(ss, o, R, K, S)
 
         lin = np.clip(img, 0, None).reshape(H, W, 3).astype(np.float32)
-        out = np.clip(lin, 0, 1) ** (1 / 2.2)
+        # gamma through a 14-bit table (pow on every channel costs ~20 ms at 640×480)
+        out = _GAMMA_LUT[(np.minimum(lin, 1.0) * (len(_GAMMA_LUT) - 1) + 0.5).astype(np.int32)]
         if rng is not None and self.cfg.noise_std > 0:
-            out = out + rng.normal(0.0, self.cfg.noise_std, out.shape)
-        rgb = np.clip(np.rint(out * 255.0), 0, 255).astype(np.uint8)
+            out = out + rng.standard_normal(out.shape, dtype=np.float32) * np.float32(self.cfg.noise_std * 255.0)
+        rgb = np.clip(np.rint(out), 0, 255).astype(np.uint8)
         return RenderOutput(rgb, depth.reshape(H, W).astype(np.float32), mask.reshape(H, W),
                             normals.reshape(H, W, 3).astype(np.float32), lin)
 
