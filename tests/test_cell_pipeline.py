@@ -310,6 +310,9 @@ def test_stop_mid_move_from_another_thread(make_cell, reference):
     threading.Timer(0.2, cell.stop).start()
     assert cell.run_job() is State.STOPPED
     assert [v for v, _ in frames_of(cell.run_dir)] == [0, 1]
+    meta = json.loads((cell.run_dir / "run.json").read_text())
+    assert meta["stages"]["scan"]["status"] == "interrupted" and meta["state"] == "stopped"
+    assert cell.machine.last_fault is None  # a stop is not a fault
     assert cell.resume() is State.DONE
     assert frames_of(cell.run_dir) == frames_of(reference)
 
@@ -464,3 +467,15 @@ def test_calibration_is_a_job_of_its_own(make_cell):
     assert seen and seen[0].is_dir()
     assert cell.run_job() is State.DONE  # a scan job afterwards gets its own run folder
     assert cell.run_dir != seen[0]
+
+
+def test_abort_mid_move_stops_the_arm_and_ends_the_job(make_cell):
+    cell = make_cell()
+    cell.arm.block_view = 3
+    cell.connect()
+    threading.Timer(0.2, cell.abort).start()
+    assert cell.run_job() is State.READY
+    assert "arm.stop" in cell.events
+    assert [v for v, _ in frames_of(cell.run_dir)] == [0, 1, 2]
+    with pytest.raises(TransitionError):
+        cell.resume()

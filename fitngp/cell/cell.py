@@ -367,10 +367,14 @@ class Cell:
         hint = getattr(e, "hint", "") or ""
         kind = type(e).__name__
         with self._lock:
+            requested = self._stop_ev.is_set() or self._abort_ev.is_set()  # the fault is our own stop's echo
             if self.run is not None and stage in JOB_STAGES:
-                self.run.mark(stage, "fault", fault=kind, cause=cause)
+                if requested:
+                    self.run.mark(stage, "interrupted", cause=cause)
+                else:
+                    self.run.mark(stage, "fault", fault=kind, cause=cause)
             if self._stop_ev.is_set():
-                self.channel.log(f"{stage.value}: {kind} after the stop: {cause}", "warning")
+                self.channel.log(f"{stage.value} ended by the stop ({kind}: {cause})")
                 return
             if self._abort_ev.is_set():
                 self.machine.handle(Abort())
