@@ -48,7 +48,9 @@ def test_builtin_scenes():
     _check_physical(d)
     mixed = load_scene("mixed")
     models = [o.model for o in mixed.objects]
-    assert models.count("m8_washer") >= 2 and ("box" in models or "can" in models)
+    assert models.count("m8_washer") >= 2 and "box" in models and "can" in models
+    box = mixed.object("box_1")
+    assert abs(box.base_T_obj[2, 3] - 0.02) < 1e-9      # lying flat on its 70 × 100 face
     assert any(m in models for m in ("m8x25_hex_bolt", "m8x30_hex_bolt"))
     _check_physical(mixed)
     # names unique, symmetry from the contract, metal parts glint
