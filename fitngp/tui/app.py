@@ -136,7 +136,7 @@ class FitngpApp(App):
             log.exception("cell.stop failed")
             self.note(f"STOP FAILED: {e} — use the pendant's e-stop", "error")
             return
-        self.note("STOP: arm stopped", "warning")
+        self.note("STOP: arm.stop() sent; the job waits for r (resume) or a (abort)", "warning")
 
     async def action_quit(self) -> None:
         if self.cell.machine.state in ACTIVE:
