@@ -130,13 +130,15 @@ class FitngpApp(App):
 
     def action_stop(self) -> None:
         """STOP: the arm first, everything else after."""
+        running = self.cell.machine.state in ACTIVE
         try:
             self.cell.stop()
         except Exception as e:  # noqa: BLE001 - never let a failed stop go unnoticed
             log.exception("cell.stop failed")
             self.note(f"STOP FAILED: {e} — use the pendant's e-stop", "error")
             return
-        self.note("STOP: arm.stop() sent; the job waits for r (resume) or a (abort)", "warning")
+        self.note("STOP: arm.stop() sent" + ("; the job waits for r (resume) or a (abort)" if running else ""),
+                  "warning")
 
     async def action_quit(self) -> None:
         if self.cell.machine.state in ACTIVE:
