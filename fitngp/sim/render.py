@@ -173,7 +173,7 @@ class Renderer:
         self.corners: list[np.ndarray] = []
         for obj in scene.objects:
             T = np.asarray(obj.base_T_obj, float)
-            sm = smooth_shade(obj.mesh, angle=np.radians(30))
+            sm = smooth_shade(obj.mesh, angle=np.radians(15))  # hex flats stay sharp, circles smooth
             if len(sm.faces) != len(obj.mesh.faces):  # pragma: no cover - trimesh keeps face order
                 sm = obj.mesh
             v = sm.vertices @ T[:3, :3].T + T[:3, 3] - self.origin
