@@ -63,3 +63,16 @@ def test_render_dataset_writes_images_believed_poses_and_truth(tmp_path):
     np.testing.assert_array_equal(load_dataset(again).image(0), ds.image(0))
     raw = json.loads((out / "truth.json").read_text())
     assert set(raw) >= {"scene", "objects", "cameras", "table_z", "sim"}
+
+
+def test_render_dataset_in_worker_processes_gives_the_same_files(tmp_path):
+    scene = load_scene("default")
+    K = sim_intrinsics(96, 72)
+    poses = hemisphere_look_at_poses((0.45, 0.0, 0.0), 0.3, 4)
+    a = render_dataset(scene, poses, tmp_path / "a", K, seed=1)
+    b = render_dataset(scene, poses, tmp_path / "b", K, seed=1, workers=2)
+    da, db = load_dataset(a), load_dataset(b)
+    for i in range(4):
+        np.testing.assert_array_equal(da.image(i), db.image(i))
+        np.testing.assert_array_equal(read_truth_view(a, i)[0], read_truth_view(b, i)[0])
+    assert load_truth(a)["cameras"][3]["view_index"] == 3 == load_truth(b)["cameras"][3]["view_index"]

@@ -373,7 +373,7 @@ class Renderer:
     # ---------------------------------------------------------------------------------------
     def render(self, base_T_cam: np.ndarray, K: Intrinsics, rng: np.random.Generator | None = None) -> RenderOutput:
         """Render from ``base_T_cam`` (4×4, OpenCV axes, metres). Noise is added when ``rng`` is
-        given (``RenderConfig.noise_std``). Blocks; ~0.1-0.3 s at 640×480 on one core."""
+        given (``RenderConfig.noise_std``). Blocks; ~0.3 s of CPU at 640×480 for a handful of parts."""
         base_T_cam = np.asarray(base_T_cam, float)
         if base_T_cam.shape != (4, 4):
             raise ValueError(f"base_T_cam must be 4×4, got {base_T_cam.shape}")

@@ -121,12 +121,14 @@ def hemisphere_look_at_poses(centre: Sequence[float], radius: float, n: int, min
 def render_dataset(scene: Scene, true_poses: Sequence[np.ndarray], out_dir: str | Path, intrinsics: Intrinsics,
                    believed_poses: Sequence[np.ndarray] | None = None, render_cfg: RenderConfig | None = None,
                    seed: int = 0, write_truth_maps: bool = True, sim_info: dict[str, Any] | None = None,
-                   progress: Any = None) -> Path:
+                   progress: Any = None, workers: int = 1) -> Path:
     """Render ``scene`` from every TRUE pose and write a full dataset to ``out_dir``:
     ``transforms.json`` + ``images/`` (with the BELIEVED poses, default the true ones) and the
     ground truth (truth.json, depth and mask per view). ``intrinsics`` are the TRUE camera's and
-    are written as the believed ones too. Noise is seeded by ``seed``. ``progress(i, n)`` is called
-    after each view. Returns the dataset folder."""
+    are written as the believed ones too. Noise is seeded by ``seed`` (view i uses ``[seed, i]``, so
+    the result does not depend on ``workers``). ``progress(i, n)`` is called after each view.
+    ``workers`` > 1 renders in that many processes (each builds its own Embree scene); the files
+    are written here, in view order. Returns the dataset folder."""
     from fitngp.dataset import DatasetWriter
     from fitngp.sim.render import Renderer
 
@@ -136,15 +138,46 @@ def render_dataset(scene: Scene, true_poses: Sequence[np.ndarray], out_dir: str 
         raise ValueError(f"believed_poses has {len(believed)} poses for {len(true_poses)} true poses")
     out = Path(out_dir)
     cfg = render_cfg or RenderConfig()
-    renderer = Renderer(scene, cfg)
     writer = DatasetWriter(out, intrinsics, meta={"scene": scene.name, "simulated": True})
     truth = TruthWriter(out, scene, {"render": {"supersample": cfg.supersample, "noise_std": cfg.noise_std,
                                                 "shadows": cfg.shadows, "specular": cfg.specular},
                                      "seed": seed, **(sim_info or {})})
-    for i, (T_true, T_bel) in enumerate(zip(true_poses, believed)):
-        res = renderer.render(T_true, intrinsics, np.random.default_rng([seed, i]))
-        writer.add(res.rgb, T_bel, i)
-        truth.add(i, T_true, res.depth if write_truth_maps else None, res.mask if write_truth_maps else None)
+    def write(i: int, res: Any) -> None:
+        writer.add(res.rgb, believed[i], i)
+        truth.add(i, true_poses[i], res.depth if write_truth_maps else None, res.mask if write_truth_maps else None)
         if progress is not None:
             progress(i + 1, len(true_poses))
+
+    if workers <= 1 or len(true_poses) < 2:
+        renderer = Renderer(scene, cfg)
+        for i, T_true in enumerate(true_poses):
+            write(i, renderer.render(T_true, intrinsics, np.random.default_rng([seed, i])))
+        return out
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    ctx = multiprocessing.get_context("spawn")  # no fork of a process that may hold threads
+    with ProcessPoolExecutor(min(workers, len(true_poses)), mp_context=ctx, initializer=_worker_init,
+                             initargs=(scene, cfg)) as ex:
+        jobs = [ex.submit(_worker_render, T, intrinsics, seed, i) for i, T in enumerate(true_poses)]
+        for i, job in enumerate(jobs):
+            write(i, job.result())
     return out
+
+
+_WORKER: dict[str, Any] = {}
+
+
+def _worker_init(scene: Scene, cfg: RenderConfig) -> None:
+    import os
+
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    from fitngp.sim.render import Renderer
+
+    _WORKER["renderer"] = Renderer(scene, cfg)
+
+
+def _worker_render(T: np.ndarray, K: Intrinsics, seed: int, i: int) -> Any:
+    res = _WORKER["renderer"].render(T, K, np.random.default_rng([seed, i]))
+    res.linear = None  # not needed by the writer; halves what crosses the process boundary
+    return res
