@@ -35,6 +35,9 @@ def test_sim_camera_is_a_camera_and_renders_from_the_true_pose():
         assert f.timestamp == 1.25 and f.exposure_us == world.camera.exposure_us
         np.testing.assert_array_equal(f.info["base_T_cam_true"], world.true_base_T_cam())
         assert f.info["view"] == 0
+        truth = cam.last_render  # ground truth of that capture
+        np.testing.assert_array_equal(truth.rgb, f.image)
+        assert truth.depth.shape == (72, 96) and np.isfinite(truth.depth).any()
         # the camera sees the TRUE pose: it differs from the nominal (believed) one by mm
         believed = world.nominal_kin.fk(world.q) @ world.truth.tcp_T_cam_nominal
         assert 0.1 < np.linalg.norm(believed[:3, 3] - f.info["base_T_cam_true"][:3, 3]) * 1000 < 50

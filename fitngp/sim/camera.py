@@ -26,6 +26,7 @@ class SimCamera:
         self._renderer = None
         self._count = 0
         self._timeout_fired = False
+        self.last_render = None  # the RenderOutput of the last capture (depth, mask: ground truth)
 
     # lifecycle --------------------------------------------------------------------------------
     @property
@@ -84,5 +85,6 @@ class SimCamera:
             # capture noise: seeded by the sim seed and the capture count (reproducible runs)
             rng = np.random.default_rng([self.world.sim.seed, 7919, view])
         out = self._renderer.render(base_T_cam, self.world.intrinsics, rng)
+        self.last_render = out
         return Frame(out.rgb, t, float(self.world.camera.exposure_us),
                      {"base_T_cam_true": base_T_cam, "view": view})
