@@ -321,8 +321,6 @@ class Renderer:
     def _visibility(self, P: np.ndarray, n_geo: np.ndarray, sub_index: np.ndarray) -> list[np.ndarray]:
         """Per light, (N,) 1 where the light's sample point is visible from P (soft shadows: each
         subsample sees a different point of the spherical light, on a fixed spiral)."""
-        import embreex  # noqa: F401
-
         out = []
         S2 = self.cfg.supersample ** 2
         k = sub_index.astype(float)
@@ -334,8 +332,14 @@ class Renderer:
                 Ls = L + li.radius * np.c_[r * np.cos(a), r * np.sin(a), np.zeros_like(r)]
                 o = P + n_geo * SHADOW_EPS
                 dirs = Ls - o
-                occ = self.embree.run(o.astype(np.float32), dirs.astype(np.float32), query="OCCLUDED")
-                vis[occ != -1] = 0.0
+                # a face turned away from the light point shadows itself: no ray needed (halves the
+                # rays on large objects)
+                facing = np.einsum("ij,ij->i", dirs, n_geo) > 0
+                vis[~facing] = 0.0
+                f = np.nonzero(facing)[0]
+                if len(f):
+                    occ = self.embree.run(o[f].astype(np.float32), dirs[f].astype(np.float32), query="OCCLUDED")
+                    vis[f[occ != -1]] = 0.0
             out.append(vis)
         return out
 
