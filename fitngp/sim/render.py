@@ -368,7 +368,7 @@ class Renderer:
         if metal is not None and np.any(metal):
             # metal: weak diffuse, strong highlight and a reflected environment (ceiling bright)
             r = 2 * np.einsum("ij,ij->i", n_s, view)[:, None] * n_s - view
-            env = 0.25 + 2.6 * np.clip(0.5 + 0.5 * r[:, 2], 0, 1) ** 4  # ceiling bright, floor dark
+            env = 0.2 + 1.9 * np.clip(0.5 + 0.5 * r[:, 2], 0, 1) ** 4  # ceiling bright, floor dark
             m = metal.astype(float)[:, None]
             metal_col = 0.35 * col + spec_strength * albedo * (spec + env)[:, None]
             col = col * (1 - m) + metal_col * m
