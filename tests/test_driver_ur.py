@@ -415,3 +415,13 @@ def test_script_that_cannot_be_reuploaded_is_a_fault_and_sends_no_motion(cell, m
     with pytest.raises(ArmFault, match="could not be re-uploaded"):
         arm.execute(ramp(HOME, np.full(6, 0.01), 0.2))
     assert c.motion_commands() == []
+
+
+def test_an_arm_that_stops_following_the_setpoints_is_a_fault(cell):
+    c, arm = cell
+    c.on_servo = lambda n: setattr(c, "following", False) if n == 100 else None  # e.g. speed slider to 0
+    traj = ramp(HOME, np.array([0.5, 0, 0, 0, 0, 0]), 1.5)
+    with pytest.raises(ArmFault, match="not following"):
+        arm.execute(traj)
+    assert c.servo_count < 500  # caught long before the plan's 750 samples
+    assert c.log[-1][0] == "servoStop"

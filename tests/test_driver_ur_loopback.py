@@ -1,21 +1,32 @@
-"""ur_rtde's own RTDEReceiveInterface against a small RTDE controller in another process.
+"""ur_rtde itself against a small UR controller in another process (it must be another process:
+ur_rtde's constructors hold the GIL).
 
-The server (fitngp.drivers.rtde_wire, `python -m fitngp.drivers.rtde_wire`) speaks the public RTDE
-protocol: protocol version, controller version, output setup, start/pause, data packages. It
-runs in a subprocess because ur_rtde's constructor holds the GIL. The driver's read side
-(UrReceiver: joint state, TCP pose, status from the safety bits and robot mode, staleness
-watchdog) then runs on real ur_rtde data. Guards against hanging: the driver's own timed probe
-walks the same handshake first, and a faulthandler watchdog ends the run if ur_rtde's untimed
-constructor ever blocks anyway.
+Receive side: the server (fitngp.drivers.rtde_wire, `python -m fitngp.drivers.rtde_wire`) speaks
+the public RTDE protocol (protocol version, controller version, output setup, start/pause, data
+packages), and the driver's read side (UrReceiver: joint state, TCP pose, status from the safety
+bits and robot mode, staleness watchdog) runs on what ur_rtde's RTDEReceiveInterface reads.
+
+Control side (`--control`, UrControllerServer): the server also plays the dashboard, the script
+port and the command handshake of ur_rtde's control script, so the WHOLE UrArm — its timed probe,
+real RTDEReceiveInterface, DashboardClient and RTDEControlInterface — connects, sets TCP and
+payload and streams servoJ; and a connection dropped mid-stream shows ur_rtde's own
+reconnect-and-resend, which the driver must catch without sending anything more.
+
+Guards against hanging: the driver's own timed probe walks the RTDE handshake first, and a
+faulthandler watchdog ends the run if an untimed ur_rtde constructor ever blocks anyway.
 """
 
 from __future__ import annotations
 
 import faulthandler
+import json
 import os
+import queue
 import subprocess
 import sys
+import threading
 import time
+import warnings
 
 import numpy as np
 import pytest
@@ -33,22 +44,30 @@ FREQUENCY = 125.0
 
 
 class Server:
+    """The RTDE server subprocess; its stdout lines arrive through a reader thread (a select on
+    the pipe would miss lines already buffered), each wait bounded."""
+
+    args: tuple[str, ...] = ("--host", HOST, "--port", "30004")
+
     def __init__(self):
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "fitngp.drivers.rtde_wire", "--host", HOST, "--port", "30004"],
-            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        self.proc = subprocess.Popen([sys.executable, "-m", "fitngp.drivers.rtde_wire", *self.args],
+                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                                     text=True)
+        self.lines: queue.Queue[str] = queue.Queue()
+        threading.Thread(target=self._read, daemon=True).start()
         line = self._readline(10.0)
         assert line.startswith("listening"), line
 
-    def _readline(self, timeout: float) -> str:
-        import selectors
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            self.lines.put(line.strip())
 
-        sel = selectors.DefaultSelector()
-        sel.register(self.proc.stdout, selectors.EVENT_READ)
-        if not sel.select(timeout):
+    def _readline(self, timeout: float) -> str:
+        try:
+            return self.lines.get(timeout=timeout)
+        except queue.Empty:
             self.proc.kill()
-            raise TimeoutError(f"the RTDE server did not answer within {timeout} s: {self.proc.stderr.read()}")
-        return self.proc.stdout.readline().strip()
+            raise TimeoutError(f"the RTDE server did not answer within {timeout} s") from None
 
     def cmd(self, line: str) -> None:
         self.proc.stdin.write(line + "\n")
@@ -63,6 +82,8 @@ class Server:
         except Exception:
             self.proc.kill()
             self.proc.wait(timeout=5)
+        finally:
+            self.proc.stdin.close()
 
 
 def connect_receive() -> object:
@@ -172,3 +193,178 @@ def test_dropped_connection_keeps_last_values_in_ur_rtde_but_the_driver_refuses(
         assert receiver.status() is ArmStatus.DISCONNECTED
     finally:
         rcv.disconnect()
+
+
+# --- the control side: the whole UrArm through real ur_rtde ----------------------------------
+
+CONTROL_HOST = f"127.{(PID >> 16) % 200 + 20}.{(PID >> 8) % 250 + 1}.{(PID + 1) % 250 + 1}"
+
+
+class ControlServer(Server):
+    args = ("--host", CONTROL_HOST, "--control")
+
+    def dump(self) -> dict:
+        self.proc.stdin.write("dump\n")
+        self.proc.stdin.flush()
+        data = json.loads(self._readline(5.0))
+        assert self._readline(5.0).startswith("ok")
+        return data
+
+
+@pytest.fixture
+def ur_cell():
+    """A UR controller stand-in and a UrArm connected to it through real ur_rtde."""
+    from fitngp.drivers.config import ArmConfig
+    from fitngp.drivers.ur import UrArm
+
+    server = ControlServer()
+    arm = UrArm(ArmConfig(driver="ur", host=CONTROL_HOST, tcp_offset=(0.0, 0.0, 0.12, 0.0, 0.0, 0.0),
+                          payload_kg=0.45, payload_cog=(0.0, 0.01, 0.04)))
+    faulthandler.dump_traceback_later(60, exit=True)  # last resort: ur_rtde's constructors have no timeout
+    try:
+        arm.connect()
+        yield server, arm
+    finally:
+        arm.close()  # before the server goes: else ur_rtde's threads keep reconnecting
+        faulthandler.cancel_dump_traceback_later()
+        server.close()
+
+
+def wrist_move(q0: np.ndarray, dq: float, duration: float = 1.0, dt: float = 0.002):
+    from fitngp.drivers.base import JointTrajectory
+
+    n = int(round(duration / dt)) + 1
+    t = np.linspace(0.0, 1.0, n)[:, None]
+    d = np.zeros(6)
+    d[5] = dq
+    s = 10 * t**3 - 15 * t**4 + 6 * t**5
+    ds = 30 * t**2 - 60 * t**3 + 30 * t**4
+    dds = 60 * t - 180 * t**2 + 120 * t**3
+    return JointTrajectory(q=q0 + s * d, qd=ds * d / duration, qdd=dds * d / duration**2, dt=dt)
+
+
+SERVOJ, SERVO_STOP, SET_TCP, SET_PAYLOAD, IS_JOINTS_WITHIN, STOP_SCRIPT = 11, 16, 29, 17, 37, 255
+
+
+def test_urarm_connects_and_streams_servoj_through_real_ur_rtde(ur_cell):
+    server, arm = ur_cell
+    assert arm.status() is ArmStatus.OK
+    traj = wrist_move(arm.joint_positions(), 0.2)
+    arm.execute(traj)
+    np.testing.assert_allclose(arm.joint_positions(), traj.q[-1], atol=1e-9)  # read back through rtde_receive
+    d = server.dump()
+    cmds = d["commands"]
+    assert d["scripts"] >= 1 and set(d["script_ports"]) == {30003}  # ur_rtde uploaded its control script
+    assert next(c for c in cmds if c["cmd"] == SET_TCP)["doubles"][:6] == [0.0, 0.0, 0.12, 0.0, 0.0, 0.0]
+    assert next(c for c in cmds if c["cmd"] == SET_PAYLOAD)["doubles"][:4] == pytest.approx([0.45, 0.0, 0.01, 0.04])
+    assert next(c for c in cmds if c["cmd"] == IS_JOINTS_WITHIN)["doubles"][:6] == pytest.approx(traj.q[-1].tolist())
+    servos = [c["doubles"] for c in cmds if c["cmd"] == SERVOJ]
+    assert len(servos) >= len(traj.q)  # every sample, then the goal held until the arm is there
+    np.testing.assert_allclose([v[:6] for v in servos[:len(traj.q)]], traj.q, atol=1e-12)
+    speed, acc, t, lookahead, gain = servos[0][6:11]
+    assert t == pytest.approx(0.002) and (lookahead, gain) == (arm.cfg.servo_lookahead_s, arm.cfg.servo_gain)
+    assert cmds[-1]["cmd"] == SERVO_STOP
+    assert not [c for c in cmds if c["cmd"] not in (SERVOJ, SERVO_STOP, SET_TCP, SET_PAYLOAD, IS_JOINTS_WITHIN, 26)]
+    assert "unlock protective stop" not in [x.lower() for x in d["dashboard"]]
+
+
+DROP_CHILD = r"""
+import json, os, sys
+import numpy as np
+from fitngp.drivers.base import JointTrajectory
+from fitngp.drivers.config import ArmConfig
+from fitngp.drivers.ur import UrArm
+
+def say(**kw):
+    print(json.dumps(kw), flush=True)
+
+arm = UrArm(ArmConfig(driver="ur", host=sys.argv[1]))
+arm.connect()
+q0 = arm.joint_positions()
+say(event="connected", q0=q0.tolist())
+n, T = 501, 1.0
+t = np.linspace(0.0, 1.0, n)[:, None]
+d = np.zeros(6); d[5] = 0.2
+s = 10 * t**3 - 15 * t**4 + 6 * t**5
+ds = 30 * t**2 - 60 * t**3 + 30 * t**4
+dds = 60 * t - 180 * t**2 + 120 * t**3
+sys.stdin.readline()  # the test arms the drop
+try:
+    arm.execute(JointTrajectory(q=q0 + s * d, qd=ds * d / T, qdd=dds * d / T**2, dt=0.002))
+    say(event="first", result="executed")
+except Exception as e:
+    say(event="first", result=type(e).__name__, message=str(e))
+say(event="status", status=arm.status().value)
+q = q0 + d  # where the arm was going (its joints cannot be read now)
+try:
+    arm.execute(JointTrajectory(q=q - s * d / 4, qd=-ds * d / 4 / T, qdd=-dds * d / 4 / T**2, dt=0.002))
+    say(event="second", result="executed")
+except Exception as e:
+    say(event="second", result=type(e).__name__, message=str(e))
+os._exit(0)  # leave ur_rtde's reconnecting threads behind without their teardown
+"""
+
+
+def test_a_drop_mid_stream_shows_ur_rtdes_resend_and_nothing_more_is_sent(tmp_path):
+    """Runs the arm in a child process: after such a drop ur_rtde's own reconnecting threads
+    have been seen to take the process down, which must not take pytest with it."""
+    server = ControlServer()
+    err_path = tmp_path / "child.err"
+    with open(err_path, "w") as err:
+        child = subprocess.Popen([sys.executable, "-c", DROP_CHILD, CONTROL_HOST], stdin=subprocess.PIPE,
+                                 stdout=subprocess.PIPE, stderr=err, text=True)
+    events: queue.Queue[dict] = queue.Queue()
+    threading.Thread(target=lambda: [events.put(json.loads(x)) for x in child.stdout if x.startswith("{")],
+                     daemon=True).start()
+    got: dict = {}
+    hung = False
+    try:
+        connected = events.get(timeout=20)
+        assert connected["event"] == "connected"
+        server.cmd("drop_after_servo 30")  # the RTDE connections close right after the 30th servoJ from now
+        child.stdin.write("go\n")
+        child.stdin.flush()
+        deadline = time.monotonic() + 20
+        while len(got) < 3 and time.monotonic() < deadline:
+            try:
+                e = events.get(timeout=0.2)
+                got[e["event"]] = e
+            except queue.Empty:
+                if child.poll() is not None:
+                    break
+        try:
+            child.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            hung = True
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.wait(timeout=5)
+        child.stdin.close()
+        cmds = server.dump()["commands"]
+        server.close()
+    stderr_tail = err_path.read_text(errors="replace")[-1500:]
+    assert not hung, f"the child hung after the drop; its stderr:\n{stderr_tail}"
+    traj = wrist_move(np.asarray(connected["q0"]), 0.2)
+    first = next(c["connection"] for c in cmds if c["cmd"] == SERVOJ)  # the control interface's connection
+    before = [c["doubles"][:6] for c in cmds if c["connection"] == first and c["cmd"] == SERVOJ]
+    after = [c for c in cmds if c["connection"] > first]  # on the connections ur_rtde opened by itself
+    replays = [c["doubles"][:6] for c in after if c["cmd"] == SERVOJ]
+    # ur_rtde may reconnect by itself and send the failed servoJ again (the trap): then that
+    # setpoint is a sample of the checked plan a step or so past the last one received, and it
+    # is the only motion command after the drop — the driver sent nothing more
+    assert len(replays) <= 1
+    if replays:
+        k = int(np.argmin(np.abs(traj.q - np.asarray(replays[0])).max(axis=1)))
+        np.testing.assert_allclose(replays[0], traj.q[k], atol=1e-12)
+        assert len(before) - 1 <= k <= len(before) + 5
+    assert all(c["cmd"] in (SERVOJ, SERVO_STOP, STOP_SCRIPT) for c in after)
+    if child.returncode < 0:  # killed by a signal inside ur_rtde: report it, check what got out
+        warnings.warn(f"ur_rtde crashed the process after the drop (signal {-child.returncode}); "
+                      f"events before: {sorted(got)}; stderr: {stderr_tail[-300:]}", stacklevel=1)
+        assert got.get("first", {}).get("result", "ArmDisconnected") == "ArmDisconnected"
+        return
+    assert child.returncode == 0, stderr_tail
+    assert got["first"]["result"] == "ArmDisconnected"  # the driver noticed the drop
+    assert got["status"]["status"] == "disconnected"
+    assert got["second"]["result"] == "ArmDisconnected"  # and refuses to move on that connection

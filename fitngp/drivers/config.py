@@ -51,6 +51,9 @@ class ArmConfig:
                                        gt=0, le=0.05)
     settle_timeout_s: float = option(2.0, "after the last sample, the arm must reach the goal within this, s",
                                      gt=0, le=30)
+    following_error_rad: float = option(
+        0.05, "during a move the arm must stay this close to a setpoint of the last 2 lookahead times, rad",
+        gt=0, le=0.5)
 
     def check(self) -> None:
         for i, (lo, hi) in enumerate(zip(self.joint_lower, self.joint_upper)):

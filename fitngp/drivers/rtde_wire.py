@@ -11,6 +11,9 @@ Two uses, both with a timeout on every socket operation:
   streams data packages of a settable state. Tests run it in another process (the GIL) so that
   ur_rtde's own ``RTDEReceiveInterface`` connects to it; ``python -m fitngp.drivers.rtde_wire``
   runs it from the command line and takes commands on stdin (see :func:`main`).
+* :class:`UrControllerServer` — the same plus what ur_rtde's ``RTDEControlInterface`` needs
+  (dashboard, script port, its control script's command handshake), so the whole UR driver runs
+  on loopback through real ur_rtde.
 
 Every package is ``uint16 size (header included), uint8 type, payload``, big-endian.
 """
@@ -18,6 +21,7 @@ Every package is ``uint16 size (header included), uint8 type, payload``, big-end
 from __future__ import annotations
 
 import argparse
+import json
 import socket
 import struct
 import sys
@@ -188,7 +192,7 @@ def default_state() -> dict:
         "timestamp": 0.0, "actual_q": [0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0], "actual_qd": [0.0] * 6,
         "target_q": [0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0],
         "actual_TCP_pose": [0.4, 0.1, 0.3, 0.0, 3.1416, 0.0], "robot_mode": 7, "safety_mode": 1,
-        "safety_status_bits": 1, "runtime_state": 1, "robot_status_bits": 3, "speed_scaling": 1.0,
+        "safety_status_bits": 1, "runtime_state": 2, "robot_status_bits": 3, "speed_scaling": 1.0,
     }
 
 
@@ -216,6 +220,7 @@ class RtdeServer:
         self._sock.settimeout(0.2)
         self.address = self._sock.getsockname()
         self._clients: list[socket.socket] = []
+        self._accepted = 0  # RTDE connections accepted so far
         self._closed = threading.Event()
         self._thread = threading.Thread(target=self._accept_loop, daemon=True, name="rtde-accept")
 
@@ -255,21 +260,29 @@ class RtdeServer:
             conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             with self.lock:
                 self._clients.append(conn)
-            threading.Thread(target=self._serve, args=(conn,), daemon=True, name="rtde-client").start()
+                self._accepted += 1
+                conn_id = self._accepted
+            threading.Thread(target=self._serve, args=(conn, conn_id), daemon=True, name="rtde-client").start()
 
-    def _serve(self, conn: socket.socket) -> None:
+    def _serve(self, conn: socket.socket, conn_id: int = 0) -> None:
         recipe: list[tuple[str, str]] = []
+        inputs: list[list[tuple[str, str]]] = []  # input recipe i+1 (ids count from 1 per connection)
         frequency = 125.0
         streaming = threading.Event()
         sender: threading.Thread | None = None
+        send_lock = threading.Lock()  # the stream thread and this one both send on conn
+
+        def reply(ptype: int, payload: bytes) -> None:
+            with send_lock:
+                send_package(conn, ptype, payload)
         try:
             while not self._closed.is_set():
                 ptype, payload = recv_package(conn)
                 if ptype == REQUEST_PROTOCOL_VERSION:
                     (version,) = struct.unpack(">H", payload[:2])
-                    send_package(conn, REQUEST_PROTOCOL_VERSION, struct.pack(">B", 1 if version in (1, 2) else 0))
+                    reply(REQUEST_PROTOCOL_VERSION, struct.pack(">B", 1 if version in (1, 2) else 0))
                 elif ptype == GET_URCONTROL_VERSION:
-                    send_package(conn, GET_URCONTROL_VERSION, struct.pack(">IIII", *self.version))
+                    reply(GET_URCONTROL_VERSION, struct.pack(">IIII", *self.version))
                 elif ptype == CONTROL_PACKAGE_SETUP_OUTPUTS:
                     (frequency,) = struct.unpack(">d", payload[:8])
                     # ur_rtde ends its list with a comma: drop the empty name
@@ -277,34 +290,42 @@ class RtdeServer:
                     types = [OUTPUT_TYPES.get(n, "NOT_FOUND") for n in names]
                     ok = "NOT_FOUND" not in types
                     recipe = list(zip(names, types)) if ok else []
-                    send_package(conn, CONTROL_PACKAGE_SETUP_OUTPUTS,
-                                 struct.pack(">B", 1 if ok else 0) + ",".join(types).encode())
+                    reply(CONTROL_PACKAGE_SETUP_OUTPUTS, struct.pack(">B", 1 if ok else 0) + ",".join(types).encode())
                 elif ptype == CONTROL_PACKAGE_SETUP_INPUTS:
                     names = [n for n in payload.decode().split(",") if n]
-                    types = ["INT32" if "int" in n else "DOUBLE" if "double" in n else "UINT32" for n in names]
-                    send_package(conn, CONTROL_PACKAGE_SETUP_INPUTS, struct.pack(">B", 2) + ",".join(types).encode())
+                    types = [input_type(n) for n in names]
+                    inputs.append(list(zip(names, types)))
+                    reply(CONTROL_PACKAGE_SETUP_INPUTS, struct.pack(">B", len(inputs)) + ",".join(types).encode())
                 elif ptype == CONTROL_PACKAGE_START:
-                    send_package(conn, CONTROL_PACKAGE_START, struct.pack(">B", 1 if recipe else 0))
+                    reply(CONTROL_PACKAGE_START, struct.pack(">B", 1 if recipe else 0))
                     if recipe and sender is None:
                         streaming.set()
-                        sender = threading.Thread(target=self._stream, args=(conn, recipe, frequency, streaming),
-                                                  daemon=True, name="rtde-stream")
+                        sender = threading.Thread(target=self._stream, daemon=True, name="rtde-stream",
+                                                  args=(conn, recipe, frequency, streaming, send_lock))
                         sender.start()
                 elif ptype == CONTROL_PACKAGE_PAUSE:
                     streaming.clear()
                     if sender is not None:
                         sender.join(timeout=1.0)
                         sender = None
-                    send_package(conn, CONTROL_PACKAGE_PAUSE, struct.pack(">B", 1))
-                # DATA_PACKAGE from the client (inputs) and anything else: ignored
+                    reply(CONTROL_PACKAGE_PAUSE, struct.pack(">B", 1))
+                elif ptype == DATA_PACKAGE and payload and 1 <= payload[0] <= len(inputs):
+                    names_types = inputs[payload[0] - 1]
+                    values = unpack_values([t for _, t in names_types], payload[1:])
+                    self.on_input(dict(zip([n for n, _ in names_types], values)), conn_id)
+                # anything else: ignored
         except (OSError, RtdeProtocolError, struct.error):
             pass
         finally:
             streaming.clear()
             conn.close()
 
+    def on_input(self, values: dict, conn_id: int) -> None:
+        """A data package the client sent on RTDE connection ``conn_id`` (1, 2, … in the order
+        accepted). A plain server ignores it."""
+
     def _stream(self, conn: socket.socket, recipe: list[tuple[str, str]], frequency: float,
-                streaming: threading.Event) -> None:
+                streaming: threading.Event, send_lock: threading.Lock) -> None:
         period = 1.0 / max(frequency, 1.0)
         next_t = time.monotonic()
         try:
@@ -315,21 +336,199 @@ class RtdeServer:
                     values = [self.state.get(n, _zero(t)) for n, t in recipe]
                     stalled = self.stalled
                 if not stalled:  # a stalled controller sends nothing: the client's timestamp freezes
-                    send_package(conn, DATA_PACKAGE, struct.pack(">B", 1) + pack_values([t for _, t in recipe], values))
+                    data = struct.pack(">B", 1) + pack_values([t for _, t in recipe], values)
+                    with send_lock:
+                        send_package(conn, DATA_PACKAGE, data)
                 next_t += period
                 time.sleep(max(0.0, next_t - time.monotonic()))
         except OSError:
             pass
 
 
+def input_type(name: str) -> str:
+    """RTDE type of a controller input (RTDE guide, "Controller input")."""
+    if name.startswith("input_int_register_") or name == "speed_slider_mask":
+        return "INT32" if name.startswith("input_int") else "UINT32"
+    if name.startswith("input_double_register_") or name == "speed_slider_fraction":
+        return "DOUBLE"
+    if name.startswith("input_bit_register"):
+        return "BOOL" if name[len("input_bit_register_"):].isdigit() else "UINT32"
+    if name == "external_force_torque":
+        return "VECTOR6D"
+    if name.startswith("standard_digital_output") or name.startswith("configurable_digital_output"):
+        return "UINT8"
+    return "DOUBLE"
+
+
+# ---------------------------------------------------------------------------------------------
+# the controller side of ur_rtde's control script, for loopback tests of RTDEControlInterface
+
+CMD_NO_CMD, CMD_SERVOJ, CMD_SERVO_STOP, CMD_SET_PAYLOAD, CMD_GET_STEPTIME = 0, 11, 16, 17, 26
+CMD_SET_TCP, CMD_IS_JOINTS_WITHIN_SAFETY_LIMITS, CMD_STOP_SCRIPT = 29, 37, 255
+CONTINUOUS_COMMANDS = {9, 10, 11, 12, 24, 25, 26, 27, 38, 55, 96, 99}
+"""ur_rtde sends these without waiting for the script's "done" (rtde_control_interface.cpp)."""
+SCRIPT_RDY_FOR_CMD, SCRIPT_DONE_WITH_CMD = 1, 2
+RUNTIME_STOPPED, RUNTIME_PLAYING = 1, 2
+
+
+class UrControllerServer(RtdeServer):
+    """An RtdeServer that also plays what ur_rtde's RTDEControlInterface needs from a controller:
+    the dashboard server (29999), the script ports (30001–30003: an uploaded script "runs"), and
+    the command handshake of ur_rtde's control script over the RTDE registers — a command in
+    ``input_int_register_0`` with its arguments in the double registers, ``output_int_register_0``
+    answering 1 (ready) / 2 (done). servoJ setpoints become ``actual_q`` at once.
+
+    ``commands`` records every command ({"cmd", "doubles", "connection": the RTDE connection it
+    came on, "t"}); ``dashboard`` every
+    dashboard line; :meth:`drop_after` closes the RTDE connections right after the n-th next
+    servoJ arrives (a cable glitch in the middle of a stream).
+    """
+
+    def __init__(self, host: str = "127.0.0.1", version: tuple[int, int, int, int] = (5, 12, 0, 0),
+                 program_start_s: float = 0.2):
+        super().__init__(host, 30004, version)
+        self.program_start_s = program_start_s
+        """An uploaded program runs after this (a controller compiles and starts it; real ones take
+        longer), so a reconnect that re-uploads ur_rtde's script takes at least this."""
+        self.commands: list[dict] = []
+        self.dashboard: list[str] = []
+        self.scripts = 0
+        self.script_ports: list[int] = []
+        self.drop_after_servo: int | None = None
+        self._servos = 0
+        self.state.update({"robot_status_bits": 1, "runtime_state": RUNTIME_STOPPED, "output_int_register_0": 0,
+                           "output_int_register_1": 1, "output_double_register_0": 0.002})
+        self._extra = [socket.create_server((host, port)) for port in (29999, 30001, 30002, 30003)]
+        for srv in self._extra:
+            srv.settimeout(0.2)
+
+    def drop_after(self, n: int) -> None:
+        """Close the RTDE connections right after the n-th servoJ from now arrives."""
+        with self.lock:
+            self.drop_after_servo = self._servos + n
+
+    def start(self) -> UrControllerServer:
+        super().start()
+        for srv in self._extra:
+            handler = self._dashboard_client if srv.getsockname()[1] == 29999 else self._script_client
+            threading.Thread(target=self._accept_other, args=(srv, handler), daemon=True).start()
+        return self
+
+    def close(self) -> None:
+        for srv in self._extra:
+            srv.close()
+        super().close()
+
+    def _program(self, running: bool) -> None:
+        with self.lock:
+            self.state["robot_status_bits"] = 3 if running else 1  # power on | program running
+            self.state["runtime_state"] = RUNTIME_PLAYING if running else RUNTIME_STOPPED
+            self.state["output_int_register_0"] = SCRIPT_RDY_FOR_CMD if running else 0
+
+    def _accept_other(self, srv: socket.socket, handler) -> None:
+        while not self._closed.is_set():
+            try:
+                conn, _ = srv.accept()
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+            threading.Thread(target=handler, args=(conn,), daemon=True).start()
+
+    def _script_client(self, conn: socket.socket) -> None:
+        port = conn.getsockname()[1]
+        conn.settimeout(0.5)
+        buf = b""
+        try:
+            while not self._closed.is_set():
+                try:
+                    chunk = conn.recv(65536)
+                except TimeoutError:
+                    chunk = None
+                if chunk == b"":
+                    break
+                if chunk:
+                    buf += chunk
+                if b"end" in buf and b"def " in buf:  # a whole program arrived: it runs
+                    buf = b""
+                    with self.lock:
+                        self.scripts += 1
+                        self.script_ports.append(port)
+                    threading.Timer(self.program_start_s, self._program, args=(True,)).start()
+        except OSError:
+            pass
+        finally:
+            conn.close()
+
+    def _dashboard_client(self, conn: socket.socket) -> None:
+        answers = {"polyscopeversion": "URSoftware 5.12.0.1101319 (Jan 01 2022)",
+                   "get serial number": "20215500001", "is in remote control": "true",
+                   "robotmode": "Robotmode: RUNNING", "safetystatus": "Safetystatus: NORMAL",
+                   "programstate": "PLAYING rtde_control", "get robot model": "UR5"}
+        try:
+            conn.sendall(b"Connected: Universal Robots Dashboard Server\n")
+            f = conn.makefile("rb")
+            for raw in f:
+                line = raw.decode(errors="replace").strip()
+                with self.lock:
+                    self.dashboard.append(line)
+                key = line.lower()
+                if key == "stop":
+                    self._program(False)
+                    answer = "Stopped"
+                elif key == "unlock protective stop":
+                    answer = "Protective stop releasing"
+                elif key == "quit":
+                    conn.sendall(b"Disconnected\n")
+                    break
+                else:
+                    answer = answers.get(key, f"could not understand: '{line}'")
+                conn.sendall(answer.encode() + b"\n")
+        except OSError:
+            pass
+        finally:
+            conn.close()
+
+    def on_input(self, values: dict, conn_id: int) -> None:
+        cmd = values.get("input_int_register_0")
+        if cmd is None:
+            return
+        drop = False
+        with self.lock:
+            running = self.state["runtime_state"] == RUNTIME_PLAYING
+            if cmd == CMD_NO_CMD:
+                if running:
+                    self.state["output_int_register_0"] = SCRIPT_RDY_FOR_CMD
+                return
+            doubles = [values[k] for k in (f"input_double_register_{i}" for i in range(48)) if k in values]
+            self.commands.append({"cmd": int(cmd), "doubles": doubles, "connection": conn_id, "t": time.monotonic()})
+            if cmd == CMD_SERVOJ:
+                self.state["actual_q"] = doubles[:6]
+                self.state["target_q"] = doubles[:6]
+                self._servos += 1
+                drop = self.drop_after_servo is not None and self._servos >= self.drop_after_servo
+            elif cmd == CMD_STOP_SCRIPT:
+                self.state["robot_status_bits"] = 1
+                self.state["runtime_state"] = RUNTIME_STOPPED
+                return
+            if cmd not in CONTINUOUS_COMMANDS:
+                self.state["output_int_register_0"] = SCRIPT_DONE_WITH_CMD
+        if drop:
+            self.drop_after_servo = None
+            threading.Thread(target=self.drop, daemon=True).start()
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Run an RtdeServer; print ``listening HOST PORT`` and obey stdin lines:
-    ``set NAME v1,v2,...`` (or one number), ``stall``, ``resume``, ``drop``, ``quit``."""
+    """Run an RtdeServer (``--control``: a UrControllerServer); print ``listening HOST PORT`` and
+    obey stdin lines: ``set NAME v1,v2,...`` (or one number), ``stall``, ``resume``, ``drop``,
+    ``drop_after_servo N``, ``dump`` (prints a JSON line), ``quit``. Answers ``ok CMD``."""
     p = argparse.ArgumentParser(prog="python -m fitngp.drivers.rtde_wire", description=main.__doc__)
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=30004)
+    p.add_argument("--control", action="store_true",
+                   help="also play ur_rtde's control side (dashboard, script ports, command handshake)")
     args = p.parse_args(argv)
-    server = RtdeServer(args.host, args.port).start()
+    server = (UrControllerServer(args.host) if args.control else RtdeServer(args.host, args.port)).start()
     print("listening", *server.address[:2], flush=True)
     try:
         for line in sys.stdin:
@@ -346,6 +545,14 @@ def main(argv: list[str] | None = None) -> int:
                 server.stalled = False
             elif cmd == "drop":
                 server.drop()
+            elif cmd == "drop_after_servo" and isinstance(server, UrControllerServer):
+                server.drop_after(int(rest[0]))
+            elif cmd == "dump":  # one JSON line: the state and what the server received
+                with server.lock:
+                    print(json.dumps({"state": server.state, "commands": getattr(server, "commands", []),
+                                      "dashboard": getattr(server, "dashboard", []),
+                                      "scripts": getattr(server, "scripts", 0),
+                                      "script_ports": getattr(server, "script_ports", [])}), flush=True)
             elif cmd == "quit":
                 break
             print("ok", cmd, flush=True)

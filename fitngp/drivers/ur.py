@@ -20,14 +20,15 @@ arm is within ``goal_tolerance_rad`` and ends with ``servoStop()``. Why:
   sendCommand(cmd);`` in rtde_control_interface.cpp). Replaying one servoJ setpoint moves the arm
   at most one step along the checked path; replaying a moveJ would run a whole move behind the
   cell's back. :class:`NoReplayControl` additionally makes sure nothing more is sent after a
-  drop (see there).
+  drop (see there); tests/test_driver_ur_loopback.py shows both through real ur_rtde.
+* A following-error watchdog stops a move whose arm is not near any recent setpoint.
 
 Other facts this module relies on (HARDWARE.md): the constructors hold the GIL and never time
 out, so :func:`fitngp.drivers.rtde_wire.probe_rtde` walks the RTDE handshake with timeouts
 first; after a drop ``getActualQ()`` keeps returning the last values and after a stall only
 ``getTimestamp()`` freezes, so :class:`UrReceiver` keeps its own watchdog on the timestamp.
-Protective stops are never unlocked from software: :meth:`UrArm.recover` only works after the
-operator has cleared the stop on the pendant.
+Protective stops are never unlocked from software: a move (or :meth:`UrArm.recover`) only
+proceeds once the operator has cleared the stop on the pendant, then re-uploads the control script.
 
 Poses: ur_rtde reports ``[x, y, z, rx, ry, rz]`` (m, axis-angle); this module converts to 4×4
 ``base_T_tcp`` and nowhere else. The vendor packages are imported only in :func:`ur_rtde_sdk`.
@@ -63,7 +64,7 @@ from fitngp.geometry import from_rotvec_pose
 log = logging.getLogger(__name__)
 
 RTDE_PORT = 30004  # fixed in ur_rtde's Python constructors
-SCRIPT_PORT = 30002  # ur_rtde uploads its control script here
+SCRIPT_PORT = 30003  # ur_rtde's ScriptClient uploads its control script here (seen on loopback)
 ROBOT_MODE_RUNNING = 7
 ROBOT_MODES = {-1: "NO_CONTROLLER", 0: "DISCONNECTED", 1: "CONFIRM_SAFETY", 2: "BOOTING", 3: "POWER_OFF",
                4: "POWER_ON", 5: "IDLE", 6: "BACKDRIVE", 7: "RUNNING", 8: "UPDATING_FIRMWARE"}
@@ -376,8 +377,9 @@ class UrArm:
             except RuntimeError as e:
                 raise ArmFault(f"ur_rtde could not start its control script on {cfg.host}: {e}",
                                hint="is the robot in remote control mode (pendant, top right) and powered on?") from e
-            # a servoJ send normally takes < 1 ms; a reconnect inside it takes hundreds
-            self.control = NoReplayControl(self._ctrl, max_send_s=max(0.05, 10 * self.step_s))
+            # a servoJ send normally takes < 1 ms; a reconnect inside it re-uploads and restarts the
+            # control script (100s of ms on a controller): 10 steps is far from both
+            self.control = NoReplayControl(self._ctrl, max_send_s=max(0.02, 10 * self.step_s))
             step = float(_call("getStepTime", self._ctrl.getStepTime))
             if step > 0 and abs(step - self.step_s) > 1e-4:
                 raise ArmFault(f"the controller's step time is {step * 1000:g} ms but frequency_hz "
@@ -508,6 +510,9 @@ class UrArm:
         control = self.control
         if control is None or self._ctrl is None:
             raise ArmDisconnected("the arm is not connected", hint="connect first")
+        if control.lost:
+            raise ArmDisconnected(f"not moving: the connection was lost earlier ({control.lost})",
+                                  hint="reconnect the arm (resume) after checking the network")
         # a safety stop still held: refuse, nothing is sent. Software never unlocks it; once the
         # operator has cleared it on the pendant, the resumed move re-uploads the control script
         # (it stops with every safety stop) below.
@@ -559,6 +564,10 @@ class UrArm:
         ctrl = self._ctrl
         goal = setpoints[-1]
         settle_deadline: float | None = None
+        # following-error watchdog: servoJ tracks about one lookahead time behind; an arm that is
+        # not near any setpoint of the last two lookahead times is not following (speed slider,
+        # a paused or restarted program, a reconnect ur_rtde did by itself)
+        window = 2 * max(1, int(round(cfg.servo_lookahead_s / self.step_s))) + 5
         i = 0
         while True:
             t_cycle = ctrl.initPeriod()
@@ -571,8 +580,15 @@ class UrArm:
             except (ProtectiveStop, EmergencyStop) as e:
                 self._stopped_by_safety = str(e)
                 raise
-            receiver.check_fresh()
-            target = setpoints[min(i, len(setpoints) - 1)]
+            k = min(i, len(setpoints) - 1)
+            q_now = receiver.joint_state().q  # also the staleness check
+            error = float(np.abs(setpoints[max(0, k - window):k + 1] - q_now).max(axis=1).min())
+            if error > cfg.following_error_rad:
+                raise ArmFault(f"the arm is not following the plan: {error:.3f} rad from every setpoint of the "
+                               f"last {window * self.step_s:.2f} s (limit {cfg.following_error_rad:g})",
+                               hint="check the speed slider on the pendant (100 %), the payload and the network, "
+                                    "then resume")
+            target = setpoints[k]
             if not control.servo(target.tolist(), self.step_s, cfg.servo_lookahead_s, cfg.servo_gain):
                 self._raise_refused(receiver)
             if i >= len(setpoints) - 1:  # holding the goal: done when the arm is there and still

@@ -45,6 +45,7 @@ class FakeController:
         self.accept_set_tcp = True
         self.drop_on_send: int | None = None  # the n-th servoJ hits a socket error (then ur_rtde replays it)
         self.reconnect_s = 0.3
+        self.following = True  # False: the arm ignores setpoints (speed slider at 0, program paused)
         self.on_servo = None  # callback(count) after each servoJ reaches the controller
         self.servo_count = 0
         self.log: list[tuple[str, tuple]] = []
@@ -171,9 +172,10 @@ class FakeRTDEControlInterface:
         ok = self._send("servoJ", list(q), speed, acceleration, time_, lookahead_time, gain)
         if ok:
             with self.c.lock:
-                new = np.asarray(q, float)
-                self.c.qd = (new - self.c.q) / max(time_, 1e-9)
-                self.c.q = new
+                if self.c.following:
+                    new = np.asarray(q, float)
+                    self.c.qd = (new - self.c.q) / max(time_, 1e-9)
+                    self.c.q = new
                 self.c.servo_count += 1
                 n = self.c.servo_count
             if self.c.on_servo is not None:
