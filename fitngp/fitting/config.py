@@ -23,9 +23,9 @@ class FieldConfig:
                                    gt=0.005, le=2)
     height: float = option(0.08, "height of the field's box above the table, m", gt=0.002, le=2)
     voxel_schedule: tuple[float, ...] = option(
-        (0.004, 0.002, 0.001), "coarse-to-fine density voxel sizes, m (first = start)")
+        (0.004, 0.002), "coarse-to-fine density voxel sizes of the global field, m (first = start)")
     schedule_at: tuple[float, ...] = option(
-        (0.0, 0.12, 0.35), "fraction of the budget at which each voxel size starts")
+        (0.0, 0.3), "fraction of the global field's budget at which each voxel size starts")
     colour_voxel_ratio: float = option(2.0, "colour grid voxel / density voxel", ge=1, le=8)
     colour_features: int = option(12, "features per colour voxel (decoded by a tiny view-dependent MLP)", ge=3)
     table_texel: float = option(0.0005, "texel of the table plane's 2D colour texture, m", gt=0)
@@ -36,10 +36,10 @@ class FieldConfig:
     lr_colour: float = option(0.05, "Adam learning rate of the colour grid and table texture", gt=0)
     lr_mlp: float = option(2e-3, "Adam learning rate of the colour MLP", gt=0)
     density_scale: float = option(2000.0, "sigma = density_scale * softplus(raw), 1/m", gt=0)
-    occupancy_every: int = option(32, "steps between occupancy-grid updates (empty-space pruning)", ge=1)
+    occupancy_every: int = option(16, "steps between occupancy-grid updates (empty-space pruning)", ge=1)
     occupancy_threshold: float = option(0.01, "a cell stays occupied while its opacity per step exceeds this",
                                         gt=0, lt=1)
-    warmup_steps: int = option(64, "steps before the first pruning and before pose refinement", ge=0)
+    warmup_steps: int = option(24, "steps before the first pruning and before pose refinement", ge=0)
     lambda_distortion: float = option(
         0.0, "weight of the distortion loss on the normalised ray span (0: it hurt with the table plane)", ge=0)
     lambda_sparsity: float = option(0.001, "weight of the mean opacity per ray of the objects (clears fog)", ge=0)
@@ -64,6 +64,8 @@ class FieldConfig:
     local_budget_fraction: float = option(0.45, "fraction of the budget spent on local fields", ge=0, lt=1)
     local_margin: float = option(0.006, "margin around each cluster for its local box, m", ge=0)
     max_local_fields: int = option(12, "at most this many local fields", ge=0)
+    max_local_box: float = option(0.09, "clusters whose local box would exceed this side, m, keep the global field",
+                                  gt=0)
 
 
 @dataclass(frozen=True)
@@ -94,6 +96,15 @@ class FitConfig:
                                                           "hypotheses kept at the end of each coarse stage")
     final_lr_scale: float = option(0.1, "fast fit: the last stage's learning rates anneal (cosine) to this "
                                         "fraction (1 = constant, as the paper)", gt=0, le=1)
+    model_gap: float = option(0.3, "fast fit: at the first pruning, a model whose best fitness on a proposal "
+                                   "trails the proposal's best by more than this is dropped there", gt=0)
+    polish_voxel_m: float = option(0.00025, "fast fit: the fittest hypotheses are polished on a bake this fine, "
+                                            "m (the 0.5 mm bake's smoothing moves a bolt's flat spin optimum "
+                                            "by ~2°)", gt=0, le=0.0005)
+    polish_iterations: int = option(40, "fast fit: polishing steps (0 = none)", ge=0)
+    polish_keep: int = option(6, "fast fit: hypotheses of each (proposal, model) group that are polished", ge=1)
+    polish_lr_scale: float = option(0.2, "fast fit: polishing learning rates as a fraction of lr_*", gt=0, le=1)
+    prune: bool = option(True, "fast fit: prune hypotheses (and hopeless models) after each coarse stage")
     keep_min: int = option(8, "never prune a group below this many hypotheses", ge=1)
     chunk_points: int = option(2_000_000, "point lookups per evaluation chunk (memory bound)", ge=10_000)
     min_fitness: float = option(0.3, "a cluster whose best fitness is below this is reported, not fitted",
@@ -107,8 +118,9 @@ class FitConfig:
     # detector-free proposals
     proposal_voxel_m: float = option(0.001, "voxel of the workspace density bake for proposals, m", gt=0)
     proposal_occupancy: float = option(0.5, "occupancy that counts as matter in the proposal bake", gt=0, lt=1)
-    table_mask_m: float = option(0.001, "samples below the table plane + this are ignored (the table is matter "
-                                        "there whatever the pose), m", ge=-1)
+    table_mask_m: float = option(-1.0, "for fields whose table is matter: surface points (with their normal "
+                                       "samples) below the table plane + this are ignored, m; negative: off "
+                                       "(fitngp fields model the table as a plane, not density)", ge=-1)
     table_clearance_m: float = option(0.0006, "matter this far above the table plane belongs to objects, m", ge=0)
     min_cluster_mm3: float = option(20.0, "clusters smaller than this are noise, mm^3", ge=0)
     search_half_xy_m: float = option(0.15, "half size of the proposal search box around the scan centre, m", gt=0)

@@ -19,16 +19,36 @@ from scipy import ndimage
 from fitngp.geometry import invert
 
 
+def _inside_columns(mesh: trimesh.Trimesh, axes: list[np.ndarray]) -> np.ndarray:
+    """Inside test of every grid node by ray parity, one ray per (x, y) column along +z.
+
+    nx·ny rays instead of nx·ny·nz point queries (6 000 instead of 1.1 M for a bolt at 0.2 mm).
+    """
+    gx, gy = np.meshgrid(axes[0], axes[1], indexing="ij")
+    z0 = float(mesh.bounds[0][2]) - 1.0
+    origins = np.stack([gx.ravel(), gy.ravel(), np.full(gx.size, z0)], axis=1)
+    dirs = np.tile([0.0, 0.0, 1.0], (len(origins), 1))
+    locs, ray_idx, _ = mesh.ray.intersects_location(origins, dirs, multiple_hits=True)
+    inside = np.zeros((gx.size, len(axes[2])), bool)
+    order = np.lexsort((locs[:, 2], ray_idx))
+    ray_idx, hz = ray_idx[order], locs[order, 2]
+    starts = np.searchsorted(ray_idx, np.arange(gx.size))
+    ends = np.searchsorted(ray_idx, np.arange(gx.size), side="right")
+    for r in np.nonzero(ends > starts)[0]:
+        z = hz[starts[r]:ends[r]]
+        inside[r] = (np.searchsorted(z, axes[2]) % 2) == 1
+    return inside.reshape(len(axes[0]), len(axes[1]), len(axes[2]))
+
+
 def mesh_sdf_grid(mesh: trimesh.Trimesh, voxel: float, margin: float) -> tuple[np.ndarray, np.ndarray]:
     """(sdf (nx, ny, nz) float32 metres, negative inside; origin (3,)) of a watertight mesh."""
     lo = mesh.bounds[0] - margin
     hi = mesh.bounds[1] + margin
     # an irrational offset keeps nodes off the (axis-aligned) faces, where parity is ambiguous
-    lo = lo - voxel * 0.3183
+    lo = lo - voxel * np.array([0.3183, 0.2718, 0.1414])
     shape = tuple(int(np.ceil((h - l) / voxel)) + 1 for l, h in zip(lo, hi))
     axes = [l + voxel * np.arange(n) for l, n in zip(lo, shape)]
-    P = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
-    inside = mesh.contains(P).reshape(shape)
+    inside = _inside_columns(mesh, axes)
     d_out = ndimage.distance_transform_edt(~inside) * voxel
     d_in = ndimage.distance_transform_edt(inside) * voxel
     sdf = np.where(inside, -(d_in - 0.5 * voxel), d_out - 0.5 * voxel)
@@ -70,13 +90,22 @@ class IdealDensity:
         pts = points.to(self._device, torch.float32)
         out = torch.full((len(pts),), 1.0, device=self._device)
         for sdf_t, R, t, origin in self.objects:
-            local = pts @ R.T + t
-            u = (local - origin) / self.voxel
             n = torch.tensor(sdf_t.shape, device=self._device, dtype=torch.float32)
-            inside = ((u >= 0) & (u <= n - 1)).all(-1)
-            if not inside.any():
+            # cheap sphere test first: most points of a scene are far from any one object
+            centre_obj = origin + 0.5 * (n - 1) * self.voxel
+            centre_base = (centre_obj - t) @ R
+            rad = 0.5 * float(torch.linalg.norm((n - 1) * self.voxel)) + 1e-6
+            near = ((pts - centre_base) ** 2).sum(-1) <= rad * rad
+            if not near.any():
                 continue
-            ui = u[inside]
+            near_idx = torch.nonzero(near).flatten()
+            local = pts[near_idx] @ R.T + t
+            u = (local - origin) / self.voxel
+            ok = ((u >= 0) & (u <= n - 1)).all(-1)
+            if not ok.any():
+                continue
+            inside = near_idx[ok]
+            ui = u[ok]
             i = torch.minimum(ui.floor().clamp_min(0), n - 2)
             f = ui - i
             il = i.long()

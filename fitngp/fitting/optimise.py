@@ -145,8 +145,20 @@ def _prune(f: torch.Tensor, group: torch.Tensor, frac: float, keep_min: int) -> 
     return torch.sort(torch.cat(keep)).values
 
 
+def _prune_models(f: torch.Tensor, rows: torch.Tensor, group: torch.Tensor, grid: torch.Tensor,
+                  gap: float) -> torch.Tensor:
+    """Drop the rows of groups whose best fitness trails their proposal's best by more than ``gap``."""
+    best_group = torch.full((int(group.max()) + 1,), -1e9, device=f.device).scatter_reduce(
+        0, group, f, reduce="amax")
+    best_grid = torch.full((int(grid.max()) + 1,), -1e9, device=f.device).scatter_reduce(
+        0, grid, f, reduce="amax")
+    ok = best_group[group[rows]] >= best_grid[grid[rows]] - gap
+    return rows[ok]
+
+
 def optimise_fast(grids: OccupancyGrids, samples: SampleSet, batch: Batch, cfg: FitConfig,
-                  progress: Progress | None = None, prune: bool = True) -> Optimised:
+                  progress: Progress | None = None, prune: bool = True, prune_models: bool = True,
+                  ) -> Optimised:
     """Adam with analytic gradients, coarse-to-fine points and pruning (see the module doc)."""
     t0 = time.perf_counter()
     R, t = batch.R.clone(), batch.t.clone()
@@ -190,6 +202,8 @@ def optimise_fast(grids: OccupancyGrids, samples: SampleSet, batch: Batch, cfg: 
         if keep is not None and prune and it < cfg.iterations:
             f, _, _ = _evaluate(grids, samples, R, t, model, grid, n, cfg.chunk_points, grad=False)
             rows = _prune(f, group, keep, cfg.keep_min)
+            if not pruned_at and prune_models:
+                rows = _prune_models(f, rows, group, grid, cfg.model_gap)
             R, t, model, grid, group, ids = R[rows], t[rows], model[rows], grid[rows], group[rows], ids[rows]
             m_w, v_w, m_t, v_t = m_w[rows], v_w[rows], m_t[rows], v_t[rows]
             pruned_at.append((it, ids.cpu().numpy()))
@@ -242,7 +256,7 @@ def optimise(grids: OccupancyGrids, samples: SampleSet, batch: Batch, cfg: FitCo
              progress: Progress | None = None) -> Optimised:
     """The configured optimiser (fast unless ``cfg.fast`` is False)."""
     if cfg.fast:
-        return optimise_fast(grids, samples, batch, cfg, progress)
+        return optimise_fast(grids, samples, batch, cfg, progress, prune=cfg.prune, prune_models=cfg.prune)
     return optimise_plain(grids, samples, batch, cfg, progress)
 
 
@@ -250,8 +264,9 @@ def optimise(grids: OccupancyGrids, samples: SampleSet, batch: Batch, cfg: FitCo
 # the pipeline's entry point
 
 
-def plausible_models(models: list, proposal: object, factor: float = 1.5, slack: float = 0.003) -> list[int]:
-    """Indices of the models that can fit a proposal: no model much bigger than its cluster."""
+def plausible_models(models: list, proposal: object, factor: float = 1.15, slack: float = 0.004) -> list[int]:
+    """Indices of the models that can fit a proposal: no model much bigger than its cluster
+    (the cluster's diagonal; slack for the occupancy threshold eating thin edges)."""
     ext = np.asarray(getattr(proposal, "extent", np.zeros(3)), float)
     if not np.any(ext > 0):
         return list(range(len(models)))
@@ -300,7 +315,7 @@ def fit_objects(density_field, catalogue, proposals: list, config: FitConfig | N
     extents = np.stack([np.asarray(getattr(p, "extent", np.zeros(3)), float) for p in proposals])
     if progress:
         progress("bake", 0.0)
-    floor = None if table_z is None else table_z + cfg.table_mask_m
+    floor = None if table_z is None or cfg.table_mask_m < 0 else table_z + cfg.table_mask_m
     # one box per proposal: its cluster plus the normal band and some slack (a cube of the
     # largest model where the proposal has no extent); 4x less memory than a common cube, and
     # the random gathers stay in cache
@@ -322,6 +337,10 @@ def fit_objects(density_field, catalogue, proposals: list, config: FitConfig | N
             group += 1
     batch = Batch(torch.cat(Rs), torch.cat(ts).contiguous(), torch.cat(ms), torch.cat(gs), torch.cat(grs))
     res = optimise(grids, samples, batch, cfg, progress)
+    report["bake_mb"] = round(grids.nbytes / 2**20, 1)
+    del grids
+    if cfg.fast and cfg.polish_iterations > 0 and cfg.polish_voxel_m < cfg.voxel_m:
+        res = _polish(density_field, res, batch, lo, hi, samples, cfg, dev, floor)
     m_idx = batch.model.cpu().numpy()[res.ids]
     p_idx = batch.grid.cpu().numpy()[res.ids]
     cands = [Candidate(int(m_idx[k]), make_pose(res.R[k], res.t[k]), float(res.fitness[k]), int(p_idx[k]),
@@ -333,7 +352,6 @@ def fit_objects(density_field, catalogue, proposals: list, config: FitConfig | N
     report["hypotheses"] = len(batch)
     report["groups"] = group
     report["point_lookups"] = res.point_lookups
-    report["bake_mb"] = round(grids.nbytes / 2**20, 1)
     report["unexplained"] = [{"proposal": c.proposal, "centre_m": [float(v) for v in centres[c.proposal]],
                               "best_model": models[c.model_index].name, "best_fitness": round(c.fitness, 4)}
                              for c in unexplained]
@@ -342,6 +360,46 @@ def fit_objects(density_field, catalogue, proposals: list, config: FitConfig | N
     if progress:
         progress("fit", 1.0)
     return results
+
+
+def _polish(density_field, res: Optimised, batch: Batch, lo: np.ndarray, hi: np.ndarray, samples: SampleSet,
+            cfg: FitConfig, dev: torch.device, floor: float | None) -> Optimised:
+    """The fittest ``polish_keep`` hypotheses of every group, refined on a finer bake of their
+    proposal's box (one proposal at a time, so the fine bake's memory stays one box's)."""
+    from dataclasses import replace
+
+    from fitngp.fitting.bake import bake_occupancy_boxes
+    from fitngp.fitting.fitness import beta_length
+
+    t0 = time.perf_counter()
+    pcfg = replace(cfg, iterations=cfg.polish_iterations, stage_iterations=(), coarse_points=(),
+                   keep_fraction=(), lr_rotation=cfg.lr_rotation * cfg.polish_lr_scale,
+                   lr_translation=cfg.lr_translation * cfg.polish_lr_scale, prune=False)
+    groups = batch.group.cpu().numpy()[res.ids]
+    grids_of = batch.grid.cpu().numpy()[res.ids]
+    R_out, t_out, f_out, id_out = [], [], [], []
+    lookups = res.point_lookups
+    for p in np.unique(grids_of):
+        rows = []
+        for g in np.unique(groups[grids_of == p]):
+            r = np.nonzero(groups == g)[0]
+            rows.extend(r[np.argsort(-res.fitness[r])[:cfg.polish_keep]].tolist())
+        rows_a = np.asarray(rows)
+        fine = bake_occupancy_boxes(density_field, lo[p:p + 1], hi[p:p + 1], cfg.polish_voxel_m, beta_length(cfg),
+                                    device=dev, floor_z=floor)
+        ids = torch.as_tensor(res.ids[rows_a], device=dev)
+        sub = Batch(torch.as_tensor(res.R[rows_a], dtype=torch.float32, device=dev),
+                    torch.as_tensor(res.t[rows_a], dtype=torch.float32, device=dev),
+                    batch.model[ids], torch.zeros(len(rows_a), dtype=torch.int64, device=dev), batch.group[ids])
+        out = optimise_fast(fine, samples, sub, pcfg, prune=False, prune_models=False)
+        R_out.append(out.R)
+        t_out.append(out.t)
+        f_out.append(out.fitness)
+        id_out.append(res.ids[rows_a])
+        lookups += out.point_lookups
+        del fine
+    return Optimised(np.concatenate(R_out), np.concatenate(t_out), np.concatenate(f_out), np.concatenate(id_out),
+                     res.seconds + time.perf_counter() - t0, lookups, res.pruned_at)
 
 
 def make_pose(R: np.ndarray, t: np.ndarray) -> np.ndarray:

@@ -162,15 +162,20 @@ def propose_from_view(depth: np.ndarray, masks: list[np.ndarray], intrinsics: In
 
 
 def render_depth(field_: object, base_T_cam: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
-    """A depth map (H, W) z-depth in m from the field for a camera, through the field's renderer.
+    """A depth map (H, W), z-depth in m (inf: no surface), rendered from the field for a camera.
 
-    Accepts fields with ``render_depth(base_T_cam, intrinsics)`` or ``depth(base_T_cam, intrinsics)``.
+    Uses the field's ``render(base_T_cam, intrinsics)`` (a dict with ``"depth"``, as
+    :class:`fitngp.fitting.field.Field` returns) or ``render_depth(base_T_cam, intrinsics)``.
     """
-    for name in ("render_depth", "depth"):
-        fn = getattr(field_, name, None)
-        if callable(fn):
-            d = fn(base_T_cam, intrinsics)
-            if isinstance(d, torch.Tensor):
-                d = d.detach().cpu().numpy()
-            return np.asarray(d, dtype=np.float32)
-    raise TypeError(f"{type(field_).__name__} cannot render depth (no render_depth method)")
+    fn = getattr(field_, "render_depth", None)
+    if callable(fn):
+        d = fn(base_T_cam, intrinsics)
+    else:
+        fn = getattr(field_, "render", None)
+        if not callable(fn):
+            raise TypeError(f"{type(field_).__name__} cannot render depth (no render or render_depth method)")
+        d = fn(base_T_cam, intrinsics)
+        d = d["depth"] if isinstance(d, dict) else d
+    if isinstance(d, torch.Tensor):
+        d = d.detach().cpu().numpy()
+    return np.asarray(d, dtype=np.float32)

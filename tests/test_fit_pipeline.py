@@ -1,0 +1,155 @@
+"""The fit end to end on a small table: the paper's view proposals, results files, overlays, the CLI."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+from fitngp.dataset import DatasetWriter
+from fitngp.drivers.base import Intrinsics
+from fitngp.fitting.catalogue import load_catalogue
+from fitngp.fitting.config import FitConfig
+from fitngp.fitting.ideal import IdealDensity
+from fitngp.fitting.optimise import fit_objects
+from fitngp.fitting.overlay import silhouette_mask
+from fitngp.fitting.proposals import MaskFileSegmenter, propose_from_view
+from fitngp.fitting.results import write_bop_csv, write_poses_json
+from fitngp.geometry import invert, look_at, make_T
+
+torch.set_num_threads(1)  # see test_fit_core.py
+ROOT = Path(__file__).resolve().parents[1]
+K = Intrinsics(300.0, 300.0, 159.5, 119.5, 320, 240, (0.02, -0.01, 0.0, 0.0, 0.0))
+
+
+@pytest.fixture(scope="module")
+def table():
+    """Two nuts and a bolt on the table at z = 0, a top-down camera, truth depth and instance masks."""
+    cat = load_catalogue(ROOT / "config" / "objects" / "m8.yaml")
+    nut, bolt = cat.models[0], cat.models[1]
+    flat = Rotation.from_euler("x", 90, degrees=True).as_matrix()  # a bolt lies on its side
+    objs = [(nut, make_T(Rotation.from_euler("z", 17, degrees=True).as_matrix(), [0.43, 0.01, 0.0034])),
+            (nut, make_T(Rotation.from_euler("xz", [180, 41], degrees=True).as_matrix(), [0.465, -0.012, 0.0034])),
+            (bolt, make_T(Rotation.from_euler("z", 25, degrees=True).as_matrix() @ flat,
+                          [0.445, -0.03, 0.0072]))]
+    cam = look_at(np.array([0.45, 0.0, 0.16]), np.array([0.45, 0.0, 0.0]), (1.0, 0.0, 0.0))
+    world = [m.mesh.copy().apply_transform(T) for m, T in objs]
+    depth = np.full((K.height, K.width), np.inf, np.float32)
+    labels = np.zeros((K.height, K.width), np.uint16)
+    import cv2
+
+    v, u = np.mgrid[0:K.height, 0:K.width]
+    pix = np.stack([u.ravel(), v.ravel()], 1).astype(np.float64)[:, None, :]
+    xy = cv2.undistortPoints(pix, K.K, np.asarray(K.dist)).reshape(-1, 2)
+    dirs_c = np.concatenate([xy, np.ones((len(xy), 1))], 1)
+    dirs = dirs_c @ cam[:3, :3].T
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    for k, wm in enumerate(world):
+        loc, ray, _ = wm.ray.intersects_location(np.tile(cam[:3, 3], (len(dirs), 1)), dirs, multiple_hits=False)
+        z = (loc - cam[:3, 3]) @ cam[:3, 2]
+        d = depth.reshape(-1)
+        closer = z < d[ray]
+        d[ray[closer]] = z[closer]
+        labels.reshape(-1)[ray[closer]] = k + 1
+    ideal = IdealDensity([m.mesh for m, _ in objs], [T for _, T in objs])
+    return cat, objs, cam, depth, labels, ideal
+
+
+def test_view_proposals_and_fit(table, tmp_path):
+    cat, objs, cam, depth, labels, ideal = table
+    import cv2
+
+    cv2.imwrite(str(tmp_path / "mask.png"), labels)
+    masks = MaskFileSegmenter(tmp_path / "mask.png").segment(np.zeros((K.height, K.width, 3), np.uint8))
+    props = propose_from_view(depth, masks, K, cam)
+    assert len(props) == 3
+    for p, (_, T) in zip(props, objs):
+        # the centre of the visible (top) surface: right in x, y; above the centre in z
+        assert np.linalg.norm(p.centre[:2] - T[:2, 3]) < 0.003
+        assert 0 < p.centre[2] - T[2, 3] < 0.0075
+    results = fit_objects(ideal, cat, props, FitConfig())
+    assert sorted(r.model for r in results) == ["m8_nut", "m8_nut", "m8x25_hex_bolt"]
+    for m, T in objs:
+        r = min(results, key=lambda r: np.linalg.norm(r.base_T_obj[:3, 3] - T[:3, 3]))
+        assert r.model == m.name
+        assert np.linalg.norm(r.base_T_obj[:3, 3] - T[:3, 3]) < 3e-4
+        assert m.symmetry.rotation_error_deg(r.base_T_obj[:3, :3], T[:3, :3]) < 1.5
+
+    # poses.json exactly as docs/DESIGN.md, BOP CSV in the camera frame
+    write_poses_json(tmp_path / "poses.json", results)
+    doc = json.loads((tmp_path / "poses.json").read_text())
+    assert doc["frame"] == "base" and doc["units"] == "m"
+    o = doc["objects"][0]
+    assert set(o) == {"name", "model", "base_T_obj", "position_m", "quaternion_xyzw", "fitness", "margin",
+                      "symmetry"}
+    T = np.asarray(o["base_T_obj"])
+    from fitngp.geometry import from_xyz_quat
+
+    assert np.allclose(from_xyz_quat([*o["position_m"], *o["quaternion_xyzw"]]), T, atol=1e-6)
+    assert o["symmetry"] in ("dihedral:6", "cyclic:6")
+    write_bop_csv(tmp_path / "bop.csv", results, cam, scene_id=1, im_id=0)
+    lines = (tmp_path / "bop.csv").read_text().splitlines()
+    assert lines[0] == "scene_id,im_id,obj_id,score,R,t,time" and len(lines) == 4
+    f = lines[1].split(",")
+    R = np.array(f[4].split(), float).reshape(3, 3)
+    t = np.array(f[5].split(), float) / 1000
+    r0 = results[0]
+    assert np.allclose(make_T(R, t), invert(cam) @ r0.canonical_T, atol=1e-5)
+
+
+def test_overlay_covers_the_objects(table):
+    _, objs, cam, _, labels, _ = table
+    for k, (m, T) in enumerate(objs):
+        sil = silhouette_mask(np.asarray(m.mesh.vertices), np.asarray(m.mesh.faces), T, cam, K)
+        truth = labels == k + 1
+        # the other objects may hide a little of it; the silhouette is the unoccluded shape
+        inter = (sil & truth).sum()
+        assert inter / truth.sum() > 0.97 and inter / sil.sum() > 0.85
+
+
+def test_cli_fit_writes_results_and_prints_errors(table, tmp_path, monkeypatch, capsys):
+    cat, objs, cam, _, labels, ideal = table
+    from fitngp.fitting import fit_commands
+
+    ds = tmp_path / "scan"
+    w = DatasetWriter(ds, K)
+    for i, eye in enumerate([[0.45, 0.0, 0.16], [0.55, 0.05, 0.14], [0.35, -0.05, 0.14]]):
+        c = look_at(np.array(eye), np.array([0.45, 0.0, 0.0]), (1.0, 0.0, 0.0))
+        w.add(np.full((K.height, K.width, 3), 90, np.uint8), c, i)
+    truth = {"scene": "t", "table_z": 0.0, "objects": [
+        {"name": f"o{k}", "model": m.name, "base_T_obj": T.tolist(), "symmetry": m.symmetry.name}
+        for k, (m, T) in enumerate(objs)]}
+    (ds / "truth.json").write_text(json.dumps(truth))
+    cfg = tmp_path / "cell.yaml"
+    cfg.write_text("extends: " + str(ROOT / "config" / "sim.yaml") + "\nfit:\n  search_half_xy_m: 0.06\n"
+                   "  search_height_m: 0.03\n  overlay_views: 2\n")
+    monkeypatch.setattr(fit_commands, "_field", lambda args, cfg, dataset, out: ideal)
+    from fitngp.cli import main
+
+    out = tmp_path / "out"
+    rc = main(["fit", str(ds), "--config", str(cfg), "--objects", str(ROOT / "config" / "objects" / "m8.yaml"),
+               "--out", str(out), "--field", "unused", "--truth", str(ds / "truth.json")])
+    assert rc == 0
+    printed = capsys.readouterr().out
+    assert "truth: 3/3 found, 0 wrong model, 0 phantoms" in printed
+    doc = json.loads((out / "poses.json").read_text())
+    assert len(doc["objects"]) == 3
+    for o in doc["objects"]:
+        assert o["error"]["translation_mm"] < 0.3 and o["error"]["rotation_deg"] < 1.5, (o, printed)
+    assert (out / "poses_bop.csv").is_file() and len(list(out.glob("overlay_*.png"))) >= 2
+    from fitngp.io import read_image
+
+    img = read_image(sorted(out.glob("overlay_*.png"))[0])
+    magenta = (img[..., 0] > 150) & (img[..., 1] < 100) & (img[..., 2] > 150)
+    assert magenta.sum() > 500
+    # a bad catalogue: one clear message, exit code 2
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("objects:\n  - name: nut\n    mesh: nowhere.ply\n    units: mm\n    symmetry: dihedral:6\n")
+    rc = main(["fit", str(ds), "--config", str(cfg), "--objects", str(bad), "--out", str(out), "--field", "x"])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "bad.yaml:3: objects[0: nut].mesh:" in err and "no such mesh" in err
