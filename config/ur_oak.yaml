@@ -18,6 +18,8 @@ arm:
   payload_cog: [0.0, 0.0, 0.03] # EDIT: from the flange, m
   servo_lookahead_s: 0.1
   servo_gain: 300
+  following_error_rad: 0.05     # a move stops when the arm is not following its setpoints
+  isolate_process: true         # ur_rtde in a child process: it cannot freeze or crash the app
 camera:
   driver: oak
   device_id: ""                 # EDIT: the MXID (or IP) to pin one camera; empty takes the first found

@@ -18,8 +18,10 @@ def test_builds_each_real_driver_unconnected():
     from fitngp.drivers.oak import OakCamera
     from fitngp.drivers.robotiq import RobotiqGripper
     from fitngp.drivers.ur import UrArm
+    from fitngp.drivers.ur_process import UrArmProcess
 
-    arm = make_arm(ArmConfig(driver="ur", host="10.0.0.5"))
+    assert isinstance(make_arm(ArmConfig(driver="ur")), UrArmProcess)  # the default: ur_rtde in a child
+    arm = make_arm(ArmConfig(driver="ur", host="10.0.0.5", isolate_process=False))
     cam = make_camera(CameraConfig(driver="oak"))
     grip = make_gripper(GripperConfig(driver="robotiq", port="/dev/ttyUSB3"))
     assert isinstance(arm, UrArm) and arm.cfg.host == "10.0.0.5" and not arm.is_connected
@@ -57,10 +59,11 @@ def test_the_real_cell_config_builds_real_drivers_through_the_cell():
     from fitngp.config import load_config
     from fitngp.drivers.oak import OakCamera
     from fitngp.drivers.robotiq import RobotiqGripper
-    from fitngp.drivers.ur import UrArm
 
     config = load_config(Path(__file__).resolve().parents[1] / "config" / "ur_oak.yaml")
     arm, camera, gripper = build_drivers(config)
-    assert isinstance(arm, UrArm) and isinstance(camera, OakCamera) and isinstance(gripper, RobotiqGripper)
+    from fitngp.drivers.ur_process import UrArmProcess
+
+    assert isinstance(arm, UrArmProcess) and isinstance(camera, OakCamera) and isinstance(gripper, RobotiqGripper)
     assert arm.cfg.frequency_hz == 500 and camera.cfg.resize_mode == "crop" and gripper.cfg.slave_id == 9
     assert not (arm.is_connected or camera.is_connected or gripper.is_connected)

@@ -54,6 +54,9 @@ class ArmConfig:
     following_error_rad: float = option(
         0.05, "during a move the arm must stay this close to a setpoint of the last 2 lookahead times, rad",
         gt=0, le=0.5)
+    isolate_process: bool = option(
+        True, "run ur_rtde in a child process: its constructors hold the GIL and it can crash on a dropped "
+              "connection; neither may freeze or kill the app (ur driver)")
 
     def check(self) -> None:
         for i, (lo, hi) in enumerate(zip(self.joint_lower, self.joint_upper)):

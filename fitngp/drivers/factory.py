@@ -16,8 +16,13 @@ from fitngp.errors import InputError
 
 
 def make_arm(cfg: ArmConfig) -> Any:
-    """A real ``Arm`` for ``cfg.driver`` ('ur'), unconnected. Raises InputError for 'sim'."""
+    """A real ``Arm`` for ``cfg.driver`` ('ur'), unconnected: ``UrArmProcess`` (ur_rtde in a child
+    process) or, with ``isolate_process: false``, ``UrArm`` in this process. Raises InputError for 'sim'."""
     if cfg.driver == "ur":
+        if cfg.isolate_process:  # ur_rtde in a child process (fitngp/drivers/ur_process.py)
+            from fitngp.drivers.ur_process import UrArmProcess
+
+            return UrArmProcess(cfg)
         from fitngp.drivers.ur import UrArm
 
         return UrArm(cfg)

@@ -285,3 +285,16 @@ def fake_probe(version=(5, 12, 0, 0)):
             raise ArmDisconnected(f"no fake controller at {host}")
         return FAKES[host].version
     return probe
+
+
+def fake_sdk_autocreate():
+    """For a child process (fitngp.drivers.ur_process): a fake controller per host, made on first use."""
+    from fitngp.drivers.ur import UrSdk
+
+    def ensure(host: str) -> str:
+        FAKES.setdefault(host, FakeController())
+        return host
+
+    return UrSdk(receive=lambda host, f, v: FakeRTDEReceiveInterface(ensure(host), f, v),
+                 control=lambda host, f: FakeRTDEControlInterface(ensure(host), f),
+                 dashboard=lambda host, port: FakeDashboardClient(ensure(host), port))

@@ -1,10 +1,10 @@
 """The ``Arm`` contract: what every arm driver does, whatever is behind it.
 
 Runs against the simulated arm (SimWorld + SimArm, in real time) always, against the UR driver
-over its ur_rtde-signature fake always, and against a real UR when ``FITNGP_UR_HOST`` names its
-controller (skipped otherwise, with the reason shown). On hardware the tests MOVE the arm: small
-minimum-jerk moves of the last wrist joint (≤ 0.3 rad) within the configured limits — clear the
-cell first.
+over its ur_rtde-signature fake always (in this process and in its child process), and against a
+real UR when ``FITNGP_UR_HOST`` names its controller (skipped otherwise, with the reason shown).
+On hardware the tests MOVE the arm: small minimum-jerk moves of the last wrist joint (≤ 0.3 rad)
+within the configured limits — clear the cell first.
 """
 
 from __future__ import annotations
@@ -43,15 +43,27 @@ def _ur_fake_arm():
     return UrArm(cfg, sdk=fake_sdk(), probe=fake_probe()), lambda: FAKES.pop(cfg.host, None)
 
 
-def _ur_hardware_arm():
-    from fitngp.drivers.ur import UrArm
+def _ur_process_fake_arm():
+    from pathlib import Path
 
-    return UrArm(ArmConfig(driver="ur", host=UR_HOST)), lambda: None
+    from fitngp.drivers.ur_process import UrArmProcess
+
+    tests = str(Path(__file__).resolve().parents[1])
+    cfg = ArmConfig(driver="ur", host=f"contract-ur-process-{next(_ids)}")
+    return UrArmProcess(cfg, sdk_path="contract.fake_ur_rtde:fake_sdk_autocreate", use_probe=False,
+                        extra_sys_path=[tests]), lambda: None
+
+
+def _ur_hardware_arm():
+    from fitngp.drivers.factory import make_arm
+
+    return make_arm(ArmConfig(driver="ur", host=UR_HOST)), lambda: None  # what the cell builds
 
 
 @pytest.fixture(params=[
     pytest.param(_sim_arm, id="sim"),
     pytest.param(_ur_fake_arm, id="ur-fake"),
+    pytest.param(_ur_process_fake_arm, id="ur-process-fake"),
     pytest.param(_ur_hardware_arm, id="ur-hardware", marks=[
         pytest.mark.hardware,
         pytest.mark.skipif(not UR_HOST, reason="set FITNGP_UR_HOST=<controller address> to run on a real UR")]),
