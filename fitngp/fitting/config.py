@@ -56,6 +56,10 @@ class FieldConfig:
     pose_stop: float = option(0.85, "fraction of the budget after which poses are frozen", gt=0, le=1)
     max_pose_translation: float = option(0.010, "clamp of each frame's translation correction, m", gt=0)
     max_pose_rotation_deg: float = option(2.0, "clamp of each frame's rotation correction, deg", gt=0)
+    per_frame_lr_scale: float = option(1.0, "per-frame corrections' learning rate / the shared one's (0: shared only)",
+                                       ge=0)
+    lambda_pose_prior: float = option(0.0, "weight of a Gaussian prior on the corrections (sigma = clamp / 3)",
+                                      ge=0)
     rollback_psnr_drop: float = option(0.5, "roll back pose refinement when held-out PSNR drops this much, dB",
                                        gt=0)
     # --- local fields around proposals

@@ -84,6 +84,7 @@ class FieldModel(nn.Module):
         self.table = TablePyramid(bmin[:2], bmax[:2], table_texel, device=device)
         self.mlp = nn.Sequential(nn.Linear(colour_features + 9, 32), nn.ReLU(inplace=True), nn.Linear(32, 3)).to(device)
         self.register_buffer("occupancy", torch.ones(self._cells(), dtype=torch.bool, device=device))
+        self.occ_top = float(bmax[2])
 
     # ------------------------------------------------------------------------------------------
     @property
@@ -111,6 +112,7 @@ class FieldModel(nn.Module):
         self.colour = self.colour.resampled(voxel * self.colour_voxel_ratio)
         self.voxel = float(voxel)
         self.occupancy = torch.ones(self._cells(), dtype=torch.bool, device=self.device)
+        self.occ_top = float(self.box_max[2])
 
     def sigma(self, points: torch.Tensor) -> torch.Tensor:
         """(N, 3) → (N,) σ, 1/m."""
@@ -143,7 +145,16 @@ class FieldModel(nn.Module):
         if dilate:
             occ = F.max_pool3d(occ.float(), kernel_size=3, stride=1, padding=1) > 0
         self.occupancy = occ[0, 0]
+        self._update_top()
         return float(self.occupancy.float().mean())
+
+    def _update_top(self) -> None:
+        """Height of the highest occupied cell: rays start marching there (objects are low and
+        the box is tall, so this removes most of the empty candidates before any lookup)."""
+        zs = self.occupancy.any(1).any(0).nonzero()
+        Z = self.occupancy.shape[2]
+        top = int(zs.max()) + 1 if zs.numel() else 0
+        self.occ_top = float(self.box_min[2] + (self.box_max[2] - self.box_min[2]) * top / Z)
 
     def grid_state(self) -> dict:
         """Everything needed to rebuild this model (shapes included)."""
@@ -159,6 +170,7 @@ class FieldModel(nn.Module):
             self.voxel = voxel
             self.occupancy = torch.ones(self._cells(), dtype=torch.bool, device=dev)
         self.load_state_dict({k: v.to(self.device) for k, v in st["state"].items()})
+        self._update_top()
 
     # ------------------------------------------------------------------------------------------
     # rays
@@ -178,6 +190,9 @@ class FieldModel(nn.Module):
         t1 = torch.minimum(tmax, t_plane)
         on_table = t_plane <= tmax + 1e-7
         valid = t1 > tmin
+        # skip the empty slab above the highest occupied cell (rays from above only)
+        t_top = torch.where(d[:, 2] < -1e-6, (self.occ_top - o[:, 2]) * inv[:, 2], torch.zeros_like(tmin))
+        tmin = torch.maximum(tmin, torch.minimum(t_top, t1))
         return tmin, t1, valid, on_table & valid
 
     def sample(self, o: torch.Tensor, d: torch.Tensor, t0: torch.Tensor, t1: torch.Tensor, valid: torch.Tensor,

@@ -1,8 +1,13 @@
-"""Per-frame SE(3) corrections of the camera poses, with a clamp to a plausible kinematic error.
+"""SE(3) corrections of the camera poses, with a clamp to a plausible kinematic error.
 
-``base_T_cam_refined = base_T_cam · [R(φ) ρ; 0 1]``: the correction acts in the camera frame,
-``ρ`` in metres, ``φ`` a rotation vector in radians. Its size is reported as the shift of the
-camera centre (|ρ|, mm) and the rotation angle (|φ|, deg).
+``base_T_cam_refined = base_T_cam · C_shared · C_i`` with ``C = [R(φ) ρ; 0 1]`` acting in the
+camera frame, ``ρ`` in metres, ``φ`` a rotation vector in radians. ``C_shared`` is one
+correction common to all frames: an eye-in-hand camera's hand-eye error is exactly such a
+constant right factor (``base_T_tcp · tcp_T_cam_true = base_T_cam_nominal · E``), and unlike a
+common shift of all cameras in the base frame it is observable, because the cameras point in
+different directions. ``C_i`` takes the rest (joint offsets, encoder noise). Each frame's
+correction is reported as the shift of the camera centre (mm) and the rotation angle (deg) of
+``C_shared · C_i``.
 """
 
 from __future__ import annotations
@@ -39,25 +44,52 @@ class PoseCorrections(nn.Module):
         n = T.shape[0]
         self.rho = nn.Parameter(torch.zeros(n, 3, device=device))
         self.phi = nn.Parameter(torch.zeros(n, 3, device=device))
+        self.rho_shared = nn.Parameter(torch.zeros(1, 3, device=device))
+        self.phi_shared = nn.Parameter(torch.zeros(1, 3, device=device))
+
+    def combined(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(N, 3, 3) rotation and (N, 3) translation of ``C_shared · C_i`` (camera frame)."""
+        Rs = rotvec_to_matrix(self.phi_shared)
+        Ri = rotvec_to_matrix(self.phi)
+        R = Rs @ Ri
+        t = self.rho_shared + (Rs @ self.rho[:, :, None])[:, :, 0]
+        return R, t
 
     def rotation_translation(self) -> tuple[torch.Tensor, torch.Tensor]:
         """Refined (N, 3, 3) rotations and (N, 3) camera centres."""
         R0 = self.nominal[:, :3, :3]
         t0 = self.nominal[:, :3, 3]
-        R = R0 @ rotvec_to_matrix(self.phi)
-        t = t0 + (R0 @ self.rho[:, :, None])[:, :, 0]
+        Rc, tc = self.combined()
+        R = R0 @ Rc
+        t = t0 + (R0 @ tc[:, :, None])[:, :, 0]
         return R, t
 
     @torch.no_grad()
     def clamp_(self, max_translation: float, max_rotation_rad: float) -> int:
-        """Project every correction back inside the limits; returns how many frames hit them."""
+        """Project the corrections back inside the limits so that every frame's total
+        (shared · own) stays within them (triangle inequality: the own part gets what the
+        shared part leaves); returns how many corrections hit a limit."""
         hits = 0
-        for p, lim in ((self.rho, max_translation), (self.phi, max_rotation_rad)):
-            nrm = p.norm(dim=1, keepdim=True)
-            over = nrm > lim
-            hits += int(over.sum())
-            p.mul_(torch.where(over, lim / nrm.clamp(min=1e-12), torch.ones_like(nrm)))
+        for shared, own, lim in ((self.rho_shared, self.rho, max_translation),
+                                 (self.phi_shared, self.phi, max_rotation_rad)):
+            for p, cap in ((shared, lim), (own, None)):
+                if cap is None:
+                    cap = max(lim - float(shared.norm()), 0.0)
+                nrm = p.norm(dim=1, keepdim=True)
+                over = nrm > cap
+                hits += int(over.sum())
+                p.mul_(torch.where(over, cap / nrm.clamp(min=1e-12), torch.ones_like(nrm)))
         return hits
+
+    @torch.no_grad()
+    def saturation(self, max_translation: float, max_rotation_rad: float) -> float:
+        """Fraction of frames whose total correction sits at a limit: a plausible kinematic error
+        lies well inside them, so a correction pinned there means refinement is diverging."""
+        R, t = self.combined()
+        _, r = self.sizes()
+        at_t = t.norm(dim=1) >= 0.98 * max_translation
+        at_r = torch.as_tensor(np.radians(r) >= 0.98 * max_rotation_rad, device=t.device)
+        return float((at_t | at_r).float().mean())
 
     @torch.no_grad()
     def refined(self) -> np.ndarray:
@@ -70,9 +102,17 @@ class PoseCorrections(nn.Module):
 
     @torch.no_grad()
     def sizes(self) -> tuple[np.ndarray, np.ndarray]:
-        """Per-frame correction sizes: translation mm, rotation deg."""
-        return (self.rho.norm(dim=1).cpu().numpy() * 1000.0,
-                np.degrees(self.phi.norm(dim=1).cpu().numpy()))
+        """Per-frame correction sizes (shared and own together): translation mm, rotation deg."""
+        R, t = self.combined()
+        R = R.double()
+        v = torch.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], 1)
+        ang = torch.atan2(v.norm(dim=1) / 2, (R.diagonal(dim1=1, dim2=2).sum(1) - 1) / 2)  # stable near 0
+        return t.norm(dim=1).cpu().numpy() * 1000.0, np.degrees(ang.cpu().numpy())
+
+    @torch.no_grad()
+    def shared_size(self) -> tuple[float, float]:
+        """The shared (hand-eye-like) correction: translation mm, rotation deg."""
+        return float(self.rho_shared.norm()) * 1000.0, float(np.degrees(float(self.phi_shared.norm())))
 
 
 def predict_corrections(train_centres: np.ndarray, train_rho: np.ndarray, train_phi: np.ndarray,

@@ -108,8 +108,12 @@ class _Trainer:
 
     def _pose_opt(self) -> torch.optim.Optimizer:
         c = self.cfg
-        return _adam([{"params": [self.poses.rho], "lr": c.lr_pose_translation * self.pose_lr_scale},
-                      {"params": [self.poses.phi], "lr": c.lr_pose_rotation * self.pose_lr_scale}])
+        k = self.pose_lr_scale
+        f = c.per_frame_lr_scale
+        return _adam([{"params": [self.poses.rho_shared], "lr": c.lr_pose_translation * k},
+                      {"params": [self.poses.phi_shared], "lr": c.lr_pose_rotation * k},
+                      {"params": [self.poses.rho], "lr": max(c.lr_pose_translation * k * f, 1e-12)},
+                      {"params": [self.poses.phi], "lr": max(c.lr_pose_rotation * k * f, 1e-12)}])
 
     def set_level(self, frac: float) -> bool:
         """Coarse-to-fine: move to the voxel size scheduled at ``frac`` of the budget."""
@@ -156,6 +160,16 @@ class _Trainer:
                 loss = loss + c.lambda_entropy * out["entropy"].mean()
             if c.lambda_tv > 0:
                 loss = loss + c.lambda_tv * _tv_loss(m, 16384, self.gen)
+            if pose_on and c.lambda_pose_prior > 0:
+                # a Gaussian prior at a third of the clamp: keeps the weakly observed directions
+                # (rotation about the scan centre traded for translation) near the nominal poses
+                # on the per-frame part only: with a free correction per frame, a common shift
+                # of all cameras in the base frame (x, y, yaw: the table plane pins the rest)
+                # costs nothing photometrically, and without a prior the whole scan drifts
+                st = c.max_pose_translation / 3
+                sr = c.max_pose_rotation_deg * DEG / 3
+                prior = ((self.poses.rho / st) ** 2).sum(1) + ((self.poses.phi / sr) ** 2).sum(1)
+                loss = loss + c.lambda_pose_prior * prior[fr].mean()
             self.opt.zero_grad(set_to_none=True)
             self.pose_opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -170,6 +184,16 @@ class _Trainer:
         v = float(mse.detach())
         self.losses.append(v)
         return v
+
+
+def _get_poses(p: PoseCorrections) -> dict[str, torch.Tensor]:
+    return {k: getattr(p, k).detach().cpu().clone() for k in ("rho", "phi", "rho_shared", "phi_shared")}
+
+
+def _set_poses(p: PoseCorrections, st: dict[str, torch.Tensor]) -> None:
+    with torch.no_grad():
+        for k, v in st.items():
+            getattr(p, k).copy_(v.to(p.rho.device))
 
 
 def _split(n: int, every: int) -> tuple[list[int], list[int]]:
@@ -215,23 +239,34 @@ def _pose_errors(poses: np.ndarray, truth_cams: dict[int, np.ndarray], frames: l
 
 class _HoldOut:
     """Held-out views at a low resolution, for PSNR (their pose corrections are predicted from
-    the nearest trained views)."""
+    the nearest trained views). Periodic checks use a fixed random subset of the pixels (an
+    unbiased estimate at a fraction of the cost: a full check of 8 views at 160×120 took ~40 s
+    on the loaded 2-core machine before pruning); the final figure uses them all."""
 
-    def __init__(self, dataset: Dataset, frames: list[int], factor: int, device: torch.device):
+    def __init__(self, dataset: Dataset, frames: list[int], factor: int, device: torch.device, seed: int = 0):
         self.frames = frames
-        self.dirs, self.rgb = [], []
-        for i in frames:
+        fr_l, d_l, c_l = [], [], []
+        for k, i in enumerate(frames):
             f = dataset.frames[i]
             K = intrinsics_at(f.intrinsics, factor)
             try:
                 img = downscale_image(dataset.image(i), factor)
             except (FileNotFoundError, ValueError) as e:
                 raise DatasetError(str(e)) from None
-            self.dirs.append(torch.from_numpy(camera_dirs(K)).to(device))
-            self.rgb.append(torch.from_numpy(img[:K.height, :K.width].reshape(-1, 3).copy()).to(device).float() / 255)
+            d = torch.from_numpy(camera_dirs(K))
+            fr_l.append(torch.full((d.shape[0],), k, dtype=torch.long))
+            d_l.append(d)
+            c_l.append(torch.from_numpy(img[:K.height, :K.width].reshape(-1, 3).copy()).float() / 255)
+        if frames:
+            self.frame = torch.cat(fr_l).to(device)
+            self.dirs = torch.cat(d_l).to(device)
+            self.rgb = torch.cat(c_l).to(device)
+            g = torch.Generator().manual_seed(seed)
+            self.subset = torch.randperm(self.frame.shape[0], generator=g)[:16384].to(device)
 
     @torch.no_grad()
-    def psnr(self, model: FieldModel, poses: PoseCorrections, train_frames: list[int]) -> float | None:
+    def psnr(self, model: FieldModel, poses: PoseCorrections, train_frames: list[int],
+             full: bool = False) -> float | None:
         if not self.frames:
             return None
         nom = poses.nominal.cpu().numpy()
@@ -240,16 +275,19 @@ class _HoldOut:
         tmp = PoseCorrections(nom[self.frames], device=model.device)
         tmp.rho.data.copy_(torch.from_numpy(rho).float())
         tmp.phi.data.copy_(torch.from_numpy(phi).float())
+        tmp.rho_shared.data.copy_(poses.rho_shared)
+        tmp.phi_shared.data.copy_(poses.phi_shared)
         R, t = tmp.rotation_translation()
+        sel = torch.arange(self.frame.shape[0], device=model.device) if full else self.subset
         se, n = 0.0, 0
-        for k in range(len(self.frames)):
-            d = self.dirs[k] @ R[k].T
-            o = t[k].expand_as(d)
-            for s in range(0, d.shape[0], 1 << 13):
-                r = model.render(RayBundle(o[s:s + (1 << 13)], d[s:s + (1 << 13)]))
-                ok = r["on_table"]
-                se += float(((r["rgb"][ok] - self.rgb[k][s:s + (1 << 13)][ok]) ** 2).sum())
-                n += int(ok.sum()) * 3
+        for s in range(0, sel.shape[0], 1 << 13):
+            idx = sel[s:s + (1 << 13)]
+            fr = self.frame[idx]
+            d = (R[fr] @ self.dirs[idx][:, :, None])[:, :, 0]
+            r = model.render(RayBundle(t[fr], d))
+            ok = r["on_table"]
+            se += float(((r["rgb"][ok] - self.rgb[idx][ok]) ** 2).sum())
+            n += int(ok.sum()) * 3
         return _psnr(se / max(n, 1))
 
 
@@ -273,7 +311,7 @@ def _check_region(region) -> tuple[np.ndarray, np.ndarray]:
 
 def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, progress: ProgressFn | None = None,
                 should_stop: Callable[[], bool] | None = None, region=None, resume: bool = False,
-                ) -> tuple[Field, dict[str, Any]]:
+                keep_snapshots: list | None = None) -> tuple[Field, dict[str, Any]]:
     """Train the field on ``dataset`` within ``config.budget_s`` seconds / ``config.max_steps`` steps.
 
     ``region``: optional ``(box_min, box_max)`` (base, m) of the field's box; by default a box
@@ -284,6 +322,9 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
     Writes into ``out_dir``: ``field.pt`` + ``field.json`` (the checkpoint, :func:`load_field`),
     ``transforms_refined.json`` (the dataset with refined poses), ``pose_corrections.json``
     (per frame, mm / deg) and ``report.json``. Returns the field and the report.
+
+    ``keep_snapshots`` (benchmarks): a list that receives, at each held-out evaluation, a dict
+    with ``elapsed``, ``step``, ``psnr``, ``model`` (a state for ``FieldModel.load_grid_state``).
     """
     t_start = time.perf_counter()
     out_dir = Path(out_dir)
@@ -320,8 +361,7 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
         if ts is None:
             raise DatasetError(f"{out_dir}: checkpoint has no training state to resume")
         model.load_grid_state(doc["model"]["state"])
-        poses.rho.data.copy_(ts["rho"].to(dev))
-        poses.phi.data.copy_(ts["phi"].to(dev))
+        _set_poses(poses, ts["poses"])
         tr.step = int(ts["step"])
         tr.level = cfg.voxel_schedule.index(model.voxel) if model.voxel in cfg.voxel_schedule else 0
         tr.opt = _make_optimiser(model, cfg)
@@ -339,7 +379,7 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
 
     def save(final: bool = False) -> None:
         f = Field(model, [], {"phase": "global", "step": tr.step}, poses.refined())
-        ts = {"step": tr.step, "rho": poses.rho.detach().cpu(), "phi": poses.phi.detach().cpu(),
+        ts = {"step": tr.step, "poses": _get_poses(poses),
               **{k: state[k] for k in ("rollbacks", "events", "best_psnr", "pose_lr_scale", "refine",
                                         "psnr_history")}, "elapsed": elapsed()}
         f.save(out_dir, {"train_state": ts})
@@ -361,7 +401,14 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
         if should_stop is not None and should_stop():
             stopped_by = "stopped"
             break
-        tr.set_level(frac)
+        if tr.set_level(frac) and tr.step > 0:
+            # a new resolution: the PSNR baseline starts again here; the rollback snapshot takes
+            # the new grids but keeps the last poses known to be good
+            if snapshot is not None:
+                snapshot = {"model": copy.deepcopy(model.grid_state()), "level": tr.level,
+                            "poses": snapshot["poses"] if snapshot_has_pose_steps else _get_poses(poses)}
+            state["best_psnr"] = None
+            state["events"].append({"step": tr.step, "event": "voxel", "voxel_m": model.voxel})
         pose_was_on = tr.refine and cfg.pose_start <= frac < cfg.pose_stop and tr.step >= cfg.warmup_steps
         loss = tr.train_step(frac)
         samples_total += tr.samples_per_ray * min(cfg.batch_rays, len(rays))
@@ -383,12 +430,14 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
             psnr = hold.psnr(model, poses, train_frames) if hold.frames else _psnr(float(np.mean(tr.losses[-50:])))
             state["psnr_history"].append([round(elapsed(), 2), tr.step, psnr])
             best = state["best_psnr"]
-            if (snapshot is not None and snapshot_has_pose_steps and best is not None
-                    and (psnr < best - cfg.rollback_psnr_drop or spike)):
+            saturated = tr.refine and poses.saturation(cfg.max_pose_translation,
+                                                       cfg.max_pose_rotation_deg * DEG) > 0.5
+            if (snapshot is not None and snapshot_has_pose_steps
+                    and (saturated or spike or (best is not None and psnr < best - cfg.rollback_psnr_drop))):
                 # guardrail: pose refinement made the held-out views worse → restore and slow down
                 model.load_grid_state(snapshot["model"])
-                poses.rho.data.copy_(snapshot["rho"])
-                poses.phi.data.copy_(snapshot["phi"])
+                _set_poses(poses, snapshot["poses"])
+                tr.level = snapshot["level"]
                 tr.opt = _make_optimiser(model, cfg)
                 tr.occupied = model.update_occupancy(cfg.occupancy_threshold)
                 state["rollbacks"] += 1
@@ -399,18 +448,24 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
                     state["refine"] = False
                 tr.pose_opt = tr._pose_opt()
                 state["events"].append({"step": tr.step, "event": "pose_rollback", "psnr": psnr, "best_psnr": best,
-                                        "loss_spike": bool(spike), "pose_refinement_on": tr.refine})
+                                        "loss_spike": bool(spike), "clamp_saturated": bool(saturated),
+                                        "pose_refinement_on": tr.refine})
                 loss_ema = None
                 snapshot_has_pose_steps = False
-                psnr = best
+                psnr = best if best is not None else psnr
+            elif best is None and snapshot is not None and snapshot_has_pose_steps:
+                state["best_psnr"] = psnr  # first check at a new resolution: baseline only
             elif best is None or psnr >= best:
                 state["best_psnr"] = psnr
-                snapshot = {"model": copy.deepcopy(model.grid_state()), "rho": poses.rho.detach().clone(),
-                            "phi": poses.phi.detach().clone()}
+                snapshot = {"model": copy.deepcopy(model.grid_state()), "poses": _get_poses(poses), "level": tr.level}
                 snapshot_has_pose_steps = False
             if progress is not None:
                 progress(FieldProgress("global", tr.step, cfg.max_steps, loss, psnr, elapsed(), tr.samples_per_ray,
                                        tr.occupied))
+            if keep_snapshots is not None:
+                keep_snapshots.append({"elapsed": elapsed(), "step": tr.step, "psnr": psnr,
+                                       "samples": samples_total, "model": copy.deepcopy(model.grid_state()),
+                                       "poses": _get_poses(poses)})
             save()
     global_time = time.perf_counter() - t_loop0
     global_steps = tr.step - steps0
@@ -419,12 +474,11 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
     if (snapshot is not None and snapshot_has_pose_steps and best is not None and final_psnr is not None
             and final_psnr < best - cfg.rollback_psnr_drop):
         model.load_grid_state(snapshot["model"])
-        poses.rho.data.copy_(snapshot["rho"])
-        poses.phi.data.copy_(snapshot["phi"])
+        _set_poses(poses, snapshot["poses"])
         state["rollbacks"] += 1
         state["events"].append({"step": tr.step, "event": "pose_rollback", "psnr": final_psnr, "best_psnr": best})
-        final_psnr = hold.psnr(model, poses, train_frames)
     model.update_occupancy(cfg.occupancy_threshold, dilate=False)
+    final_psnr = hold.psnr(model, poses, train_frames, full=True)
     refined = poses.refined()
     field = Field(model, [], {"phase": "global", "step": tr.step}, refined)
 
@@ -432,6 +486,14 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
     local_reports: list[dict[str, Any]] = []
     if cfg.local_fields and stopped_by != "stopped" and cfg.max_local_fields > 0:
         boxes = propose_boxes(field, cfg)
+        if boxes:
+            # decode the full-resolution images once, not inside the first local field's budget
+            for i in train_frames:
+                if (i, 1) not in images:
+                    try:
+                        images[(i, 1)] = dataset.image(i)
+                    except (FileNotFoundError, ValueError) as e:
+                        raise DatasetError(str(e)) from None
         remaining = cfg.budget_s - elapsed()
         if boxes and remaining > 2.0:
             per = remaining / len(boxes)
@@ -463,6 +525,9 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
     tmm, rdeg = poses.sizes()
     report["pose_refinement"]["correction_translation_mm_median"] = float(np.median(tmm[train_frames]))
     report["pose_refinement"]["correction_rotation_deg_median"] = float(np.median(rdeg[train_frames]))
+    st_mm, sr_deg = poses.shared_size()
+    report["pose_refinement"]["shared_correction_translation_mm"] = st_mm
+    report["pose_refinement"]["shared_correction_rotation_deg"] = sr_deg
     if truth_cams:
         report["camera_error_before"] = _pose_errors(nominal, truth_cams, train_frames)
         report["camera_error_after"] = _pose_errors(refined, truth_cams, train_frames)
@@ -473,15 +538,19 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
 
 def save_final(field: Field, dataset: Dataset, out_dir: Path, poses: PoseCorrections, train_frames: list[int],
                report: dict, state: dict, step: int, elapsed: float) -> None:
-    ts = {"step": step, "rho": poses.rho.detach().cpu(), "phi": poses.phi.detach().cpu(),
+    ts = {"step": step, "poses": _get_poses(poses),
           **{k: state[k] for k in ("rollbacks", "events", "best_psnr", "pose_lr_scale", "refine", "psnr_history")},
           "elapsed": elapsed}
     field.save(out_dir, {"train_state": ts})
     refined = poses.refined()
     write_refined_transforms(dataset, refined, out_dir / "transforms_refined.json")
     tmm, rdeg = poses.sizes()
+    st_mm, sr_deg = poses.shared_size()
     atomic_write_json(out_dir / "pose_corrections.json", {"frame": "camera", "units": {"translation": "mm",
                                                                                         "rotation": "deg"},
+                      "model": "base_T_cam_refined = base_T_cam · C_shared · C_frame (camera frame)",
+                      "shared": {"translation_mm": st_mm, "rotation_deg": sr_deg,
+                                 "rho_m": poses.rho_shared[0].tolist(), "phi_rad": poses.phi_shared[0].tolist()},
                       "frames": [{"index": i, "view_index": f.view_index, "file_path": f.file_path,
                                   "trained": i in train_frames, "translation_mm": float(tmm[i]),
                                   "rotation_deg": float(rdeg[i]),
@@ -525,32 +594,24 @@ def propose_boxes(field: Field, cfg: FieldConfig, min_voxels: int = 8) -> list[t
     vox = m.density.voxel.cpu().numpy()
     lo0 = m.box_min.cpu().numpy()
     hi0 = m.box_max.cpu().numpy()
+    X, Y, _ = solid.shape
     boxes = []
     sizes = ndimage.sum(np.ones_like(lab), lab, index=np.arange(1, n + 1))
     for sl, size in zip(ndimage.find_objects(lab), sizes):
         if sl is None or size < min_voxels:
             continue
+        if sl[0].start == 0 or sl[1].start == 0 or sl[0].stop >= X or sl[1].stop >= Y:
+            continue  # touches the box's side: a border artefact or an object only partly inside
         a = np.array([sl[0].start, sl[1].start, sl[2].start]) * vox + lo0
         b = np.array([sl[0].stop - 1, sl[1].stop - 1, sl[2].stop - 1]) * vox + lo0
         top = b[2] + cfg.local_margin
         grow = max(cfg.local_margin, 1.0 * (top - m.table_z))
-        lo = np.array([a[0] - grow, a[1] - grow, m.table_z])
-        hi = np.array([b[0] + grow, b[1] + grow, top])
-        boxes.append((np.maximum(lo, lo0), np.minimum(hi, hi0), size))
-    # merge overlapping boxes
-    merged = True
-    while merged:
-        merged = False
-        for i in range(len(boxes)):
-            for j in range(i + 1, len(boxes)):
-                (a0, a1, sa), (b0, b1, sb) = boxes[i], boxes[j]
-                if np.all(a0 <= b1) and np.all(b0 <= a1):
-                    boxes[i] = (np.minimum(a0, b0), np.maximum(a1, b1), sa + sb)
-                    del boxes[j]
-                    merged = True
-                    break
-            if merged:
-                break
+        lo = np.maximum(np.array([a[0] - grow, a[1] - grow, m.table_z]), lo0)
+        hi = np.minimum(np.array([b[0] + grow, b[1] + grow, top]), hi0)
+        if np.any(hi - lo > cfg.max_local_box):
+            continue  # too big for a fine field (a box, a can): the global field serves it
+        # boxes may overlap (parts a few cm apart): no merging, which grew one box over them all
+        boxes.append((lo, hi, size))
     boxes.sort(key=lambda b: -b[2])
     return [(b[0], b[1]) for b in boxes[:cfg.max_local_fields]]
 
