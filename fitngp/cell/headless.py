@@ -28,7 +28,11 @@ class _Display:
         from rich.progress import BarColumn, TaskProgressColumn, TextColumn, TimeElapsedColumn, TimeRemainingColumn
         from rich.progress import Progress as RichProgress
 
-        self.console = console or Console(stderr=False, highlight=False)
+        if console is None:
+            console = Console(highlight=False)
+            if not console.is_terminal:  # a log file or a pipe: no wrapping at 80 columns
+                console = Console(highlight=False, width=240, soft_wrap=True)
+        self.console = console
         self.bars = RichProgress(TextColumn("[bold]{task.fields[stage]:<9}"), BarColumn(),
                                  TaskProgressColumn(), TimeElapsedColumn(), TextColumn("eta"),
                                  TimeRemainingColumn(), TextColumn("{task.fields[info]}"),
