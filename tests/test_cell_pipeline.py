@@ -243,7 +243,8 @@ def test_full_job_writes_the_run_folder(make_cell):
     after = [r["after"] for r in log if r.get("kind") == "transition"]
     assert after == ["scanning", "reconstructing", "proposing", "fitting", "done"]
     assert any(r.get("kind") == "progress" and r["stage"] == "field" and "psnr" in r["metrics"] for r in log)
-    assert "nut_1" in (run / "report.md").read_text()
+    report = (run / "report.md").read_text()
+    assert "nut_1" in report and "| fit | done |" in report
 
 
 @pytest.mark.parametrize("fault", [ProtectiveStop, ArmDisconnected, StaleState, CameraTimeout])

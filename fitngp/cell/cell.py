@@ -302,6 +302,13 @@ class Cell:
         final = self.machine.state
         if final is State.DONE:
             self._load_results()
+            if self.run is not None and self.run.poses_path.is_file():
+                try:  # again, now that every stage is marked done
+                    from fitngp.cell.report import write_report
+
+                    write_report(self.run, self.config)
+                except Exception:
+                    log.exception("could not rewrite report.md")
         if self.run is not None:
             self._safe_mark_run()
         return final
