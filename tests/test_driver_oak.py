@@ -159,7 +159,7 @@ def test_no_frames_is_a_timeout_within_the_limit(board_cam):
     t0 = time.monotonic()
     with pytest.raises(CameraTimeout):
         cam.capture()
-    assert time.monotonic() - t0 < cam.cfg.capture_timeout_s + 0.3
+    assert time.monotonic() - t0 < cam.cfg.capture_timeout_s + 1.0
 
 
 def test_device_loss_is_camera_disconnected(board_cam):

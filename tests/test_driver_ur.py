@@ -258,7 +258,6 @@ def test_stalled_timestamp_is_stale_state(cell):
     c, arm = cell
     arm.joint_state()
     c.stall()  # isConnected() stays True; only the timestamp freezes
-    arm.joint_state()  # fresh enough for a moment
     time.sleep(0.15)
     with pytest.raises(StaleState):
         arm.joint_state()

@@ -68,8 +68,11 @@ def test_stop_from_another_thread_reaches_a_running_move(arm):
             box["error"] = e
     t = threading.Thread(target=run, daemon=True)
     t.start()
-    time.sleep(0.4)
+    deadline = time.monotonic() + 3.0
+    while arm.status() is not ArmStatus.MOVING and time.monotonic() < deadline:
+        time.sleep(0.02)
     assert arm.status() is ArmStatus.MOVING  # queries answer while the move runs
+    time.sleep(0.2)
     t0 = time.monotonic()
     arm.stop()
     assert time.monotonic() - t0 < 0.1
