@@ -107,7 +107,7 @@ def main() -> int:
     ap.add_argument("--scenes", default="m8_1,m8_2,m8_3,m8_4")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--per-object", type=int, default=4, help="objects of the first scene for part 1 (0: skip)")
-    ap.add_argument("--no-prune-check", action="store_true")
+    ap.add_argument("--prune-check", type=int, default=2, help="scenes also fitted without pruning (the check)")
     ap.add_argument("--out", default=str(ROOT / "docs" / "bench" / "fit.json"))
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -125,7 +125,8 @@ def main() -> int:
         secs = time.perf_counter() - t
         row = {"scene": name, "seconds": round(secs, 2), "per_object_s": round(secs / len(scene.objects), 2),
                "groups": rep["groups"], "lookups_M": round(rep["point_lookups"] / 1e6, 1), **errors(scene, res)}
-        if not args.no_prune_check:
+        row["seconds_split"] = {k: round(v, 2) for k, v in rep["seconds"].items()}
+        if si < args.prune_check:
             rep2: dict = {}
             t = time.perf_counter()
             res2 = fit_objects(ideal, cat, props, replace(cfg, prune=False), report=rep2)

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+import trimesh
 from scipy.spatial.transform import Rotation
 
 from fitngp.dataset import DatasetWriter
@@ -153,3 +154,31 @@ def test_cli_fit_writes_results_and_prints_errors(table, tmp_path, monkeypatch, 
     assert rc == 2
     err = capsys.readouterr().err
     assert "bad.yaml:3: objects[0: nut].mesh:" in err and "no such mesh" in err
+
+
+def test_an_unknown_object_is_reported_not_forced():
+    """A 20 × 20 × 10 mm block is no M8 part: its cluster stays unexplained, nothing is fitted."""
+    from fitngp.fitting.fitness import band_offsets, beta_length
+    from fitngp.fitting.models import model_from_mesh
+    from fitngp.fitting.proposals import propose_from_density
+
+    block = model_from_mesh(trimesh.creation.box((0.02, 0.02, 0.01)), "block", "dihedral:4")
+    ideal = IdealDensity([block.mesh], [make_T(np.eye(3), [0.45, 0.0, 0.005])])
+    cfg = FitConfig()
+    props, _ = propose_from_density(ideal, [0.42, -0.03, 0.0], [0.48, 0.03, 0.03], 0.0, beta_len=beta_length(cfg))
+    assert len(props) == 1
+    cat = load_catalogue(ROOT / "config" / "objects" / "m8.yaml")
+    report: dict = {}
+    assert fit_objects(ideal, cat, props, cfg, report=report) == []
+    (u,) = report["unexplained"]
+    assert "mm³" in u["why"]  # a nut fits inside it (fitness ~0.7), but explains a fifth of it
+    # the ablation switch: without normal samples the fitness is the surface term alone, and a
+    # nut buried in the block scores as well as a nut in the open (the paper's 43 mm failure)
+    offs, w = band_offsets(FitConfig(use_normal_samples=False))
+    assert offs.tolist() == [0.0] and w.tolist() == [1.0]
+    from fitngp.fitting.fitness import fitness_direct
+
+    nut = cat.models[0]
+    buried = make_T(np.eye(3), [0.45, 0.0, 0.005])
+    assert fitness_direct(ideal, nut, buried, FitConfig(use_normal_samples=False))[0] > 0.99
+    assert fitness_direct(ideal, nut, buried, cfg)[0] < 0.9

@@ -93,10 +93,10 @@ class FitConfig:
                               "autograd fit with every point and hypothesis, as the probe measured)")
     voxel_m: float = option(0.0005, "voxel of the occupancy bake around each proposal, m", gt=0, le=0.0005)
     box_slack_m: float = option(0.006, "bake box margin beyond the model and the normal band, m", ge=0)
-    coarse_points: tuple[int, ...] = option((256, 640), "points per band in the coarse stages (fast fit)")
+    coarse_points: tuple[int, ...] = option((128, 512), "points per band in the coarse stages (fast fit)")
     stage_iterations: tuple[float, ...] = option((0.25, 0.6), "fraction of iterations at which each coarse "
                                                              "stage ends (fast fit)")
-    keep_fraction: tuple[float, ...] = option((0.34, 0.34), "fraction of each (proposal, model) group's "
+    keep_fraction: tuple[float, ...] = option((0.25, 0.25), "fraction of each (proposal, model) group's "
                                                           "hypotheses kept at the end of each coarse stage")
     final_lr_scale: float = option(0.1, "fast fit: the last stage's learning rates anneal (cosine) to this "
                                         "fraction (1 = constant, as the paper)", gt=0, le=1)
@@ -106,13 +106,16 @@ class FitConfig:
                                             "m (the 0.5 mm bake's smoothing moves a bolt's flat spin optimum "
                                             "by ~2°)", gt=0, le=0.0005)
     polish_iterations: int = option(40, "fast fit: polishing steps (0 = none)", ge=0)
-    polish_keep: int = option(6, "fast fit: hypotheses of each (proposal, model) group that are polished", ge=1)
+    polish_keep: int = option(4, "fast fit: hypotheses of each (proposal, model) group that are polished", ge=1)
     polish_lr_scale: float = option(0.2, "fast fit: polishing learning rates as a fraction of lr_*", gt=0, le=1)
     prune: bool = option(True, "fast fit: prune hypotheses (and hopeless models) after each coarse stage")
     keep_min: int = option(8, "never prune a group below this many hypotheses", ge=1)
     chunk_points: int = option(2_000_000, "point lookups per evaluation chunk (memory bound)", ge=10_000)
     min_fitness: float = option(0.3, "a cluster whose best fitness is below this is reported, not fitted",
                                 ge=-1, le=1)
+    max_volume_ratio: float = option(2.5, "a density cluster more than this × the volume of the models fitted in "
+                                          "it is not explained by them (an unknown object): its fits are "
+                                          "withdrawn and it is reported", gt=1)
     nms_translation_m: float = option(0.002, "poses closer than this (and nms_rotation_deg) are the same", gt=0)
     nms_rotation_deg: float = option(10.0, "symmetry-aware rotation threshold of the same pose", gt=0)
     nms_overlap: float = option(0.5, "two objects whose centres are closer than this × the smaller "

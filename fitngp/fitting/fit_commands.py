@@ -124,8 +124,8 @@ def cmd_fit(args) -> int:
         print(f"{r.name:24s} {r.model:20s} {r.fitness:7.3f} {r.margin:7.3f}  "
               f"{p[0]:7.1f} {p[1]:7.1f} {p[2]:6.1f}{err}")
     for u in report.get("unexplained", []):
-        print(f"unexplained cluster at {np.round(np.array(u['centre_m']) * 1000, 1).tolist()} mm "
-              f"(best: {u['best_model']}, fitness {u['best_fitness']:.3f} < {fc.min_fitness})")
+        why = u.get("why") or f"best: {u['best_model']}, fitness {u['best_fitness']:.3f} < {fc.min_fitness}"
+        print(f"unexplained cluster at {np.round(np.array(u['centre_m']) * 1000, 1).tolist()} mm ({why})")
     if truth is not None:
         s = report["truth"]
         print(f"truth: {s['found']}/{s['objects']} found, {s['wrong_model']} wrong model, "

@@ -55,6 +55,12 @@ class ObjectModel:
     meta: dict = field(default_factory=dict)
 
     @property
+    def volume_mm3(self) -> float:
+        """Enclosed volume (convex hull's for an open mesh), mm³."""
+        m = self.mesh if self.mesh.is_watertight else self.mesh.convex_hull
+        return float(abs(m.volume)) * 1e9
+
+    @property
     def radius(self) -> float:
         """Largest distance of a surface point from the model origin, m."""
         return float(np.linalg.norm(self.mesh.vertices, axis=1).max())

@@ -335,12 +335,20 @@ def fit_objects(density_field, catalogue, proposals: list, config: FitConfig | N
             gs.append(torch.full((cfg.hypotheses,), p, dtype=torch.int64, device=dev))
             grs.append(torch.full((cfg.hypotheses,), group, dtype=torch.int64, device=dev))
             group += 1
+    too_small = [p for p, prop in enumerate(proposals) if not plausible_models(models, prop)]
+    report["unexplained"] = [{"proposal": p, "centre_m": [float(v) for v in centres[p]],
+                              "best_model": None, "best_fitness": None, "why": "no model fits its size"}
+                             for p in too_small]
+    if not Rs:
+        return []
     batch = Batch(torch.cat(Rs), torch.cat(ts).contiguous(), torch.cat(ms), torch.cat(gs), torch.cat(grs))
     res = optimise(grids, samples, batch, cfg, progress)
     report["bake_mb"] = round(grids.nbytes / 2**20, 1)
     del grids
+    t_polish = time.perf_counter()
     if cfg.fast and cfg.polish_iterations > 0 and cfg.polish_voxel_m < cfg.voxel_m:
         res = _polish(density_field, res, batch, lo, hi, samples, cfg, dev, floor)
+    t_polish = time.perf_counter() - t_polish
     m_idx = batch.model.cpu().numpy()[res.ids]
     p_idx = batch.grid.cpu().numpy()[res.ids]
     cands = [Candidate(int(m_idx[k]), make_pose(res.R[k], res.t[k]), float(res.fitness[k]), int(p_idx[k]),
@@ -348,14 +356,29 @@ def fit_objects(density_field, catalogue, proposals: list, config: FitConfig | N
              for k in range(len(res.ids))]
     results, unexplained = select(cands, [m.name for m in models], counts, cfg.min_fitness,
                                   cfg.nms_translation_m, cfg.nms_rotation_deg, cfg.nms_overlap)
+    # no phantoms: a cluster much larger than what was fitted in it is something else (a nut
+    # "found" inside an unknown block scores 0.7: the fitness alone does not say so)
+    withdrawn = []
+    for p, prop in enumerate(proposals):
+        vol = float(getattr(prop, "volume_mm3", 0.0) or 0.0)
+        mine = [r for r in results if r.proposal == p]
+        if vol <= 0 or not mine:
+            continue
+        explained = sum(models[r.model_index].volume_mm3 for r in mine)
+        if vol > cfg.max_volume_ratio * explained + 30.0:
+            withdrawn.append({"proposal": p, "centre_m": [float(v) for v in centres[p]],
+                              "best_model": mine[0].model, "best_fitness": round(mine[0].fitness, 4),
+                              "why": f"cluster of {vol:.0f} mm³, the fitted {', '.join(r.model for r in mine)} "
+                                     f"explain {explained:.0f} mm³"})
+            results = [r for r in results if r.proposal != p]
     report["results"] = len(results)
     report["hypotheses"] = len(batch)
     report["groups"] = group
     report["point_lookups"] = res.point_lookups
-    report["unexplained"] = [{"proposal": c.proposal, "centre_m": [float(v) for v in centres[c.proposal]],
+    report["unexplained"] += [{"proposal": c.proposal, "centre_m": [float(v) for v in centres[c.proposal]],
                               "best_model": models[c.model_index].name, "best_fitness": round(c.fitness, 4)}
-                             for c in unexplained]
-    report["seconds"] = {"bake": t_bake - t_start, "optimise": res.seconds,
+                             for c in unexplained] + withdrawn
+    report["seconds"] = {"bake": t_bake - t_start, "optimise": res.seconds - t_polish, "polish": t_polish,
                          "total": time.perf_counter() - t_start}
     if progress:
         progress("fit", 1.0)

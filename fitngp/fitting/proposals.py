@@ -156,8 +156,9 @@ def propose_from_view(depth: np.ndarray, masks: list[np.ndarray], intrinsics: In
         pts = backproject(depth, intrinsics, base_T_cam, m)
         if len(pts) < min_pixels:
             continue
-        out.append(Proposal(centre=pts.mean(axis=0), extent=pts.max(0) - pts.min(0), source="view",
-                            label=k + 1, mask_pixels=int(m.sum())))
+        # the extent stays unknown (zeros): a view sees the top of a part only, so the fit bakes a
+        # cube of the largest model around the centre and tries every model
+        out.append(Proposal(centre=pts.mean(axis=0), source="view", label=k + 1, mask_pixels=int(m.sum())))
     return out
 
 
