@@ -40,7 +40,8 @@ def scene(tmp_path_factory):
 def trained(scene, tmp_path_factory):
     out = tmp_path_factory.mktemp("field")
     events = []
-    field, report = train_field(load_dataset(scene), tiny_config(), out, progress=events.append)
+    # the tiny scene's poses are exact: pose refinement is exercised by its own tests below
+    field, report = train_field(load_dataset(scene), tiny_config(refine_poses=False), out, progress=events.append)
     return field, report, out, events
 
 
@@ -94,6 +95,7 @@ def test_outputs_on_disk_and_reload(trained, scene):
     pts = torch.rand(500, 3) * 0.1 + torch.tensor([0.4, -0.05, 0.0])
     assert torch.allclose(again.density(pts), field.density(pts), rtol=1e-5, atol=1e-3)
     assert report["camera_error_before"]["translation_mm_median"] < 1e-6  # the tiny scene has exact poses
+    assert report["camera_error_after"]["translation_mm_median"] < 1e-3  # float32 round trip
 
 
 def test_render_bake_and_mesh(trained, scene, tmp_path):
@@ -150,7 +152,7 @@ def test_diverging_pose_refinement_is_rolled_back(tmp_path):
     ds_dir = write_scene(tmp_path / "ds", n_views=14, width=64, height=48, pose_error_mm=1.0, pose_error_deg=0.1)
     ds = load_dataset(ds_dir)
     cfg = tiny_config(max_steps=100, lr_pose_translation=0.5, lr_pose_rotation=2.0, pose_start=0.3,
-                      eval_every_s=0.5, max_pose_translation=0.01, max_pose_rotation_deg=2.0)
+                      per_frame_lr_scale=1.0, eval_every_s=0.5, max_pose_translation=0.01, max_pose_rotation_deg=2.0)
     field, rep = train_field(ds, cfg, tmp_path / "out")
     pr = rep["pose_refinement"]
     assert pr["rollbacks"] >= 1, pr

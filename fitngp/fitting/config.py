@@ -49,14 +49,17 @@ class FieldConfig:
     eval_every_s: float = option(15.0, "seconds between held-out evaluations (and checkpoints)", gt=0)
     eval_downscale: int = option(4, "held-out views are rendered at this downscale of the full image", ge=1)
     # --- camera pose refinement and its guardrails
-    lr_pose_translation: float = option(5e-5, "Adam learning rate of the per-frame translation correction, m",
-                                        gt=0)
-    lr_pose_rotation: float = option(3e-4, "Adam learning rate of the per-frame rotation correction, rad", gt=0)
-    pose_start: float = option(0.15, "fraction of the budget before pose refinement starts", ge=0, lt=1)
+    lr_pose_translation: float = option(
+        0.0, "Adam learning rate of the translation corrections, m (0: rotation only; measured on the sim "
+             "scan, the translation went the wrong way and the surface error rose, docs/field.md)", ge=0)
+    lr_pose_rotation: float = option(1.5e-3, "Adam learning rate of the rotation corrections, rad", gt=0)
+    pose_start: float = option(0.05, "fraction of the budget before pose refinement starts", ge=0, lt=1)
+    pose_only_window: tuple[float, float] = option(
+        (0.0, 0.0), "fraction of the global budget in which only the poses learn, the field frozen (off)")
     pose_stop: float = option(0.85, "fraction of the budget after which poses are frozen", gt=0, le=1)
     max_pose_translation: float = option(0.010, "clamp of each frame's translation correction, m", gt=0)
     max_pose_rotation_deg: float = option(2.0, "clamp of each frame's rotation correction, deg", gt=0)
-    per_frame_lr_scale: float = option(1.0, "per-frame corrections' learning rate / the shared one's (0: shared only)",
+    per_frame_lr_scale: float = option(0.0, "per-frame corrections' learning rate / the shared one's (0: shared only)",
                                        ge=0)
     lambda_pose_prior: float = option(0.0, "weight of a Gaussian prior on the corrections (sigma = clamp / 3)",
                                       ge=0)

@@ -105,6 +105,7 @@ class _Trainer:
         self.losses: list[float] = []
         self.samples_per_ray = 0.0
         self.occupied = 1.0
+        self.pruned = False  # True once the occupancy reflects a trained density (warm start)
 
     def _pose_opt(self) -> torch.optim.Optimizer:
         c = self.cfg
@@ -128,10 +129,16 @@ class _Trainer:
             self.level = lvl
             self.model.set_voxel(self.voxels[lvl])
             self.opt = _make_optimiser(self.model, self.cfg)
-            if self.step >= self.cfg.warmup_steps:
+            if self.step >= self.cfg.warmup_steps or self.pruned:
+                # the resampled density is the same function: prune it at once (resetting to
+                # all-occupied cost a local field ~15× in samples until its next update)
                 self.occupied = self.model.update_occupancy(self.cfg.occupancy_threshold)
             return True
         return False
+
+    def pose_only(self, frac: float) -> bool:
+        a, b = self.cfg.pose_only_window
+        return self.refine and a <= frac < b and self.step >= self.cfg.warmup_steps
 
     def train_step(self, frac: float) -> float:
         c = self.cfg
@@ -139,7 +146,8 @@ class _Trainer:
         B = min(c.batch_rays, len(self.rays))
         idx = torch.randint(0, len(self.rays), (B,), device=m.device, generator=self.gen)
         fr = self.rays.frame[idx]
-        pose_on = self.refine and c.pose_start <= frac < c.pose_stop and self.step >= c.warmup_steps
+        frozen = self.pose_only(frac)
+        pose_on = frozen or (self.refine and c.pose_start <= frac < c.pose_stop and self.step >= c.warmup_steps)
         with torch.set_grad_enabled(True):
             if pose_on:
                 R, t = self.poses.rotation_translation()
@@ -173,7 +181,8 @@ class _Trainer:
             self.opt.zero_grad(set_to_none=True)
             self.pose_opt.zero_grad(set_to_none=True)
             loss.backward()
-            self.opt.step()
+            if not frozen:  # in the pose-only window the field holds still and cannot absorb the error
+                self.opt.step()
             if pose_on:
                 self.pose_opt.step()
                 self.poses.clamp_(c.max_pose_translation, c.max_pose_rotation_deg * DEG)
@@ -409,7 +418,8 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
                             "poses": snapshot["poses"] if snapshot_has_pose_steps else _get_poses(poses)}
             state["best_psnr"] = None
             state["events"].append({"step": tr.step, "event": "voxel", "voxel_m": model.voxel})
-        pose_was_on = tr.refine and cfg.pose_start <= frac < cfg.pose_stop and tr.step >= cfg.warmup_steps
+        pose_was_on = tr.pose_only(frac) or (tr.refine and cfg.pose_start <= frac < cfg.pose_stop
+                                             and tr.step >= cfg.warmup_steps)
         loss = tr.train_step(frac)
         samples_total += tr.samples_per_ray * min(cfg.batch_rays, len(rays))
         if pose_was_on:
@@ -643,6 +653,7 @@ def train_local_field(dataset: Dataset, box_min, box_max, config: FieldConfig, p
     tr = _Trainer(model, rays, corr, lcfg, (2 * v1, v1), (0.0, 0.3), False, cfg.seed + 1, dev)
     if init_from is not None:
         tr.occupied = model.update_occupancy(cfg.occupancy_threshold)
+        tr.pruned = True
     steps = max_steps or cfg.max_steps
     samples = 0.0
     while True:
