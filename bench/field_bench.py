@@ -108,6 +108,10 @@ def occupied_free_fraction(model: FieldModel, free_cells: np.ndarray) -> float:
                      np.minimum(free_cells[:, 2], Z - 1)].mean())
 
 
+def _fmt(x, nd: int = 2) -> str:
+    return "-" if x is None else f"{x:.{nd}f}"
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--dataset", help="simulated dataset with truth.json (default: render the default scan)")
@@ -188,7 +192,7 @@ def main(argv=None) -> int:
         print(f"| {r[0]:.0f} | {r[1]} | {r[2]:.0f} | {r[3]:.0f} | {ps} | {r[5]:.2f} ({r[6]:.2f}) | {r[7]:.1f} "
               f"| {100 * r[8]:.1f}% |")
     print()
-    print(f"final global field: held-out PSNR {rep['held_out_psnr']:.2f} dB, surface error median {g_med:.2f} mm "
+    print(f"final global field: held-out PSNR {_fmt(rep['held_out_psnr'])} dB, surface error median {g_med:.2f} mm "
           f"(p90 {g_p90:.2f}), free space occupied {100 * occupied_free_fraction(field.model, free):.1f}% "
           f"({len(free)} proven-free cells sampled), overall occupied {100 * rep['occupied_fraction']:.1f}%")
     print(f"global training: {rep['rays_per_s']:.0f} rays/s, {rep['samples_per_s']:.0f} samples/s, "
@@ -198,7 +202,7 @@ def main(argv=None) -> int:
             size = np.array(lf["box_max"]) - np.array(lf["box_min"])
             print(f"local field {i}: box {np.round(size * 1000).astype(int).tolist()} mm, voxel "
                   f"{lf['voxel_m'] * 1000:.2f} mm, {lf['rays']} rays, {lf['steps']} steps in {lf['seconds']:.1f} s, "
-                  f"train PSNR {lf['train_psnr']:.2f} dB, {lf['rays_per_s']:.0f} rays/s")
+                  f"train PSNR {_fmt(lf['train_psnr'])} dB, {lf['rays_per_s']:.0f} rays/s")
         print(f"composite (global + local): surface error median {med:.2f} mm (p90 {p90:.2f}) over {n} object pixels")
     if rep.get("camera_error_before"):
         b, a = rep["camera_error_before"], rep["camera_error_after"]
