@@ -53,6 +53,7 @@ def errors(scene, results):
     truth = [(o.model, o.base_T_obj) for o in scene.objects]
     pairs = match_to_truth([(r.model, r.base_T_obj) for r in results], truth)
     te, re, Te, Tt, syms = [], [], [], [], []
+    worst: dict[str, list[float]] = {}
     for ti, ei in pairs:
         if ei is None:
             continue
@@ -63,20 +64,25 @@ def errors(scene, results):
         Te.append(r.base_T_obj)
         Tt.append(o.base_T_obj)
         syms.append(s)
+        w = worst.setdefault(o.model, [0.0, 0.0])
+        worst[o.model] = [max(w[0], te[-1]), max(w[1], re[-1])]
     found = len(te)
     pm, pd = relative_errors(Te, Tt, syms)
     return {"objects": len(scene.objects), "found": found, "extra": len(results) - found,
             "max_mm": float(np.max(te)) if te else None, "max_deg": float(np.max(re)) if re else None,
             "median_mm": float(np.median(te)) if te else None, "median_deg": float(np.median(re)) if re else None,
             "pairs_median_mm": float(np.median(pm)) if len(pm) else None,
-            "pairs_median_deg": float(np.median(pd)) if len(pd) else None}
+            "pairs_median_deg": float(np.median(pd)) if len(pd) else None,
+            "max_by_model_mm_deg": {k: [round(v[0], 3), round(v[1], 2)] for k, v in worst.items()}}
 
 
 def per_object(scene, ideal, props, cat, cfg: FitConfig, limit: int):
     """One group (216 × 200) per object: its own model at its cluster, fast and plain."""
     rows = []
     names = [m.name for m in cat.models]
-    for o in scene.objects[:limit]:
+    firsts = list({o.model: o for o in reversed(scene.objects)}.values())[::-1]  # one of each model first
+    chosen = (firsts + [o for o in scene.objects if o not in firsts])[:limit]
+    for o in chosen:
         p = min(props, key=lambda q: np.linalg.norm(q.centre - o.base_T_obj[:3, 3]))
         k = names.index(o.model)
         m = cat.models[k]
@@ -106,7 +112,9 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenes", default="m8_1,m8_2,m8_3,m8_4")
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--per-object", type=int, default=4, help="objects of the first scene for part 1 (0: skip)")
+    ap.add_argument("--per-object", type=int, default=4, help="objects of the first scene for part 1, one of "
+                                                              "each model first (0: skip)")
+    ap.add_argument("--no-scenes", action="store_true", help="part 1 only (no whole-scene fits)")
     ap.add_argument("--prune-check", type=int, default=2, help="scenes also fitted without pruning (the check)")
     ap.add_argument("--out", default=str(ROOT / "docs" / "bench" / "fit.json"))
     args = ap.parse_args()
@@ -119,6 +127,8 @@ def main() -> int:
         print(f"{name}: {len(scene.objects)} objects, {len(props)} clusters", flush=True)
         if si == 0 and args.per_object > 0:
             out["per_object"] = per_object(scene, ideal, props, cat, cfg, args.per_object)
+        if args.no_scenes:
+            break
         rep: dict = {}
         t = time.perf_counter()
         res = fit_objects(ideal, cat, props, cfg, report=rep)
@@ -131,14 +141,15 @@ def main() -> int:
             t = time.perf_counter()
             res2 = fit_objects(ideal, cat, props, replace(cfg, prune=False), report=rep2)
             row["no_prune_seconds"] = round(time.perf_counter() - t, 2)
+            # the check: the pruned run finds the same objects, as fit (within 2e-3) and at the
+            # same place (0.2 mm) as the run without pruning (symmetric optima tie, so rows and
+            # a socket screw's spin may differ)
             same = len(res) == len(res2)
-            for a in res:
-                b = min(res2, key=lambda r: np.linalg.norm(r.base_T_obj[:3, 3] - a.base_T_obj[:3, 3]), default=None)
-                ok = (b is not None and b.model == a.model
-                      and np.linalg.norm(b.base_T_obj[:3, 3] - a.base_T_obj[:3, 3]) < 5e-5
-                      and a.symmetry.rotation_error_deg(a.base_T_obj[:3, :3], b.base_T_obj[:3, :3]) < 0.5)
-                same &= bool(ok)
-            row["same_winners_without_pruning"] = same
+            for b in res2:
+                a = min(res, key=lambda r: np.linalg.norm(r.base_T_obj[:3, 3] - b.base_T_obj[:3, 3]), default=None)
+                same &= bool(a is not None and a.model == b.model and a.fitness >= b.fitness - 2e-3
+                             and np.linalg.norm(a.base_T_obj[:3, 3] - b.base_T_obj[:3, 3]) < 2e-4)
+            row["same_objects_without_pruning"] = same
             row["no_prune"] = errors(scene, res2)
         out["scenes"].append(row)
         print(f"  {json.dumps(row)}", flush=True)

@@ -226,3 +226,22 @@ def test_plain_fit_agrees(nut):
     k = int(np.argmax(res.fitness))
     assert np.linalg.norm(res.t[k] - T_true[:3, 3]) * 1000 < 0.3
     assert nut.symmetry.rotation_error_deg(res.R[k], T_true[:3, :3]) < 1.5
+
+
+def test_pruning_keeps_the_winner(nut):
+    """Unpruned, the best hypothesis among those the pruning keeps is as fit as the best of all,
+    at the same pose (the nut's 12 symmetric optima tie, so the exact row may differ); pruned,
+    the fit ends there too."""
+    T_true, grids, S, batch, cfg = _nut_problem(nut, 216)
+    full = optimise_fast(grids, S, batch, cfg, prune=False)
+    b = int(np.argmax(full.fitness))
+    surv = np.isin(full.ids, full.pruned_at[-1][1])
+    assert surv.sum() < 216 / 5
+    bs = int(np.flatnonzero(surv)[np.argmax(full.fitness[surv])])
+    assert full.fitness[b] - full.fitness[bs] < 2e-3
+    assert np.linalg.norm(full.t[bs] - full.t[b]) < 1e-4
+    assert nut.symmetry.rotation_error_deg(full.R[bs], full.R[b]) < 1.0
+    pruned = optimise_fast(grids, S, batch, cfg)
+    k = int(np.argmax(pruned.fitness))
+    assert abs(pruned.fitness[k] - full.fitness[bs]) < 1e-4
+    assert np.linalg.norm(pruned.t[k] - full.t[bs]) < 1e-5

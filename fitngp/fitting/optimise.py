@@ -171,6 +171,7 @@ def optimise_fast(grids: OccupancyGrids, samples: SampleSet, batch: Batch, cfg: 
     b1, b2, eps = 0.9, 0.999, 1e-8
     lookups = 0
     pruned_at: list[tuple[int, np.ndarray]] = []
+    alive = torch.ones(len(batch), dtype=torch.bool, device=R.device)
     it = 0
     B = samples.points.shape[2]
     stages = _stages(cfg, samples.n_points)
@@ -199,14 +200,24 @@ def optimise_fast(grids: OccupancyGrids, samples: SampleSet, batch: Batch, cfg: 
             t = t + step_t
             if progress is not None and it % 20 == 0:
                 progress("fit", it / cfg.iterations)
-        if keep is not None and prune and it < cfg.iterations:
+        if keep is not None and it < cfg.iterations:
+            # the pruning decision among the (virtual) survivors; with prune=False it is only
+            # recorded, so a run can check that its winner would have survived: hypotheses are
+            # independent, so a surviving winner ends where it ends without pruning
             f, _, _ = _evaluate(grids, samples, R, t, model, grid, n, cfg.chunk_points, grad=False)
-            rows = _prune(f, group, keep, cfg.keep_min)
+            sub = torch.nonzero(alive).flatten()
+            rows = _prune(f[sub], group[sub], keep, cfg.keep_min)
             if not pruned_at and prune_models:
-                rows = _prune_models(f, rows, group, grid, cfg.model_gap)
-            R, t, model, grid, group, ids = R[rows], t[rows], model[rows], grid[rows], group[rows], ids[rows]
-            m_w, v_w, m_t, v_t = m_w[rows], v_w[rows], m_t[rows], v_t[rows]
-            pruned_at.append((it, ids.cpu().numpy()))
+                rows = _prune_models(f[sub], rows, group[sub], grid[sub], cfg.model_gap)
+            rows = sub[rows]
+            if prune:
+                R, t, model, grid, group, ids = R[rows], t[rows], model[rows], grid[rows], group[rows], ids[rows]
+                m_w, v_w, m_t, v_t = m_w[rows], v_w[rows], m_t[rows], v_t[rows]
+                alive = torch.ones(len(rows), dtype=torch.bool, device=R.device)
+            else:
+                alive = torch.zeros_like(alive)
+                alive[rows] = True
+            pruned_at.append((it, ids[alive].cpu().numpy()))
     # re-orthonormalise (float32 products drift slowly) and score with every point
     U, _, Vh = torch.linalg.svd(R)
     R = U @ Vh
@@ -352,8 +363,10 @@ def fit_objects(density_field, catalogue, proposals: list, config: FitConfig | N
     m_idx = batch.model.cpu().numpy()[res.ids]
     p_idx = batch.grid.cpu().numpy()[res.ids]
     cands = [Candidate(int(m_idx[k]), make_pose(res.R[k], res.t[k]), float(res.fitness[k]), int(p_idx[k]),
-                       models[int(m_idx[k])])
+                       models[int(m_idx[k])], int(res.ids[k]))
              for k in range(len(res.ids))]
+    if res.pruned_at:
+        report["survivors"] = res.pruned_at[-1][1]  # batch rows the pruning keeps to the end
     results, unexplained = select(cands, [m.name for m in models], counts, cfg.min_fitness,
                                   cfg.nms_translation_m, cfg.nms_rotation_deg, cfg.nms_overlap)
     # no phantoms: a cluster much larger than what was fitted in it is something else (a nut

@@ -41,6 +41,7 @@ class FitResult:
     margin: float             # fitness − best distinct runner-up's fitness at the same place
     symmetry: Symmetry
     proposal: int = -1        # index of the proposal it grew from
+    hypothesis: int = -1      # row of the optimised batch it grew from
     runner_up: str = ""       # what the runner-up was ("m8x30_hex_bolt", "m8_nut (other pose)")
     error: dict | None = None
 
@@ -78,6 +79,7 @@ class Candidate:
     fitness: float
     proposal: int
     model: ObjectModel
+    hypothesis: int = -1
 
     @property
     def symmetry(self) -> Symmetry:
@@ -153,7 +155,8 @@ def select(cands: list[Candidate], names: list[str], counts: list[int | None], m
         results.append(FitResult(name=f"{names[c.model_index]}_{seq[c.model_index]}", model=names[c.model_index],
                                  model_index=c.model_index, base_T_obj=c.T, fitness=c.fitness,
                                  margin=c.fitness - runner if runner is not None else c.fitness,
-                                 symmetry=c.symmetry, proposal=c.proposal, runner_up=rname))
+                                 symmetry=c.symmetry, proposal=c.proposal, runner_up=rname,
+                                 hypothesis=c.hypothesis))
     explained = {cands[k].proposal for k in kept}
     unexplained = []
     for p in sorted({c.proposal for c in cands} - explained):
