@@ -130,6 +130,13 @@ def _wait(cell: Cell, t: threading.Thread, console: Any) -> bool:
 
 def run_headless(cell: Cell, resume_dir: Path | None = None, stage: Stage = Stage.SCAN, console: Any = None) -> int:
     """Connect, run the job, print the results (and errors vs the truth in sim). Returns the exit code."""
+    import logging
+
+    # the channel's lines are shown by the display; without a handler Python's last-resort one
+    # would print its warnings a second time
+    chan_log = logging.getLogger("fitngp.cell.progress")
+    null = logging.NullHandler()
+    chan_log.addHandler(null)
     display = _Display(console)
     con = display.console
     unsub = cell.channel.subscribe(display)
@@ -149,6 +156,7 @@ def run_headless(cell: Cell, resume_dir: Path | None = None, stage: Stage = Stag
         return _finish(cell, con, interrupted)
     finally:
         unsub()
+        chan_log.removeHandler(null)
         cell.close()
 
 
