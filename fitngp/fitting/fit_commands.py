@@ -95,6 +95,17 @@ def cmd_fit(args) -> int:
                                             clearance=fc.table_clearance_m, min_volume_mm3=fc.min_cluster_mm3)
         print(f"proposals: {len(props)} clusters above the table at z = {table_z * 1000:.1f} mm "
               f"({len(small)} specks ignored)", file=sys.stderr)
+        if not props:
+            from fitngp.fitting.bake import bake_density
+
+            sigma, _ = bake_density(field, lo + [0, 0, fc.table_clearance_m], hi, 0.002)
+            need = -np.log(1 - fc.proposal_occupancy) / beta_length(fc)
+            top = float(torch.quantile(sigma.flatten()[:: max(1, sigma.numel() // 1_000_000)], 0.999))
+            print(f"no object found: the field's density above the table peaks at σ ≈ {top:.0f}/m (99.9th "
+                  f"percentile), matter needs σ > {need:.0f}/m (occupancy {fc.proposal_occupancy} at "
+                  f"β_len {beta_length(fc) * 1000:.1f} mm); the field is probably under-trained "
+                  f"(see its report.json: steps, PSNR) — train longer (--budget) or lower "
+                  f"fit.proposal_occupancy", file=sys.stderr)
         report: dict = {}
         results = fit_objects(field, catalogue, props, fc, progress=progress, table_z=table_z, report=report)
     print(file=sys.stderr)
