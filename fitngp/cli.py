@@ -102,6 +102,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("suite", choices=("paper", "field", "fit", "speed"))
     p.add_argument("--quick", action="store_true", help="a CI-sized smoke run")
     p.add_argument("--out", metavar="DIR", default="docs/bench", help="where results go")
+    p.add_argument("--scenes", metavar="A,B", help="paper: scenes to run (default m8_1..m8_4)")
+    p.add_argument("--seeds", metavar="N", type=int, help="paper: seeds per curve point")
+    p.add_argument("--budget", metavar="SECONDS", type=float, help="paper: field budget per case")
+    p.add_argument("--no-curves", action="store_true", help="paper: only the main table and ablations")
+    p.add_argument("--smoke", action="store_true", help=argparse.SUPPRESS)
 
     p = sub.add_parser("config", help="check a config file, or show every key with its default")
     _add_config(p)

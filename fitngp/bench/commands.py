@@ -1,0 +1,59 @@
+"""``fitngp bench paper|field|fit|speed [--quick]``."""
+
+from __future__ import annotations
+
+import runpy
+import sys
+from pathlib import Path
+
+from fitngp.errors import InputError
+
+SCRIPTS = Path(__file__).resolve().parents[2] / "bench"
+
+
+def cmd_bench(args) -> int:
+    from fitngp.config import load_config
+
+    config = load_config(args.config)
+    out = Path(args.out)
+    if args.suite == "paper":
+        from fitngp.bench.paper import FULL, QUICK, SMOKE, run_paper
+
+        proto = SMOKE if getattr(args, "smoke", False) else QUICK if args.quick else FULL
+        if args.scenes:
+            proto = _replace(proto, scenes=tuple(args.scenes.split(",")))
+        if args.seeds:
+            proto = _replace(proto, seeds=int(args.seeds))
+        if args.budget:
+            proto = _replace(proto, budget_s=float(args.budget))
+        if args.no_curves:
+            proto = _replace(proto, views_curve=(), coverage_curve=())
+        md = run_paper(config, out, proto)
+        print(md.read_text())
+        print(f"written: {md} (+ .json, plots)")
+        return 0
+    if args.suite == "speed":
+        from fitngp.bench.speed import run_speed
+
+        md = run_speed(config, out, quick=args.quick)
+        print(md.read_text())
+        return 0
+    script = SCRIPTS / f"{args.suite}_bench.py"
+    if not script.is_file():
+        raise InputError(f"{script}: the {args.suite} benchmark script is missing from this checkout")
+    argv = [str(script)] + (["--quick"] if args.quick else []) + ["--out", str(out)]
+    old = sys.argv
+    try:
+        sys.argv = argv
+        runpy.run_path(str(script), run_name="__main__")
+    except SystemExit as e:
+        return int(e.code or 0)
+    finally:
+        sys.argv = old
+    return 0
+
+
+def _replace(proto, **kw):
+    from dataclasses import replace
+
+    return replace(proto, **kw)

@@ -1,0 +1,354 @@
+"""``fitngp bench paper``: the paper's quantitative protocol on the simulated cell.
+
+Protocol (PAPER.md), with exact truth instead of graph paper:
+
+- scenes ``m8_1`` … ``m8_4`` (43 instances of M8 nuts, M8x25 bolts, M8x30 hex bolts and M8x25
+  socket screws), each scanned once by the simulated cell (78 views, the real scan code path);
+- per scene the whole job through the cell's own stages (field with pose refinement, detector-free
+  proposals, the fit); the metric is the paper's: the median relative translation and rotation
+  error over all object pairs of a scene, pooled over the scenes, symmetry-aware; absolute errors
+  in the base frame beside it; success rates at 2 mm / 2° and 5 mm / 5°;
+- ablations on the same scans: without camera pose refinement (the field retrained), without the
+  samples along the normal (same field, refit);
+- the sparse-random-views curve (N random views of the 78) and the limited-coverage curve (the
+  views within an angle of a random reference view), each point over several seeds.
+
+Each case runs in its own run folder under ``OUT/work/`` and is stored in ``OUT/cases/`` as soon
+as it finishes, so an interrupted benchmark continues where it stopped (rerun the same command).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from dataclasses import dataclass
+from functools import partial
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fitngp.bench.store import CaseStore, line_plot, machine_stamp, markdown_table, write_report
+
+PAPER = {"all": (1.6, 3.3), "no_refine": (17.3, 49.4), "no_normals": (43.2, 70.1)}
+
+
+@dataclass(frozen=True)
+class Protocol:
+    """What a paper benchmark runs."""
+
+    scenes: tuple[str, ...]
+    views_curve: tuple[int, ...]
+    coverage_curve: tuple[float, ...]
+    seeds: int
+    budget_s: float
+    width: int
+    height: int
+    curve_scene_count: int  # the curves use the first K scenes (they cost one field per point)
+
+
+FULL = Protocol(("m8_1", "m8_2", "m8_3", "m8_4"), (10, 20, 30, 40, 60, 78), (30.0, 60.0, 90.0, 120.0, 180.0),
+                seeds=8, budget_s=180.0, width=640, height=480, curve_scene_count=4)
+QUICK = Protocol(("m8_1",), (10, 20, 40), (45.0, 90.0, 180.0), seeds=1, budget_s=45.0, width=320, height=240,
+                 curve_scene_count=1)
+SMOKE = Protocol(("default",), (8, 16), (60.0, 180.0), seeds=1, budget_s=4.0, width=160, height=120,
+                 curve_scene_count=1)
+"""A seconds-sized run of the same machinery, for the test suite (numbers meaningless)."""
+
+
+# ---------------------------------------------------------------------------------------------
+# running cases through the cell
+
+
+def _base_config(config: Any, proto: Protocol, views: int = 0, seed: int = 0) -> Any:
+    from fitngp.config import with_overrides
+
+    return with_overrides(config, camera={"width": proto.width, "height": proto.height},
+                          field={"budget_s": proto.budget_s})
+
+
+def _cell(config: Any, scene: str, runs_dir: Path) -> Any:
+    from fitngp.cell.cell import Cell
+
+    cell = Cell.from_config(config, sim=True, scene=scene, runs_dir=runs_dir)
+    cell.connect()
+    return cell
+
+
+def scan_scene(config: Any, proto: Protocol, scene: str, work: Path, log=print) -> Path:
+    """Scan ``scene`` once on the simulated cell (78 views); returns the scan run folder."""
+    from fitngp.cell.cell import Cell
+    from fitngp.cell.machine import Stage, State
+    from fitngp.cell.runs import RunFolder
+
+    root = work / f"scan_{scene}"
+    if root.is_dir() and RunFolder.open(root).is_done(Stage.SCAN):
+        return root
+    cfg = _base_config(config, proto)
+    cell = Cell.from_config(cfg, sim=True, scene=scene, runs_dir=work)
+    try:
+        cell.connect()
+        if root.is_dir():
+            shutil.rmtree(root)
+        run = RunFolder.create(work, cell.config, name=root.name)
+        run.mark(Stage.SCAN, "pending")
+        state = _run_stages(cell, run, (Stage.SCAN,))
+        if state is not State.DONE and not run.is_done(Stage.SCAN):
+            raise RuntimeError(f"scan of {scene} ended in {state}")
+    finally:
+        cell.close()
+    log(f"  scanned {scene}")
+    return root
+
+
+def _run_stages(cell: Any, run: Any, stages: tuple) -> Any:
+    """Run some of the job's stages in ``run`` through the cell's own stage functions and fault
+    policy (the same code as a full job)."""
+    from fitngp.cell.machine import Stage, State
+    from fitngp.cell.pipeline import StageContext
+
+    for stage in stages:
+        ctx = StageContext(cell.config, run, cell.arm, cell.camera, cell.gripper, cell.channel, stage,
+                           sim_world=cell.sim_world)
+        run.mark(stage, "running")
+        ok = cell.pipeline[stage](ctx)
+        if not ok:
+            run.mark(stage, "interrupted")
+            return State.STOPPED
+        run.mark(stage, "done")
+    return State.DONE if stages[-1] is Stage.FIT else State.READY
+
+
+def subset_dataset(src_scan: Path, dst_scan: Path, keep: list[int]) -> None:
+    """Write a dataset holding only the frames with view indices in ``keep`` (images linked)."""
+    doc = json.loads((src_scan / "transforms.json").read_text())
+    frames = [f for f in doc["frames"] if int(f.get("fitngp", {}).get("view_index", -1)) in set(keep)]
+    dst_scan.mkdir(parents=True, exist_ok=True)
+    (dst_scan / "images").mkdir(exist_ok=True)
+    for f in frames:
+        src = src_scan / f["file_path"]
+        dst = dst_scan / f["file_path"]
+        if not dst.exists():
+            try:
+                dst.hardlink_to(src)
+            except OSError:
+                shutil.copy2(src, dst)
+    for name in ("truth.json",):
+        if (src_scan / name).is_file():
+            shutil.copy2(src_scan / name, dst_scan / name)
+    truth_dir = src_scan / "truth"
+    if truth_dir.is_dir() and not (dst_scan / "truth").exists():
+        try:
+            (dst_scan / "truth").symlink_to(truth_dir.resolve(), target_is_directory=True)
+        except OSError:
+            shutil.copytree(truth_dir, dst_scan / "truth")
+    from fitngp.io import atomic_write_json
+
+    atomic_write_json(dst_scan / "transforms.json", {**doc, "frames": frames})
+
+
+def view_indices(scan: Path) -> list[int]:
+    doc = json.loads((scan / "transforms.json").read_text())
+    return sorted(int(f["fitngp"]["view_index"]) for f in doc["frames"])
+
+
+def camera_directions(scan: Path) -> dict[int, np.ndarray]:
+    """Unit vector from the scan centre to each camera (for the coverage curve)."""
+    doc = json.loads((scan / "transforms.json").read_text())
+    pos = {int(f["fitngp"]["view_index"]): np.asarray(f["transform_matrix"], float)[:3, 3] for f in doc["frames"]}
+    centre = np.mean(list(pos.values()), axis=0)
+    centre[2] = 0.0
+    return {k: (p - centre) / np.linalg.norm(p - centre) for k, p in pos.items()}
+
+
+def run_case(config: Any, proto: Protocol, scene: str, scan_root: Path, work: Path, name: str,
+             keep: list[int] | None = None, field_overrides: dict | None = None,
+             fit_overrides: dict | None = None, reuse_field_from: Path | None = None) -> dict:
+    """One case: (a subset of) a scan → field → proposals → fit, scored against the truth."""
+    from fitngp.cell.machine import Stage
+    from fitngp.cell.runs import RunFolder
+    from fitngp.config import with_overrides
+
+    cfg = _base_config(config, proto)
+    if field_overrides:
+        cfg = with_overrides(cfg, field=field_overrides)
+    if fit_overrides:
+        cfg = with_overrides(cfg, fit=fit_overrides)
+    root = work / name
+    if root.exists():
+        shutil.rmtree(root)
+    run = RunFolder.create(work, cfg, name=name)
+    src = RunFolder.open(scan_root).scan_dir
+    subset_dataset(src, run.scan_dir, keep if keep is not None else view_indices(src))
+    run.mark(Stage.SCAN, "done")
+    stages: tuple = (Stage.FIELD, Stage.PROPOSE, Stage.FIT)
+    if reuse_field_from is not None:
+        shutil.copytree(RunFolder.open(reuse_field_from).field_dir, run.field_dir, dirs_exist_ok=True)
+        run.mark(Stage.FIELD, "done")
+        stages = (Stage.PROPOSE, Stage.FIT)
+    from fitngp.cell.cell import Cell
+
+    cell = Cell.from_config(cfg, sim=True, scene=scene, runs_dir=work)
+    t0 = time.time()
+    try:
+        _run_stages(cell, run, stages)
+    finally:
+        cell.close()
+    return {"scene": scene, "case": name, "views": len(keep) if keep is not None else None,
+            "seconds": round(time.time() - t0, 1), **score_run(run.root)}
+
+
+def score_run(root: Path) -> dict:
+    """Absolute and pairwise errors of a finished run against its truth (symmetry-aware)."""
+    from fitngp.fitting.metrics import match_to_truth, relative_errors
+    from fitngp.fitting.results import load_truth
+
+    root = Path(root)
+    truth, _ = load_truth(root / "scan" / "truth.json")
+    poses = json.loads((root / "poses.json").read_text())["objects"]
+    est = [(o["model"], np.asarray(o["base_T_obj"], float)) for o in poses]
+    pairs = match_to_truth(est, [(t.model, t.base_T_obj) for t in truth])
+    abs_t, abs_r, Te, Tt, syms = [], [], [], [], []
+    for ti, ei in pairs:
+        if ei is None:
+            continue
+        t = truth[ti]
+        T = est[ei][1]
+        abs_t.append(float(np.linalg.norm(T[:3, 3] - t.base_T_obj[:3, 3]) * 1000))
+        abs_r.append(float(t.symmetry.rotation_error_deg(T[:3, :3], t.base_T_obj[:3, :3])))
+        Te.append(T)
+        Tt.append(t.base_T_obj)
+        syms.append(t.symmetry)
+    pm, pd = relative_errors(Te, Tt, syms)
+    field_report = {}
+    fr = root / "field" / "report.json"
+    if fr.is_file():
+        try:
+            field_report = json.loads(fr.read_text())
+        except json.JSONDecodeError:
+            field_report = {}
+    fit_report = json.loads((root / "fit_report.json").read_text()) if (root / "fit_report.json").is_file() else {}
+    return {"objects": len(truth), "found": len(abs_t), "results": len(poses),
+            "abs_translation_mm": abs_t, "abs_rotation_deg": abs_r,
+            "pair_translation_mm": pm.tolist(), "pair_rotation_deg": pd.tolist(),
+            "psnr": field_report.get("held_out_psnr"), "field_s": field_report.get("elapsed_s"),
+            "fit_s": fit_report.get("seconds") or fit_report.get("elapsed_s")}
+
+
+# ---------------------------------------------------------------------------------------------
+# aggregation
+
+
+def _median(xs: list[float]) -> float:
+    return float(np.median(xs)) if xs else float("nan")
+
+
+def pooled(cases: list[dict]) -> dict[str, float]:
+    """Medians pooled over cases (the paper pools all object pairs of all scenes)."""
+    pt = [x for c in cases for x in c["pair_translation_mm"]]
+    pr = [x for c in cases for x in c["pair_rotation_deg"]]
+    at = [x for c in cases for x in c["abs_translation_mm"]]
+    ar = [x for c in cases for x in c["abs_rotation_deg"]]
+    n_obj = sum(c["objects"] for c in cases)
+    ok2 = sum(1 for t, r in zip(at, ar) if t <= 2 and r <= 2)
+    ok5 = sum(1 for t, r in zip(at, ar) if t <= 5 and r <= 5)
+    return {"pair_mm": _median(pt), "pair_deg": _median(pr), "abs_mm": _median(at), "abs_deg": _median(ar),
+            "found": sum(c["found"] for c in cases), "objects": n_obj,
+            "success_2": ok2 / n_obj if n_obj else float("nan"), "success_5": ok5 / n_obj if n_obj else float("nan")}
+
+
+def run_paper(config: Any, out: Path, proto: Protocol, log=print) -> Path:
+    """Run (or continue) the protocol; write ``OUT/paper.md``, ``paper.json`` and the plots."""
+    out = Path(out)
+    work = out / "work"
+    work.mkdir(parents=True, exist_ok=True)
+    store = CaseStore(out)
+    results: dict[str, list[dict]] = {"all": [], "no_refine": [], "no_normals": []}
+    for scene in proto.scenes:
+        log(f"scene {scene}")
+        scan_root = scan_scene(config, proto, scene, work, log)
+        case = partial(run_case, config, proto, scene, scan_root, work)
+        results["all"].append(store.run(f"{scene}-all", partial(case, f"{scene}-all"), log))
+        results["no_normals"].append(store.run(
+            f"{scene}-no_normals", partial(case, f"{scene}-no_normals", fit_overrides={"use_normal_samples": False},
+                                           reuse_field_from=work / f"{scene}-all"), log))
+        results["no_refine"].append(store.run(
+            f"{scene}-no_refine", partial(case, f"{scene}-no_refine", field_overrides={"refine_poses": False}), log))
+    curves: dict[str, dict[float, list[dict]]] = {"views": {}, "coverage": {}}
+    for scene in proto.scenes[: proto.curve_scene_count]:
+        scan_root = work / f"scan_{scene}"
+        case = partial(run_case, config, proto, scene, scan_root, work)
+        src = scan_root / "scan"
+        all_views = view_indices(src)
+        dirs = camera_directions(src)
+        for n in proto.views_curve:
+            for seed in range(proto.seeds):
+                rng = np.random.default_rng(1000 * seed + n)
+                keep = sorted(rng.choice(all_views, size=min(n, len(all_views)), replace=False).tolist())
+                key = f"{scene}-views{n}-s{seed}"
+                curves["views"].setdefault(n, []).append(store.run(key, partial(case, key, keep), log))
+        for ang in proto.coverage_curve:
+            for seed in range(proto.seeds):
+                rng = np.random.default_rng(7000 + seed)
+                ref = int(rng.choice(all_views))
+                keep = [v for v in all_views
+                        if np.degrees(np.arccos(np.clip(dirs[v] @ dirs[ref], -1, 1))) <= ang + 1e-9]
+                key = f"{scene}-cov{int(ang)}-s{seed}"
+                curves["coverage"].setdefault(ang, []).append(store.run(key, partial(case, key, keep), log))
+    return write_paper_report(out, proto, results, curves)
+
+
+def write_paper_report(out: Path, proto: Protocol, results: dict, curves: dict) -> Path:
+    stamp = machine_stamp(_device())
+    summary = {k: pooled(v) for k, v in results.items()}
+    rows = []
+    labels = {"all": "all", "no_refine": "without camera pose refinement", "no_normals": "without normal samples"}
+    for k in ("all", "no_refine", "no_normals"):
+        s = summary[k]
+        pt, pr = PAPER[k]
+        rows.append([labels[k], s["pair_mm"], s["pair_deg"], pt, pr, s["abs_mm"], s["abs_deg"],
+                     f"{s['found']}/{s['objects']}", f"{100 * s['success_2']:.0f}%", f"{100 * s['success_5']:.0f}%"])
+    main = markdown_table(["", "ours mm", "ours °", "paper mm", "paper °", "abs mm", "abs °", "found",
+                           "≤2mm/2°", "≤5mm/5°"], rows)
+    per_scene = markdown_table(
+        ["scene", "objects", "found", "pair mm", "pair °", "abs mm", "abs °", "PSNR dB", "field s", "fit s"],
+        [[c["scene"], c["objects"], c["found"], _median(c["pair_translation_mm"]), _median(c["pair_rotation_deg"]),
+          _median(c["abs_translation_mm"]), _median(c["abs_rotation_deg"]),
+          c["psnr"] if c["psnr"] is not None else "-", c["field_s"] or "-", c["fit_s"] or "-"]
+         for c in results["all"]])
+    sections = [("Main result and ablations (median relative error over all object pairs)", main),
+                ("Per scene (all)", per_scene)]
+    plots = {}
+    for curve, xlabel in (("views", "views (random subset of the scan)"),
+                          ("coverage", "coverage: views within this angle of a reference view (deg)")):
+        pts = sorted(curves.get(curve, {}).items())
+        if not pts:
+            continue
+        xs = [float(x) for x, _ in pts]
+        ys_t = [pooled(cs)["pair_mm"] for _, cs in pts]
+        ys_r = [pooled(cs)["pair_deg"] for _, cs in pts]
+        path_t = line_plot(out / f"paper_{curve}.png", xs, {"translation (mm)": ys_t, "rotation (deg)": ys_r},
+                           xlabel, "median pair error", f"{curve} curve ({proto.seeds} seed(s) per point)",
+                           reference={"5 mm / 5°": 5.0})
+        plots[curve] = path_t.name
+        table = markdown_table([xlabel, "pair mm", "pair °", "found", "runs"],
+                               [[x, t, r, f"{pooled(cs)['found']}/{pooled(cs)['objects']}", len(cs)]
+                                for (x, cs), t, r in zip(pts, ys_t, ys_r)])
+        sections.append((f"{curve.capitalize()} curve", f"![{curve}]({path_t.name})\n\n{table}"))
+    proto_txt = (f"scenes {', '.join(proto.scenes)}; {proto.width}×{proto.height}; field budget {proto.budget_s:g} s; "
+                 f"{proto.seeds} seed(s) per curve point; curves on {proto.curve_scene_count} scene(s)")
+    sections.insert(0, ("Protocol", proto_txt))
+    raw = {"protocol": proto.__dict__, "summary": summary, "cases": results,
+           "curves": {k: {str(x): cs for x, cs in v.items()} for k, v in curves.items()}, "plots": plots}
+    return write_report(out, "paper", "fitngp bench paper — the paper's protocol on the simulated cell",
+                        stamp, sections, raw)
+
+
+def _device() -> str:
+    try:
+        import torch
+
+        return f"cuda ({torch.cuda.get_device_name(0)})" if torch.cuda.is_available() else "cpu"
+    except Exception:  # torch missing is reported elsewhere
+        return "cpu"
