@@ -16,8 +16,10 @@ $(STAMP): pyproject.toml
 
 setup: $(STAMP)
 
+# the integrator's step (calibrate the simulated cell, ~10 s), then the operator's job with it
 demo: $(STAMP)
-	$(BIN)/fitngp run --headless --sim
+	$(BIN)/fitngp calibrate --headless --sim --out runs/calibration
+	$(BIN)/fitngp run --headless --sim --config config/demo.yaml
 
 test: $(STAMP)
 	$(BIN)/ruff check fitngp tests

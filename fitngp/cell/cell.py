@@ -218,6 +218,10 @@ class Cell:
             else:
                 self.machine.handle(Abort())
                 running = False
+                if not self._busy.locked():
+                    # nothing runs: the stop/pause requests of the ended job must not block the next
+                    # step (e.g. a wizard step repeated after a STOP)
+                    self._clear_requests()
         if running:
             try:
                 self.arm.stop()

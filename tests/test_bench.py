@@ -1,0 +1,30 @@
+"""`fitngp bench paper` machinery on a seconds-sized protocol: every table, plot and the raw JSON
+are written, and a rerun resumes from the stored cases instead of recomputing them."""
+
+import json
+
+from fitngp.cli import main
+
+
+def test_bench_paper_smoke_writes_every_table_and_plot_and_resumes(tmp_path, capsys):
+    out = tmp_path / "bench"
+    assert main(["bench", "paper", "--smoke", "--out", str(out)]) == 0
+    md = (out / "paper.md").read_text()
+    for heading in ("Main result and ablations", "Per scene", "Views curve", "Coverage curve"):
+        assert heading in md
+    for row in ("without camera pose refinement", "without normal samples", "1.60", "17.30", "43.20"):
+        assert row in md
+    assert (out / "paper_views.png").stat().st_size > 1000
+    assert (out / "paper_coverage.png").stat().st_size > 1000
+    raw = json.loads((out / "paper.json").read_text())
+    assert {"stamp", "summary", "cases", "curves"} <= set(raw)
+    assert raw["stamp"]["cores"] >= 1 and raw["stamp"]["commit"]
+    cases = sorted(p.name for p in (out / "cases").glob("*.json"))
+    assert "default-all.json" in cases and "default-no_refine.json" in cases and len(cases) == 7
+    # every case scored against the truth of the 5 objects of the default scene
+    assert all(json.loads((out / "cases" / c).read_text())["objects"] == 5 for c in cases)
+    capsys.readouterr()
+    stamps = {c: (out / "cases" / c).stat().st_mtime_ns for c in cases}
+    assert main(["bench", "paper", "--smoke", "--out", str(out)]) == 0
+    assert "already done (resumed)" in capsys.readouterr().out
+    assert {c: (out / "cases" / c).stat().st_mtime_ns for c in cases} == stamps
