@@ -2,15 +2,13 @@
 
 The scan is the real one (planner, ruckig, SimArm in simulated time, SimCamera renders). Field,
 proposals and fit are small stand-ins here so the module stays fast on 2 cores (the real ones
-train for minutes); ``test_full_real_job_reaches_results`` runs every real stage (slow: only
-with FITNGP_SLOW=1, and only once the fitting pipeline imports).
+train for minutes); ``test_full_real_job_reaches_results`` runs every real stage on a tiny scan (~25 s).
 """
 
 from __future__ import annotations
 
 import asyncio
 import json
-import os
 import time
 
 import pytest
@@ -153,21 +151,6 @@ def test_fault_mid_scan_banner_then_resume_completes_the_scan(tmp_path):
         cell.close()
 
 
-def _real_pipeline_built() -> bool:
-    import importlib
-
-    needs = {"fitngp.fitting.field": "train_field", "fitngp.fitting.proposals": "propose_from_density",
-             "fitngp.fitting.optimise": "fit_objects", "fitngp.fitting.results": "write_poses_json",
-             "fitngp.cell.report": "write_overlays"}
-    try:
-        return all(hasattr(importlib.import_module(m), name) for m, name in needs.items())
-    except ImportError:
-        return False
-
-
-@pytest.mark.slow
-@pytest.mark.skipif(not os.environ.get("FITNGP_SLOW"), reason="minutes on 2 cores: set FITNGP_SLOW=1")
-@pytest.mark.skipif(not _real_pipeline_built(), reason="the fitting pipeline (propose/fit) is not built yet")
 def test_full_real_job_reaches_results(tmp_path):
     config = tiny_config(tmp_path)
     cell = Cell.from_config(config, sim=True)
