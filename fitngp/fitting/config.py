@@ -89,7 +89,13 @@ class FitConfig:
     beta_unit_m: float = option(0.1, "length of one unit of the paper's (instant-ngp, normalised) scene "
                                      "coordinates, m: beta * beta_unit_m is the occupancy length (1 mm)", gt=0)
     delta_s: float = option(0.0, "half-width of the surface band, m (0 = on the surface)", ge=0)
+    delta_in: float = option(0.0, "the surface band is moved this far inside the model along the normal, m "
+                                  "(0 = the paper's, on the surface)", ge=0)
     delta_n: float = option(0.005, "offset of the normal band beyond the surface band, m", gt=0)
+    trained_field_bands: tuple[float, ...] = option(
+        (0.001, 0.001), "(delta_in, delta_n) used for a trained radiance field (fitngp Field) instead of the "
+                        "paper's: its surface is soft (s ~ 0.35 on the true surface), and the paper's bands "
+                        "let a smaller model sink into the matter and win (docs/fit.md); empty = as configured")
     samples_per_band: int = option(1, "samples along the normal in each band (1: the paper's practice)", ge=1)
     use_normal_samples: bool = option(True, "ablation switch: samples along the normal")
     fast: bool = option(True, "analytic gradients, coarse-to-fine point counts and pruning (False: the plain "

@@ -52,7 +52,9 @@ def band_offsets(cfg: FitConfig) -> tuple[np.ndarray, np.ndarray]:
         surf = np.linspace(-cfg.delta_s, cfg.delta_s, k)
     else:
         surf = np.zeros(1) if cfg.delta_s == 0 else np.linspace(-cfg.delta_s, cfg.delta_s, max(k, 1))
-    offs = [surf]
+    # delta_in > 0: the "surface" band sits that far inside the model (a soft trained field reads
+    # s ~ 0.35 on the true surface; the paper's band rewards sinking a smaller model into matter)
+    offs = [surf - cfg.delta_in]
     w = [np.full(len(surf), 1.0 / len(surf))]
     if cfg.use_normal_samples:
         norm = cfg.delta_s + cfg.delta_n * np.arange(1, k + 1) / k

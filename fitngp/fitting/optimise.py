@@ -285,6 +285,25 @@ def plausible_models(models: list, proposal: object, factor: float = 1.15, slack
     return [k for k, m in enumerate(models) if m.diameter <= factor * size + slack]
 
 
+def _bands_for(density_field, cfg: FitConfig) -> FitConfig:
+    """The band offsets for this field: ``trained_field_bands`` for a trained fitngp field.
+
+    A trained field's surface is soft (occupancy ~0.35 on the true surface, ~0.6 at 1 mm inside,
+    ~0.1 at 1 mm outside on the default scene): with the paper's bands (surface, +5 mm) a model
+    smaller than the object scores higher sunk into the matter (an M8x25 bolt in an M8x30's place,
+    or in a socket screw's), while inside-minus-outside at ±1 mm ranks the true model first.
+    """
+    from dataclasses import replace
+
+    try:
+        from fitngp.fitting.field import Field
+    except ImportError:  # pragma: no cover - the field package is optional
+        return cfg
+    if isinstance(density_field, Field) and len(cfg.trained_field_bands) == 2:
+        return replace(cfg, delta_in=float(cfg.trained_field_bands[0]), delta_n=float(cfg.trained_field_bands[1]))
+    return cfg
+
+
 def fit_objects(density_field, catalogue, proposals: list, config: FitConfig | None = None,
                 progress: Progress | None = None, table_z: float | None = None,
                 report: dict | None = None) -> list:
@@ -306,7 +325,7 @@ def fit_objects(density_field, catalogue, proposals: list, config: FitConfig | N
     from fitngp.fitting.hypotheses import rotation_hypotheses
     from fitngp.fitting.results import Candidate, select
 
-    cfg = config or FitConfig()
+    cfg = _bands_for(density_field, config or FitConfig())
     t_start = time.perf_counter()
     if hasattr(catalogue, "entries"):
         models = catalogue.models
