@@ -245,3 +245,18 @@ def test_pruning_keeps_the_winner(nut):
     k = int(np.argmax(pruned.fitness))
     assert abs(pruned.fitness[k] - full.fitness[bs]) < 1e-4
     assert np.linalg.norm(pruned.t[k] - full.t[bs]) < 1e-5
+
+
+def test_trained_field_bands():
+    """Inside-minus-outside bands for trained fields only; the ideal density keeps the paper's."""
+    from fitngp.fitting.field import Field
+    from fitngp.fitting.fitness import band_offsets
+    from fitngp.fitting.optimise import _bands_for
+
+    offs, w = band_offsets(FitConfig(delta_in=0.001, delta_n=0.001))
+    assert np.allclose(offs, [-0.001, 0.001]) and np.allclose(w, [1.0, -1.0])
+    cfg = FitConfig()
+    assert _bands_for(object(), cfg) is cfg
+    trained = _bands_for(Field.__new__(Field), cfg)
+    assert (trained.delta_in, trained.delta_n) == (0.001, 0.001)
+    assert _bands_for(Field.__new__(Field), FitConfig(trained_field_bands=())).delta_n == cfg.delta_n
