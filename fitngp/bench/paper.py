@@ -240,6 +240,13 @@ def score_run(root: Path) -> dict:
 # aggregation
 
 
+def _seconds(v: Any) -> Any:
+    """The fit's time: a number, or its per-phase dict's total."""
+    if isinstance(v, dict):
+        v = v.get("total")
+    return round(float(v), 1) if isinstance(v, (int, float)) else "-"
+
+
 def _median(xs: list[float]) -> float:
     return float(np.median(xs)) if xs else float("nan")
 
@@ -315,7 +322,7 @@ def write_paper_report(out: Path, proto: Protocol, results: dict, curves: dict) 
         ["scene", "objects", "found", "pair mm", "pair °", "abs mm", "abs °", "PSNR dB", "field s", "fit s"],
         [[c["scene"], c["objects"], c["found"], _median(c["pair_translation_mm"]), _median(c["pair_rotation_deg"]),
           _median(c["abs_translation_mm"]), _median(c["abs_rotation_deg"]),
-          c["psnr"] if c["psnr"] is not None else "-", c["field_s"] or "-", c["fit_s"] or "-"]
+          c["psnr"] if c["psnr"] is not None else "-", c["field_s"] or "-", _seconds(c["fit_s"])]
          for c in results["all"]])
     sections = [("Main result and ablations (median relative error over all object pairs)", main),
                 ("Per scene (all)", per_scene)]
