@@ -256,8 +256,8 @@ def test_stop_never_raises_and_is_quick_when_idle_or_disconnected():
 
 def test_stalled_timestamp_is_stale_state(cell):
     c, arm = cell
-    arm.joint_state()
     c.stall()  # isConnected() stays True; only the timestamp freezes
+    arm.joint_state()  # the driver sees the frozen value once (still fresh: it may just have changed)
     time.sleep(0.15)
     with pytest.raises(StaleState):
         arm.joint_state()
