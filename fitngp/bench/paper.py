@@ -61,19 +61,11 @@ SMOKE = Protocol(("default",), (8, 16), (60.0, 180.0), seeds=1, budget_s=4.0, wi
 # running cases through the cell
 
 
-def _base_config(config: Any, proto: Protocol, views: int = 0, seed: int = 0) -> Any:
+def _base_config(config: Any, proto: Protocol) -> Any:
     from fitngp.config import with_overrides
 
     return with_overrides(config, camera={"width": proto.width, "height": proto.height},
                           field={"budget_s": proto.budget_s})
-
-
-def _cell(config: Any, scene: str, runs_dir: Path) -> Any:
-    from fitngp.cell.cell import Cell
-
-    cell = Cell.from_config(config, sim=True, scene=scene, runs_dir=runs_dir)
-    cell.connect()
-    return cell
 
 
 def scan_scene(config: Any, proto: Protocol, scene: str, work: Path, log=print) -> Path:
