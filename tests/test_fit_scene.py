@@ -62,16 +62,10 @@ def test_every_object_found_with_the_right_model_and_no_phantoms(fitted):
         sym = parse_symmetry(o.symmetry)
         t_mm = np.linalg.norm(r.base_T_obj[:3, 3] - o.base_T_obj[:3, 3]) * 1000
         assert t_mm < 0.3, (o.name, t_mm)
-        if o.model == "m8x25_socket_screw":
-            # the spin of a socket screw about its axis is seen only through the 6 mm hex socket,
-            # and only to second order: the fitness varies by 1e-4 over ±4° (a limit of the
-            # fitness, docs/fit.md), so the axis is held to 1.5° and the spin only to 6°
-            axis = parse_symmetry("revolution").rotation_error_deg(r.base_T_obj[:3, :3], o.base_T_obj[:3, :3])
-            assert axis < 1.5, (o.name, axis)
-            assert sym.rotation_error_deg(r.base_T_obj[:3, :3], o.base_T_obj[:3, :3]) < 6.0
-        else:
-            deg = sym.rotation_error_deg(r.base_T_obj[:3, :3], o.base_T_obj[:3, :3])
-            assert deg < 1.5, (o.name, deg)
+        # the socket screw's spin is seen only through its 6 mm hex socket: refined apart, on
+        # the spin-sensitive surface (fitting/spin.py); the whole-model fitness is flat in it
+        deg = sym.rotation_error_deg(r.base_T_obj[:3, :3], o.base_T_obj[:3, :3])
+        assert deg < 1.5, (o.name, deg)
         assert r.fitness > 0.8
         T_est.append(r.base_T_obj)
         T_true.append(o.base_T_obj)

@@ -79,6 +79,10 @@ def _child_main(cfg: ArmConfig, sdk_path: str | None, probe_path: str | None, us
                 arm.stop()  # the app is gone: stop
                 return
             arm.stop()
+            try:
+                stop.send("done")  # the parent waits for this, so a stop never lands on a later move
+            except (EOFError, OSError):
+                return
 
     def query_loop() -> None:
         while True:
@@ -272,11 +276,19 @@ class UrArmProcess:
 
     def stop(self) -> None:
         """Stop at once, from any thread: one message on the stop pipe, which the child handles
-        even while a move runs. Never raises, never blocks long."""
+        even while a move runs. Never raises, never blocks long (≤ 0.15 s).
+
+        It waits (up to 0.1 s) for the child to say the stop was handled: without that, a stop
+        sent while idle could reach the child after the next move's command and stop that move.
+        """
         try:
             if self._alive() and self._stop_lock.acquire(timeout=0.05):
                 try:
+                    while self._stop.poll(0):   # answers to earlier stops that timed out
+                        self._stop.recv()
                     self._stop.send("stop")
+                    if self._stop.poll(0.1):
+                        self._stop.recv()
                 finally:
                     self._stop_lock.release()
         except Exception as e:  # stop never raises

@@ -117,6 +117,18 @@ class FitConfig:
     polish_iterations: int = option(40, "fast fit: polishing steps (0 = none)", ge=0)
     polish_keep: int = option(4, "fast fit: hypotheses of each (proposal, model) group that are polished", ge=1)
     polish_lr_scale: float = option(0.2, "fast fit: polishing learning rates as a fraction of lr_*", gt=0, le=1)
+    spin_refine: bool = option(True, "refine each result's spin about its symmetry axis on the spin-sensitive "
+                                     "surface only (fitting/spin.py; not for continuous symmetries)")
+    spin_samples: int = option(40000, "surface samples drawn to find the spin-sensitive ones", ge=1000)
+    spin_min_lever_m: float = option(0.0003, "a surface sample is spin-sensitive when |n . (e_z x p)| exceeds "
+                                            "this, m (how far it moves along its normal per radian)", gt=0)
+    spin_window_m: float = option(0.0012, "the spin refinement reads each point's edge within this distance "
+                                          "along its normal, both ways, m", gt=0.0004, le=0.005)
+    spin_min_found: float = option(0.6, "the spin is refined only where the field shows an edge at this "
+                                        "fraction of the sensitive points (else it is not observable)", gt=0, le=1)
+    spin_iterations: int = option(8, "Gauss-Newton steps of the spin refinement", ge=1, le=50)
+    spin_search_deg: float = option(30.0, "the spin refinement turns a fit at most +-min(180/N, this) degrees", gt=0,
+                                    le=180)
     prune: bool = option(True, "fast fit: prune hypotheses (and hopeless models) after each coarse stage")
     keep_min: int = option(8, "never prune a group below this many hypotheses", ge=1)
     chunk_points: int = option(2_000_000, "point lookups per evaluation chunk (memory bound)", ge=10_000)
@@ -143,6 +155,7 @@ class FitConfig:
     search_height_m: float = option(0.08, "height of the proposal search box above the table, m", gt=0)
     table_from_density: bool = option(True, "estimate the table plane from the density (near cell.table_z)")
     overlay_views: int = option(4, "captured views to draw the fitted silhouettes on (0 = none)", ge=0)
+
 
 
 @dataclass(frozen=True)

@@ -403,6 +403,18 @@ def fit_objects(density_field, catalogue, proposals: list, config: FitConfig | N
                               "why": f"cluster of {vol:.0f} mm³, the fitted {', '.join(r.model for r in mine)} "
                                      f"explain {explained:.0f} mm³"})
             results = [r for r in results if r.proposal != p]
+    t_spin = time.perf_counter()
+    if cfg.spin_refine:
+        from fitngp.fitting.spin import refine_spin
+
+        spin_floor = None if table_z is None else table_z + cfg.table_clearance_m
+        report["spin_deg"] = {}
+        for r in results:
+            # the fitness and margin stay those of the optimised pose: the turn changes the
+            # whole-model fitness by ~1e-4 (that flatness is why the spin is refined apart)
+            r.base_T_obj, turn = refine_spin(density_field, models[r.model_index], r.base_T_obj, cfg, spin_floor)
+            report["spin_deg"][r.name] = None if turn is None else round(turn, 2)
+    t_spin = time.perf_counter() - t_spin
     report["results"] = len(results)
     report["hypotheses"] = len(batch)
     report["groups"] = group
@@ -411,7 +423,7 @@ def fit_objects(density_field, catalogue, proposals: list, config: FitConfig | N
                               "best_model": models[c.model_index].name, "best_fitness": round(c.fitness, 4)}
                              for c in unexplained] + withdrawn
     report["seconds"] = {"bake": t_bake - t_start, "optimise": res.seconds - t_polish, "polish": t_polish,
-                         "total": time.perf_counter() - t_start}
+                         "spin": t_spin, "total": time.perf_counter() - t_start}
     if progress:
         progress("fit", 1.0)
     return results
