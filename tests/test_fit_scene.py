@@ -66,6 +66,7 @@ def test_every_object_found_with_the_right_model_and_no_phantoms(fitted):
         # the spin-sensitive surface (fitting/spin.py); the whole-model fitness is flat in it
         deg = sym.rotation_error_deg(r.base_T_obj[:3, :3], o.base_T_obj[:3, :3])
         assert deg < 1.5, (o.name, deg)
+        assert r.spin_observable is True and r.to_json()["spin_observable"] is True
         assert r.fitness > 0.8
         T_est.append(r.base_T_obj)
         T_true.append(o.base_T_obj)

@@ -280,7 +280,8 @@ def fit_stage(ctx: StageContext) -> bool:
     for r in results:
         e = r.error or {}
         err = (f"  error {e['translation_mm']:.2f} mm {e['rotation_deg']:.2f}°" if "translation_mm" in e else "")
-        ctx.log(f"  {r.name}: fitness {r.fitness:.3f} margin {r.margin:.3f}{err}")
+        spin = "  (spin about its axis not observable in the field)" if r.spin_observable is False else ""
+        ctx.log(f"  {r.name}: fitness {r.fitness:.3f} margin {r.margin:.3f}{err}{spin}")
     for u in report.get("unexplained", []):
         ctx.log(f"  unexplained cluster at {[round(1000 * v, 1) for v in u['centre_m']]} mm "
                 f"(best {u['best_model']} fitness {u['best_fitness']})", "warning")

@@ -78,10 +78,11 @@ def write_report(run: RunFolder, config: Any = None) -> Path:
         lines += [head, sep]
         for o in objects:
             pos = o.get("position_m") or [r[3] for r in o["base_T_obj"][:3]]
+            spin = " (spin not observable)" if o.get("spin_observable") is False else ""
             row = (f"| {o.get('name', '')} | {o.get('model', '')} | "
                    + " | ".join(f"{1000 * v:.2f}" for v in pos)
                    + f" | {o.get('fitness', float('nan')):.3f} | {o.get('margin', float('nan')):.3f} | "
-                     f"{o.get('symmetry', '')} |")
+                     f"{o.get('symmetry', '')}{spin} |")
             if has_err:
                 e = o.get("error") or {}
                 te, re_ = e.get("translation_mm"), e.get("rotation_deg")

@@ -133,7 +133,8 @@ def cmd_fit(args) -> int:
         p = r.position * 1000
         err = f"   {r.error['translation_mm']:.2f} / {r.error['rotation_deg']:.2f}" if r.error else ""
         print(f"{r.name:24s} {r.model:20s} {r.fitness:7.3f} {r.margin:7.3f}  "
-              f"{p[0]:7.1f} {p[1]:7.1f} {p[2]:6.1f}{err}")
+              f"{p[0]:7.1f} {p[1]:7.1f} {p[2]:6.1f}{err}"
+              + ("   spin not observable" if r.spin_observable is False else ""))
     for u in report.get("unexplained", []):
         why = u.get("why") or f"best: {u['best_model']}, fitness {u['best_fitness']:.3f} < {fc.min_fitness}"
         print(f"unexplained cluster at {np.round(np.array(u['centre_m']) * 1000, 1).tolist()} mm ({why})")

@@ -414,6 +414,8 @@ def fit_objects(density_field, catalogue, proposals: list, config: FitConfig | N
             # whole-model fitness by ~1e-4 (that flatness is why the spin is refined apart)
             r.base_T_obj, turn = refine_spin(density_field, models[r.model_index], r.base_T_obj, cfg, spin_floor)
             report["spin_deg"][r.name] = None if turn is None else round(turn, 2)
+            if not models[r.model_index].symmetry.continuous:
+                r.spin_observable = turn is not None
     t_spin = time.perf_counter() - t_spin
     report["results"] = len(results)
     report["hypotheses"] = len(batch)

@@ -5,7 +5,7 @@
     {"frame": "base", "units": "m",
      "objects": [{"name": "m8_nut_1", "model": "m8_nut", "base_T_obj": [[...]], "position_m": [...],
                   "quaternion_xyzw": [...], "fitness": 0.83, "margin": 0.12, "symmetry": "dihedral:6",
-                  "error": {"translation_mm": 0.4, "rotation_deg": 0.9}}]}
+                  "spin_observable": true, "error": {"translation_mm": 0.4, "rotation_deg": 0.9}}]}
 
 ``base_T_obj`` there is the canonical representative of the pose under the model's symmetry
 (the equivalent rotation closest to the identity), so that repeated runs report the same
@@ -44,6 +44,9 @@ class FitResult:
     hypothesis: int = -1      # row of the optimised batch it grew from
     runner_up: str = ""       # what the runner-up was ("m8x30_hex_bolt", "m8_nut (other pose)")
     error: dict | None = None
+    # the spin about the symmetry axis (fitting/spin.py): True refined from the field, False not
+    # observable there (left as fitted: do not rely on it), None not applicable / not run
+    spin_observable: bool | None = None
 
     @property
     def canonical_T(self) -> np.ndarray:
@@ -65,6 +68,8 @@ class FitResult:
              "quaternion_xyzw": [float(v) for v in to_xyz_quat(T)[3:]],
              "fitness": round(float(self.fitness), 6), "margin": round(float(self.margin), 6),
              "symmetry": self.symmetry.name}
+        if self.spin_observable is not None:
+            d["spin_observable"] = self.spin_observable
         if self.error is not None:
             d["error"] = self.error
         return d
