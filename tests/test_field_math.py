@@ -90,3 +90,34 @@ def test_empty_field_renders_the_table_at_the_plane_and_pruning_skips_samples():
     assert int(r["n_samples"]) > 0
     assert m.update_occupancy(0.01) == 0.0
     assert int(m.render(RayBundle(o, d))["n_samples"]) == 0
+
+
+def test_local_rays_focus_on_the_object():
+    """A local field trains on every ray that crosses its object and a fraction of the rest."""
+    from fitngp.fitting.field.data import RayTable
+    from fitngp.fitting.field.train import _focus_rays
+
+    m = FieldModel([0.0, 0.0, 0.0], [0.04, 0.04, 0.02], 0.001, density_init=-20.0)
+    pts = m.density.vertex_points()
+    blob = ((pts - torch.tensor([0.02, 0.02, 0.004])) ** 2).sum(-1) < 0.004 ** 2   # a 4 mm ball
+    with torch.no_grad():
+        m.density.data[blob.reshape(-1), 0] = 5.0
+    # one camera straight above the box's centre, looking down (OpenCV: z forward = −z of the base)
+    T = np.eye(4)
+    T[:3, :3] = np.diag([1.0, -1.0, -1.0])
+    T[:3, 3] = [0.02, 0.02, 0.3]
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(0.0, 0.04, (20000, 2))          # where each ray meets the table
+    d_base = np.concatenate([xy - 0.02, np.full((len(xy), 1), -0.3)], 1)
+    d_base /= np.linalg.norm(d_base, axis=1, keepdims=True)
+    d_cam = d_base @ T[:3, :3]                        # R^T d, row-wise
+    rays = RayTable(torch.zeros(len(xy), dtype=torch.int64), torch.tensor(d_cam, dtype=torch.float32),
+                    torch.zeros(len(xy), 3, dtype=torch.uint8), torch.arange(len(xy)))
+    out = _focus_rays(rays, m, T[None], other_fraction=0.25, seed=0, grow=0.0)
+    kept = set(out.pixel.tolist())
+    # rays through the box of the ball's solid vertices (±3 mm about the centre at a 1 mm grid)
+    through = np.nonzero(np.all(np.abs(xy - 0.02) < 0.0029, axis=1))[0]
+    assert through.size > 100 and all(int(i) in kept for i in through)
+    far = np.nonzero(np.any(np.abs(xy - 0.02) > 0.006, axis=1))[0]
+    frac = np.mean([int(i) in kept for i in far])
+    assert 0.2 < frac < 0.3, frac

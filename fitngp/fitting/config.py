@@ -69,6 +69,8 @@ class FieldConfig:
     local_fields: bool = option(True, "train fine local fields around occupied clusters after the global field")
     local_voxel: float = option(0.0005, "density voxel of the local fields, m", gt=0)
     local_budget_fraction: float = option(0.45, "fraction of the budget spent on local fields", ge=0, lt=1)
+    local_other_rays: float = option(0.25, "a local field trains on the rays that cross its object and this "
+                                           "fraction of its box's other rays (table only; 1 = all)", gt=0, le=1)
     local_margin: float = option(0.006, "margin around each cluster for its local box, m", ge=0)
     max_local_fields: int = option(12, "at most this many local fields", ge=0)
     max_local_box: float = option(0.09, "clusters whose local box would exceed this side, m, keep the global field",

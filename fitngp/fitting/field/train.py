@@ -648,6 +648,9 @@ def train_local_field(dataset: Dataset, box_min, box_max, config: FieldConfig, p
                        cfg.density_scale, cfg.step_ratio, device=dev)
     if init_from is not None:
         _init_from(model, init_from)
+    all_rays = len(rays)
+    if init_from is not None and cfg.local_other_rays < 1.0:
+        rays = _focus_rays(rays, model, poses, cfg.local_other_rays, cfg.seed + 2)
     corr = PoseCorrections(poses, device=dev)
     lcfg = _local_cfg(cfg)
     tr = _Trainer(model, rays, corr, lcfg, (2 * v1, v1), (0.0, 0.3), False, cfg.seed + 1, dev)
@@ -669,10 +672,46 @@ def train_local_field(dataset: Dataset, box_min, box_max, config: FieldConfig, p
     el = time.perf_counter() - t_start
     model.update_occupancy(cfg.occupancy_threshold, dilate=False)
     rep = {"box_min": lo.tolist(), "box_max": hi.tolist(), "voxel_m": model.voxel, "rays": len(rays),
+           "rays_in_box": all_rays,
            "steps": tr.step, "seconds": round(el, 2), "train_psnr": _psnr(float(np.mean(tr.losses[-50:])))
            if tr.losses else None, "rays_per_s": round(tr.step * min(cfg.batch_rays, len(rays)) / max(el, 1e-9), 1),
            "samples_per_s": round(samples / max(el, 1e-9), 1)}
     return model, rep
+
+
+@torch.no_grad()
+def _focus_rays(rays: RayTable, model: FieldModel, poses: np.ndarray, other_fraction: float, seed: int,
+                grow: float = 0.0015) -> RayTable:
+    """The rays that cross the object (the box of the warm-started model's solid vertices, grown
+    by ``grow``), and a random ``other_fraction`` of the rest (table and free space around it).
+
+    Of the ~0.3–1 M rays that end in a local box most see only the table: the object's own
+    rays are what the local field is for, so its steps are spent on them.
+    """
+    s = model.vertex_sigma()
+    solid = (1 - torch.exp(-s * model.voxel)) > 0.5
+    solid[:, :, 0] = False
+    idx = solid.nonzero()
+    if idx.numel() == 0:
+        return rays
+    vox = model.density.voxel
+    lo = idx.min(0).values.to(torch.float32) * vox + model.box_min - grow
+    hi = idx.max(0).values.to(torch.float32) * vox + model.box_min + grow
+    P = torch.as_tensor(np.asarray(poses), dtype=torch.float32, device=rays.dirs_cam.device)
+    R, o = P[rays.frame, :3, :3], P[rays.frame, :3, 3]
+    d = torch.einsum("nij,nj->ni", R, rays.dirs_cam.to(torch.float32))
+    inv = 1.0 / torch.where(d.abs() < 1e-9, torch.full_like(d, 1e-9), d)
+    t0 = (lo - o) * inv
+    t1 = (hi - o) * inv
+    near = torch.minimum(t0, t1).amax(1)
+    far = torch.maximum(t0, t1).amin(1)
+    hits = far >= near.clamp_min(0)
+    g = torch.Generator(device="cpu").manual_seed(seed)
+    other = torch.rand(len(rays), generator=g).to(hits.device) < other_fraction
+    keep = (hits | other).nonzero().flatten()
+    if keep.numel() < 1024:
+        return rays
+    return RayTable(rays.frame[keep], rays.dirs_cam[keep], rays.rgb[keep], rays.pixel[keep])
 
 
 def _local_cfg(cfg: FieldConfig) -> FieldConfig:
