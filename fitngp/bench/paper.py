@@ -335,8 +335,11 @@ def write_paper_report(out: Path, proto: Protocol, results: dict, curves: dict) 
                                [[x, t, r, f"{pooled(cs)['found']}/{pooled(cs)['objects']}", len(cs)]
                                 for (x, cs), t, r in zip(pts, ys_t, ys_r)])
         sections.append((f"{curve.capitalize()} curve", f"![{curve}]({path_t.name})\n\n{table}"))
+    n_curve = min(proto.curve_scene_count, len(proto.scenes))
+    curves_txt = (f"{proto.seeds} seed(s) per curve point; curves on {n_curve} scene(s)"
+                  if proto.views_curve or proto.coverage_curve else "curves not run (--no-curves)")
     proto_txt = (f"scenes {', '.join(proto.scenes)}; {proto.width}×{proto.height}; field budget {proto.budget_s:g} s; "
-                 f"{proto.seeds} seed(s) per curve point; curves on {proto.curve_scene_count} scene(s)")
+                 f"{curves_txt}")
     sections.insert(0, ("Protocol", proto_txt))
     raw = {"protocol": proto.__dict__, "summary": summary, "cases": results,
            "curves": {k: {str(x): cs for x, cs in v.items()} for k, v in curves.items()}, "plots": plots}
