@@ -138,6 +138,15 @@ def fake_scan(ctx: StageContext) -> bool:
     return True
 
 
+def _wait_for_stop(cell, timeout: float = 10.0) -> None:
+    """Block a fake stage until the cell has stopped the arm (a fixed sleep raced under load:
+    the stage finished before the main thread ran the Ctrl-C handler)."""
+    deadline = time.monotonic() + timeout
+    while "arm.stop" not in cell.events and time.monotonic() < deadline:
+        time.sleep(0.01)
+    time.sleep(0.05)
+
+
 def fake_field(ctx: StageContext, hook=None) -> bool:
     ds = load_dataset(ctx.run.scan_dir)
     ck = ctx.run.field_dir / "ckpt.json"
@@ -287,7 +296,7 @@ def test_stop_during_training_then_resume(make_cell, reference):
     def hook(step):
         if step == 7:
             threading.Thread(target=cell_box["cell"].stop).start()
-            time.sleep(0.1)
+            _wait_for_stop(cell_box["cell"])
 
     cell = make_cell(field_hook=hook)
     cell_box["cell"] = cell
@@ -436,7 +445,7 @@ def test_headless_prints_results_and_ctrl_c_leaves_a_resumable_run(make_cell, re
     def hook(step):
         if step == 5:
             os.kill(os.getpid(), signal.SIGINT)
-            time.sleep(0.5)
+            _wait_for_stop(cell)
 
     out = io.StringIO()
     cell = make_cell(field_hook=hook)
