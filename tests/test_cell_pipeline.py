@@ -449,7 +449,14 @@ def test_headless_prints_results_and_ctrl_c_leaves_a_resumable_run(make_cell, re
 
     out = io.StringIO()
     cell = make_cell(field_hook=hook)
-    assert run_headless(cell, console=Console(file=out, width=120)) == 130
+    # what a real process has: Python's default handler (Ctrl-C raises KeyboardInterrupt in the
+    # main thread); in a fresh clone's full suite something earlier left another one installed
+    old = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        code = run_headless(cell, console=Console(file=out, width=120))
+    finally:
+        signal.signal(signal.SIGINT, old)
+    assert code == 130
     assert cell.state is State.STOPPED and "arm.stop" in cell.events
     assert "--resume" in out.getvalue()
     run_dir = cell.run_dir
