@@ -50,10 +50,11 @@ class Protocol:
 
 FULL = Protocol(("m8_1", "m8_2", "m8_3", "m8_4"), (10, 20, 30, 40, 60, 78), (30.0, 60.0, 90.0, 120.0, 180.0),
                 seeds=8, budget_s=180.0, width=640, height=480, curve_scene_count=4)
-QUICK = Protocol(("m8_1",), (20, 40), (60.0, 120.0), seeds=1, budget_s=60.0, width=640, height=480,
+QUICK = Protocol(("m8_1",), (20, 40), (60.0, 120.0), seeds=1, budget_s=180.0, width=640, height=480,
                  curve_scene_count=1)
-"""One scene, two points per curve, a 60 s field: ~7 fields, ~15 min on 2 CPU cores. Smaller
-images or a 45 s budget left the field unconverged (12 dB, nothing found)."""
+"""One scene, two points per curve, the full 180 s field: 6 fields, ~30 min on 2 CPU cores.
+Shorter fields found nothing to fit on this machine: 45 s at 320×240 (12 dB) and 60 s at
+640×480 (27 dB, but found 0–2 of 11 objects)."""
 SMOKE = Protocol(("default",), (8, 16), (60.0, 180.0), seeds=1, budget_s=4.0, width=160, height=120,
                  curve_scene_count=1)
 """A seconds-sized run of the same machinery, for the test suite (numbers meaningless)."""
