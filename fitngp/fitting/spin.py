@@ -34,14 +34,7 @@ import torch
 from fitngp.fitting.config import FitConfig
 from fitngp.fitting.fitness import beta_length, occupancy
 from fitngp.fitting.models import ObjectModel, sample_surface
-
-
-def _rot_z(theta: np.ndarray) -> np.ndarray:
-    """(K,) radians → (K, 3, 3) rotations about z."""
-    c, s = np.cos(theta), np.sin(theta)
-    R = np.zeros((len(theta), 3, 3))
-    R[:, 0, 0], R[:, 0, 1], R[:, 1, 0], R[:, 1, 1], R[:, 2, 2] = c, -s, s, c, 1.0
-    return R
+from fitngp.fitting.symmetry import _rot_z
 
 
 def _clearance(mesh, points: np.ndarray, dirs: np.ndarray) -> np.ndarray:
@@ -94,7 +87,8 @@ def refine_spin(density_field, model: ObjectModel, base_T_obj: np.ndarray, cfg: 
     is not observable: a continuous symmetry, too few sensitive points above the floor, no edge
     at fewer than ``spin_min_found`` of them.
     """
-    T = np.asarray(base_T_obj, float).copy()
+    T0 = np.asarray(base_T_obj, float)
+    T = T0.copy()
     sym = model.symmetry
     P, N = spin_points(model, cfg)
     if sym.continuous or len(P) < 16:
@@ -108,13 +102,13 @@ def refine_spin(density_field, model: ObjectModel, base_T_obj: np.ndarray, cfg: 
         surf = P @ T[:3, :3].T + T[:3, 3]
         keep = np.ones(len(P), bool) if floor_z is None else surf[:, 2] >= floor_z
         if keep.sum() < 16:
-            return np.asarray(base_T_obj, float).copy(), None
+            return T0.copy(), None
         nrm = N[keep] @ T[:3, :3].T
         prof = _occupancy_at(density_field, surf[keep][None] + offs[:, None, None] * nrm[None], cfg)  # (O, n)
         mean = prof.mean(1)
         level = 0.5 * mean[offs <= -0.4e-3].max()
         if level < 0.1:
-            return np.asarray(base_T_obj, float).copy(), None
+            return T0.copy(), None
         # each point's first crossing below the level, outward from 0.4 mm inside, interpolated
         start = int(np.searchsorted(offs, -0.4e-3))
         below = prof[start:] < level
@@ -124,14 +118,13 @@ def refine_spin(density_field, model: ObjectModel, base_T_obj: np.ndarray, cfg: 
         cols = np.arange(prof.shape[1])
         y0, y1 = prof[k - 1, cols], prof[k, cols]
         e = offs[k - 1] + (offs[k] - offs[k - 1]) * np.clip((y0 - level) / np.maximum(y0 - y1, 1e-9), 0, 1)
-        lv = lever[keep]
-        ok = has & (np.abs(lv) > cfg.spin_min_lever_m)
+        lv = lever[keep]   # every point of spin_points has a lever above spin_min_lever_m
         # a feature the field did not resolve (a hex socket full of fog) shows no edge at most
         # of its points: 30% found on the default scene's socket screw, 86-99% on hex heads
-        if ok.sum() < 16 or has.mean() < cfg.spin_min_found:
-            return np.asarray(base_T_obj, float).copy(), None
-        r = e[ok] - np.median(e[ok])
-        lv = lv[ok]
+        if has.sum() < 16 or has.mean() < cfg.spin_min_found:
+            return T0.copy(), None
+        r = e[has] - np.median(e[has])
+        lv = lv[has]
         for _trim in range(2):
             delta = -float((lv * r).sum() / (lv * lv).sum())
             res = r + delta * lv
@@ -145,7 +138,7 @@ def refine_spin(density_field, model: ObjectModel, base_T_obj: np.ndarray, cfg: 
         if abs(total + step) > limit:
             break
         total += step
-        T[:3, :3] = T[:3, :3] @ _rot_z(np.array([step]))[0]
+        T[:3, :3] = T[:3, :3] @ _rot_z(step)
         if abs(step) < np.radians(0.05):
             break
     return T, float(np.degrees(total))

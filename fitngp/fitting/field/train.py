@@ -588,6 +588,15 @@ def write_refined_transforms(dataset: Dataset, refined: np.ndarray, path: Path) 
 # local fields
 
 
+@torch.no_grad()
+def _solid_vertices(model: FieldModel) -> torch.Tensor:
+    """(X, Y, Z) bool: density vertices whose opacity per voxel exceeds ½, the table layer excluded
+    (the plane itself is not an object)."""
+    solid = (1 - torch.exp(-model.vertex_sigma() * model.voxel)) > 0.5
+    solid[:, :, 0] = False
+    return solid
+
+
 def propose_boxes(field: Field, cfg: FieldConfig, min_voxels: int = 8) -> list[tuple[np.ndarray, np.ndarray]]:
     """Boxes around the clusters of solid density above the table (connected components of
     cells whose opacity per voxel exceeds ½), grown so that rays that graze the object at the
@@ -595,9 +604,7 @@ def propose_boxes(field: Field, cfg: FieldConfig, min_voxels: int = 8) -> list[t
     from scipy import ndimage
 
     m = field.model
-    s = m.vertex_sigma().cpu().numpy()
-    solid = (1 - np.exp(-s * m.voxel)) > 0.5
-    solid[:, :, 0] = False  # the plane itself is not an object
+    solid = _solid_vertices(m).cpu().numpy()
     lab, n = ndimage.label(solid, structure=np.ones((3, 3, 3)))
     if n == 0:
         return []
@@ -688,10 +695,7 @@ def _focus_rays(rays: RayTable, model: FieldModel, poses: np.ndarray, other_frac
     Of the ~0.3–1 M rays that end in a local box most see only the table: the object's own
     rays are what the local field is for, so its steps are spent on them.
     """
-    s = model.vertex_sigma()
-    solid = (1 - torch.exp(-s * model.voxel)) > 0.5
-    solid[:, :, 0] = False
-    idx = solid.nonzero()
+    idx = _solid_vertices(model).nonzero()
     if idx.numel() == 0:
         return rays
     vox = model.density.voxel
