@@ -86,8 +86,9 @@ def test_view_proposals_and_fit(table, tmp_path):
     assert doc["frame"] == "base" and doc["units"] == "m"
     o = doc["objects"][0]
     assert set(o) == {"name", "model", "base_T_obj", "position_m", "quaternion_xyzw", "fitness", "margin",
-                      "symmetry", "spin_observable"}
+                      "symmetry", "spin_observable", "spin_from"}
     assert o["spin_observable"] is True  # a nut's hex faces show its spin in the ideal density
+    assert o["spin_from"] == "field"  # no views were given
     T = np.asarray(o["base_T_obj"])
     from fitngp.geometry import from_xyz_quat
 

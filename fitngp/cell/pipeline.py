@@ -269,9 +269,15 @@ def fit_stage(ctx: StageContext) -> bool:
             f = 0.0
         ctx.progress(int(round(1000 * f)), 1000, str(phase), proposals=len(proposals))
 
+    views = None
+    if fc.spin_views:
+        from fitngp.dataset import load_dataset
+        from fitngp.fitting.spin_views import PosedViews
+
+        views = PosedViews.from_dataset(load_dataset(ctx.run.scan_dir), fld.refined_poses)
     with torch.no_grad():
         results = fit_objects(fld, catalogue, proposals, fc, progress=progress, table_z=doc.get("table_z"),
-                              report=report)
+                              report=report, views=views)
     truth_path = ctx.run.scan_dir / "truth.json"
     if truth_path.is_file():
         score_against_truth(results, truth_path, report, models)
@@ -280,7 +286,8 @@ def fit_stage(ctx: StageContext) -> bool:
     for r in results:
         e = r.error or {}
         err = (f"  error {e['translation_mm']:.2f} mm {e['rotation_deg']:.2f}°" if "translation_mm" in e else "")
-        spin = "  (spin about its axis not observable in the field)" if r.spin_observable is False else ""
+        spin = ("  (spin about its axis not observable)" if r.spin_observable is False
+                else f"  (spin from the {r.spin_from})" if r.spin_from else "")
         ctx.log(f"  {r.name}: fitness {r.fitness:.3f} margin {r.margin:.3f}{err}{spin}")
     for u in report.get("unexplained", []):
         ctx.log(f"  unexplained cluster at {[round(1000 * v, 1) for v in u['centre_m']]} mm "

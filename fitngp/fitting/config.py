@@ -131,6 +131,19 @@ class FitConfig:
     spin_iterations: int = option(8, "Gauss-Newton steps of the spin refinement", ge=1, le=50)
     spin_search_deg: float = option(30.0, "the spin refinement turns a fit at most +-min(180/N, this) degrees", gt=0,
                                     le=180)
+    spin_views: bool = option(True, "then read each result's spin from the captured views around its "
+                                    "spin-sensitive surface, where the fit has them (fitting/spin_views.py)")
+    spin_views_supersample: int = option(3, "rays per pixel side when the model's facets are ray cast into a "
+                                            "view", ge=1, le=6)
+    spin_views_shift_px: float = option(2.0, "each view's facet image may shift this many pixels (the fit's and "
+                                             "the camera's translation error)", ge=0, le=6)
+    spin_views_min_visible: float = option(0.15, "a view is used where it sees this fraction of the "
+                                                 "spin-sensitive surface", gt=0, le=1)
+    spin_views_max: int = option(24, "at most this many views (those that see the most)", ge=1)
+    spin_views_min: int = option(3, "the spin is read from the views only where this many see it", ge=1)
+    spin_views_step_deg: float = option(5.0, "coarse grid of spins over the symmetry period, deg", gt=0, le=15)
+    spin_views_min_contrast: float = option(0.05, "the views' score must vary by this fraction of its minimum "
+                                                  "over the period (else the spin is not observable there)", gt=0)
     prune: bool = option(True, "fast fit: prune hypotheses (and hopeless models) after each coarse stage")
     keep_min: int = option(8, "never prune a group below this many hypotheses", ge=1)
     chunk_points: int = option(2_000_000, "point lookups per evaluation chunk (memory bound)", ge=10_000)

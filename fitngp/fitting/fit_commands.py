@@ -107,7 +107,13 @@ def cmd_fit(args) -> int:
                   f"(see its report.json: steps, PSNR) — train longer (--budget) or lower "
                   f"fit.proposal_occupancy", file=sys.stderr)
         report: dict = {}
-        results = fit_objects(field, catalogue, props, fc, progress=progress, table_z=table_z, report=report)
+        views = None
+        if fc.spin_views:
+            from fitngp.fitting.spin_views import PosedViews
+
+            views = PosedViews.from_dataset(dataset, getattr(field, "refined_poses", None))
+        results = fit_objects(field, catalogue, props, fc, progress=progress, table_z=table_z, report=report,
+                              views=views)
     print(file=sys.stderr)
     report.update({"field_s": t_field, "table_z": table_z, "search_box": [lo.tolist(), hi.tolist()],
                    "clusters": [p.to_json() for p in props], "specks": len(small)})

@@ -306,7 +306,7 @@ def _bands_for(density_field, cfg: FitConfig) -> FitConfig:
 
 def fit_objects(density_field, catalogue, proposals: list, config: FitConfig | None = None,
                 progress: Progress | None = None, table_z: float | None = None,
-                report: dict | None = None) -> list:
+                report: dict | None = None, views=None) -> list:
     """Fit the catalogue's models to a density field at the proposals: the fitted instances.
 
     ``density_field``: any :class:`~fitngp.fitting.density.DensityField` (its device is used);
@@ -317,7 +317,9 @@ def fit_objects(density_field, catalogue, proposals: list, config: FitConfig | N
     hypotheses of all proposals and models are optimised as ONE batch; the fitness, the
     symmetry-aware NMS and the expected counts decide which object is where. Proposals that
     nothing explains (best fitness under ``config.min_fitness``) are listed in ``report``
-    ("unexplained"), not forced. Returns :class:`~fitngp.fitting.results.FitResult`s, fittest
+    ("unexplained"), not forced. ``views``: the captured images at the field's refined poses
+    (:class:`~fitngp.fitting.spin_views.PosedViews`): each result's spin is then also read from
+    them (``config.spin_views``). Returns :class:`~fitngp.fitting.results.FitResult`s, fittest
     first.
     """
     from fitngp.fitting.bake import bake_occupancy_boxes, proposal_boxes
@@ -416,6 +418,24 @@ def fit_objects(density_field, catalogue, proposals: list, config: FitConfig | N
             report["spin_deg"][r.name] = None if turn is None else round(turn, 2)
             if not models[r.model_index].symmetry.continuous:
                 r.spin_observable = turn is not None
+                r.spin_from = "field" if turn is not None else ""
+    if cfg.spin_views and views is not None:
+        from fitngp.fitting.spin_views import refine_spin_views
+
+        report["spin_views"] = {}
+        for r in results:
+            m = models[r.model_index]
+            if m.symmetry.continuous:
+                continue
+            # the views see finer than the field (a 6 mm hex socket): where they see the spin
+            # they have the last word (docs/fit.md: 43 instances, field then views)
+            others = [(models[o.model_index].mesh, o.base_T_obj) for o in results if o is not r]
+            T, turn, info = refine_spin_views(views, m, r.base_T_obj, cfg, others)
+            report["spin_views"][r.name] = {"turn_deg": None if turn is None else round(turn, 2), **info}
+            if turn is not None:
+                r.base_T_obj = T
+                r.spin_observable = True
+                r.spin_from = "views"
     t_spin = time.perf_counter() - t_spin
     report["results"] = len(results)
     report["hypotheses"] = len(batch)

@@ -5,7 +5,8 @@
     {"frame": "base", "units": "m",
      "objects": [{"name": "m8_nut_1", "model": "m8_nut", "base_T_obj": [[...]], "position_m": [...],
                   "quaternion_xyzw": [...], "fitness": 0.83, "margin": 0.12, "symmetry": "dihedral:6",
-                  "spin_observable": true, "error": {"translation_mm": 0.4, "rotation_deg": 0.9}}]}
+                  "spin_observable": true, "spin_from": "views",
+                  "error": {"translation_mm": 0.4, "rotation_deg": 0.9}}]}
 
 ``base_T_obj`` there is the canonical representative of the pose under the model's symmetry
 (the equivalent rotation closest to the identity), so that repeated runs report the same
@@ -44,9 +45,11 @@ class FitResult:
     hypothesis: int = -1      # row of the optimised batch it grew from
     runner_up: str = ""       # what the runner-up was ("m8x30_hex_bolt", "m8_nut (other pose)")
     error: dict | None = None
-    # the spin about the symmetry axis (fitting/spin.py): True refined from the field, False not
-    # observable there (left as fitted: do not rely on it), None not applicable / not run
+    # the spin about the symmetry axis: True refined from the field (fitting/spin.py) or the
+    # captured views (fitting/spin_views.py), False observable in neither (left as fitted: do not
+    # rely on it), None not applicable / not run; spin_from: "field", "views" or ""
     spin_observable: bool | None = None
+    spin_from: str = ""
 
     @property
     def canonical_T(self) -> np.ndarray:
@@ -70,6 +73,8 @@ class FitResult:
              "symmetry": self.symmetry.name}
         if self.spin_observable is not None:
             d["spin_observable"] = self.spin_observable
+        if self.spin_from:
+            d["spin_from"] = self.spin_from
         if self.error is not None:
             d["error"] = self.error
         return d

@@ -1,0 +1,303 @@
+"""The spin of a fitted part about its symmetry axis, read from the captured views.
+
+Some features that carry a part's spin are too fine for the field: a socket screw's 6 mm hex
+socket has corners 0.46 mm outside its inscribed circle, one pixel at 0.3 m on a 640×480
+camera (0.55 mm/px) and one local-field voxel. On the default scene's trained field the socket
+was a blob (no hex in any cross-section even after 60 s of local training), the field-based spin
+refinement (:mod:`fitngp.fitting.spin`) found an edge at 30% of its points and left the spin
+10.9° off. The images still show the socket (a lit far wall inside a dark end face, 8–10 px
+across), and the model says exactly what shape to look for.
+
+:func:`refine_spin_views` scores a spin by how well the model's *facet partition* explains the
+pixels around its spin-sensitive surface, in every view that sees that surface:
+
+- the model at the spin is ray cast (``spin_views_supersample``² rays per pixel) into a crop
+  around the projected spin-sensitive points; each ray is labelled by the facet group it hits
+  (faces grouped by normal within 12°: one label per socket wall, per hex face, per band of a
+  cylinder), by "another fitted object" where one of them is in front, or by "background";
+- each pixel's colour is modelled as the area-weighted mean colour of the labels in it, one
+  unknown colour per label and view (least squares): this is the region-based idea of
+  PWP3D-style trackers, without any lighting model: a socket wall may be lit or dark, it only
+  has to be one colour;
+- the residual, divided by the crop's variance, is minimised over a 2-D shift of the label image
+  per view (±``spin_views_shift_px`` in steps of a supersample): the fit's translation error
+  (0.5–0.9 mm) and the camera's (0.27 mm) move the projection by 1–2 px, which would otherwise
+  swamp a spin's 0.3 px;
+- the spin is the minimum of the mean score over the views: a 5° grid over one symmetry period
+  (the whole ±30° of a hex part), then 1° steps around the best, then a parabola.
+
+The spin is observable where at least ``spin_views_min`` views see a fifth of the sensitive
+surface and the score varies over the period by ``spin_views_min_contrast`` of its minimum
+(25% for the default scene's socket screw, 40% for a hex bolt); elsewhere the pose is left alone.
+Measured on the default scene: the socket screw 10.9° → 1°; docs/fit.md has the 43 instances of
+the four M8 scenes.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import trimesh
+
+from fitngp.fitting.config import FitConfig
+from fitngp.fitting.models import ObjectModel
+from fitngp.fitting.spin import spin_points
+from fitngp.fitting.symmetry import _rot_z
+
+
+@dataclass
+class PosedViews:
+    """Captured images with their (refined) camera poses, for the image-based steps of the fit.
+
+    ``poses``: (N, 4, 4) ``base_T_cam`` (OpenCV axes, m); ``intrinsics``: one
+    :class:`~fitngp.drivers.base.Intrinsics` per view; ``load(i)``: view i's (H, W, 3) uint8 RGB
+    (read on first use, then kept as float32).
+    """
+
+    poses: np.ndarray
+    intrinsics: list
+    load: Callable[[int], np.ndarray]
+    _cache: dict = field(default_factory=dict, repr=False)
+
+    @classmethod
+    def from_dataset(cls, dataset, poses: np.ndarray | None = None) -> PosedViews:
+        """The dataset's views at ``poses`` (a field's refined poses; the dataset's own if None)."""
+        P = dataset.poses() if poses is None else np.asarray(poses, float)
+        if len(P) != len(dataset):
+            P = dataset.poses()
+        return cls(P, [f.intrinsics for f in dataset.frames], dataset.image)
+
+    def __len__(self) -> int:
+        return len(self.poses)
+
+    def image(self, i: int) -> np.ndarray:
+        if i not in self._cache:
+            self._cache[i] = np.asarray(self.load(i), np.float32)
+        return self._cache[i]
+
+
+def _face_labels(model: ObjectModel, cos_tol: float = float(np.cos(np.radians(12.0)))) -> np.ndarray:
+    """Each face's facet group: faces whose normals agree within 12° share a label (greedy)."""
+    key = ("spin_view_labels", cos_tol)
+    if key not in model.meta:
+        fn = np.asarray(model.mesh.face_normals, float)
+        reps: list[np.ndarray] = []
+        labels = np.empty(len(fn), np.int64)
+        for i, n in enumerate(fn):
+            for k, r in enumerate(reps):
+                if n @ r > cos_tol:
+                    labels[i] = k
+                    break
+            else:
+                reps.append(n)
+                labels[i] = len(reps) - 1
+        model.meta[key] = labels
+    return model.meta[key]
+
+
+def _pixel_rays(K, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Unit ray directions (camera frame) through pixel coordinates ``u``, ``v`` (any shape)."""
+    if any(abs(d) > 0 for d in K.dist):
+        import cv2
+
+        pts = np.stack([u.ravel(), v.ravel()], -1).astype(np.float64)[:, None]
+        xy = cv2.undistortPoints(pts, K.K, np.asarray(K.dist, np.float64))[:, 0]
+        d = np.concatenate([xy, np.ones((len(xy), 1))], 1)
+    else:
+        d = np.stack([(u.ravel() - K.cx) / K.fx, (v.ravel() - K.cy) / K.fy, np.ones(u.size)], -1)
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def _project(K, pc: np.ndarray) -> np.ndarray:
+    if any(abs(d) > 0 for d in K.dist):
+        import cv2
+
+        uv, _ = cv2.projectPoints(pc.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), K.K, np.asarray(K.dist, np.float64))
+        return uv[:, 0]
+    return np.stack([K.fx * pc[:, 0] / pc[:, 2] + K.cx, K.fy * pc[:, 1] / pc[:, 2] + K.cy], -1)
+
+
+@dataclass
+class _View:
+    index: int
+    visible: float
+    box: tuple[int, int, int, int]   # u0, v0, u1, v1 (pixels, exclusive ends)
+    origins_m: np.ndarray            # supersampled rays of the padded crop, base frame
+    dirs_m: np.ndarray
+    other_t: np.ndarray              # distance to another fitted object along each ray (inf: none)
+    rgb: np.ndarray                  # (H*W, 3) crop colours
+    yy: float                        # sum of squared deviations of the crop
+    rr: float                        # sum of squares of the crop
+
+
+class _Scorer:
+    """Scores spins of one model near one pose over the views that see its spin-sensitive surface."""
+
+    def __init__(self, views: PosedViews, model: ObjectModel, T: np.ndarray, cfg: FitConfig,
+                 others: list[tuple[trimesh.Trimesh, np.ndarray]]):
+        self.model, self.T, self.cfg = model, np.asarray(T, float), cfg
+        self.S = int(cfg.spin_views_supersample)
+        self.pad = int(np.ceil(cfg.spin_views_shift_px))
+        self.labels = _face_labels(model)
+        self.n_labels = int(self.labels.max()) + 3           # facets, other object, background
+        P, N = spin_points(model, cfg)
+        self.views = self._select(views, P, N, others)
+        self.shift: dict[int, tuple[int, int]] = {}
+
+    def _select(self, views: PosedViews, P: np.ndarray, N: np.ndarray, others) -> list[_View]:
+        cfg, T, S, pad = self.cfg, self.T, self.S, self.pad
+        mesh = self.model.mesh
+        Pw = P @ T[:3, :3].T + T[:3, 3]
+        Nw = N @ T[:3, :3].T
+        other_mesh = trimesh.util.concatenate([m.copy().apply_transform(To) for m, To in others]) if others else None
+        cands = []
+        for i in range(len(views)):
+            cam = views.poses[i][:3, 3]
+            to_cam = cam - Pw
+            dist = np.linalg.norm(to_cam, axis=1)
+            to_cam /= dist[:, None]
+            front = np.einsum("ij,ij->i", to_cam, Nw) > 0.1
+            if front.sum() < cfg.spin_views_min_visible * len(P):
+                continue
+            idx = np.nonzero(front)[0]
+            o_m = (Pw[idx] + 1e-5 * to_cam[idx] - T[:3, 3]) @ T[:3, :3]
+            blocked = mesh.ray.intersects_any(o_m, to_cam[idx] @ T[:3, :3])
+            if other_mesh is not None:
+                blocked |= other_mesh.ray.intersects_any(Pw[idx] + 1e-5 * to_cam[idx], to_cam[idx])
+            vis = idx[~blocked]
+            if len(vis) < cfg.spin_views_min_visible * len(P):
+                continue
+            cands.append((len(vis) / len(P), i, vis))
+        cands.sort(key=lambda c: -c[0])
+        out = []
+        for frac, i, vis in cands[: cfg.spin_views_max]:
+            K = views.intrinsics[i]
+            base_T_cam = views.poses[i]
+            cam_T_base = np.linalg.inv(base_T_cam)
+            pc = Pw[vis] @ cam_T_base[:3, :3].T + cam_T_base[:3, 3]
+            if np.any(pc[:, 2] <= 1e-3):
+                continue
+            uv = _project(K, pc)
+            u0, v0 = np.floor(uv.min(0)).astype(int) - 3
+            u1, v1 = np.ceil(uv.max(0)).astype(int) + 4
+            if u0 - pad < 0 or v0 - pad < 0 or u1 + pad > K.width or v1 + pad > K.height:
+                continue   # the feature leaves the image: its crop would be cut
+            img = views.image(i)
+            rgb = img[v0:v1, u0:u1].reshape(-1, 3).astype(np.float64)
+            yy = float(((rgb - rgb.mean(0)) ** 2).sum())
+            if yy <= 1e-6:
+                continue
+            uu = (u0 - pad) + (np.arange((u1 - u0 + 2 * pad) * S) + 0.5) / S - 0.5
+            vv = (v0 - pad) + (np.arange((v1 - v0 + 2 * pad) * S) + 0.5) / S - 0.5
+            U, V = np.meshgrid(uu, vv)
+            d = _pixel_rays(K, U, V) @ base_T_cam[:3, :3].T
+            o = np.broadcast_to(base_T_cam[:3, 3], d.shape).copy()
+            other_t = np.full(len(d), np.inf)
+            if other_mesh is not None:
+                locs, ray_idx, _ = other_mesh.ray.intersects_location(o, d, multiple_hits=False)
+                if len(ray_idx):
+                    other_t[ray_idx] = np.linalg.norm(locs - o[ray_idx], axis=1)
+            out.append(_View(i, frac, (u0, v0, u1, v1), o, d, other_t, rgb, yy, float((rgb ** 2).sum())))
+        return out
+
+    def _label_image(self, view: _View, T: np.ndarray) -> np.ndarray:
+        mesh = self.model.mesh
+        om = (view.origins_m - T[:3, 3]) @ T[:3, :3]
+        dm = view.dirs_m @ T[:3, :3]
+        locs, ray_idx, tri = mesh.ray.intersects_location(om, dm, multiple_hits=False)
+        lab = np.full(len(om), self.n_labels - 1, np.int64)            # background
+        t_model = np.full(len(om), np.inf)
+        if len(ray_idx):
+            t_model[ray_idx] = np.linalg.norm(locs - om[ray_idx], axis=1)
+            lab[ray_idx] = self.labels[tri]
+        lab[view.other_t < t_model] = self.n_labels - 2                 # another object in front
+        u0, v0, u1, v1 = view.box
+        return lab.reshape((v1 - v0 + 2 * self.pad) * self.S, (u1 - u0 + 2 * self.pad) * self.S)
+
+    def _view_score(self, view: _View, lab: np.ndarray) -> float:
+        """min over shifts of the normalised residual of the piecewise-constant colour model.
+
+        The first call for a view searches every shift; later calls only ±2 supersamples around
+        the best one found (the shift is the translation error: it barely depends on the spin).
+        """
+        S = self.S
+        u0, v0, u1, v1 = view.box
+        H, W = v1 - v0, u1 - u0
+        present, inv = np.unique(lab, return_inverse=True)
+        onehot = np.eye(len(present), dtype=np.float64)[inv.reshape(lab.shape)]      # (Hs, Ws, Lp)
+        # area of each label in every S×S block, for every top-left supersample (integral image)
+        c = np.pad(onehot.cumsum(0).cumsum(1), ((1, 0), (1, 0), (0, 0)))
+        block = (c[S:, S:] - c[:-S, S:] - c[S:, :-S] + c[:-S, :-S]) / (S * S)
+        n_shift = 2 * self.pad * S + 1
+        if view.index in self.shift:
+            cy, cx = self.shift[view.index]
+            shifts = [(dy, dx) for dy in range(max(0, cy - 2), min(n_shift, cy + 3))
+                      for dx in range(max(0, cx - 2), min(n_shift, cx + 3))]
+        else:
+            shifts = [(dy, dx) for dy in range(n_shift) for dx in range(n_shift)]
+        A = np.stack([block[dy: dy + H * S: S, dx: dx + W * S: S].reshape(H * W, -1) for dy, dx in shifts])
+        At = A.transpose(0, 2, 1)
+        G = At @ A + 1e-9 * np.eye(len(present))
+        b = At @ view.rgb
+        mu = np.linalg.solve(G, b)
+        res = view.rr - np.einsum("klc,klc->k", b, mu)
+        k = int(np.argmin(res))
+        if view.index not in self.shift:
+            self.shift[view.index] = shifts[k]
+        return float(res[k]) / view.yy
+
+    def score(self, theta: float) -> float:
+        T = self.T.copy()
+        T[:3, :3] = T[:3, :3] @ _rot_z(theta)
+        return float(np.mean([self._view_score(v, self._label_image(v, T)) for v in self.views]))
+
+
+def refine_spin_views(views: PosedViews, model: ObjectModel, base_T_obj: np.ndarray, cfg: FitConfig,
+                      others: list[tuple[trimesh.Trimesh, np.ndarray]] | None = None
+                      ) -> tuple[np.ndarray, float | None, dict]:
+    """(the pose with its spin read from the views, the turn in degrees or None, details).
+
+    ``others``: (mesh in metres, ``base_T_obj``) of the other fitted objects, which may hide the
+    part in some views. The turn is None (pose unchanged) where the spin is not observable in the
+    views (module doc); details: ``views`` used, ``contrast`` of the score over the period.
+    """
+    T0 = np.asarray(base_T_obj, float)
+    sym = model.symmetry
+    if sym.continuous or len(spin_points(model, cfg)[0]) < 16:
+        return T0.copy(), None, {"views": 0, "contrast": None}
+    sc = _Scorer(views, model, T0, cfg, list(others or []))
+    info: dict = {"views": len(sc.views), "contrast": None}
+    if len(sc.views) < cfg.spin_views_min:
+        return T0.copy(), None, info
+    half = min(180.0 / max(sym.order, 1), cfg.spin_search_deg)
+    step = cfg.spin_views_step_deg
+    grid = np.arange(-half, half + 1e-9, step)
+    scores = {0.0: sc.score(0.0)}   # first at the fitted spin: it fixes each view's shift
+    scores.update({float(a): sc.score(np.radians(a)) for a in grid if float(a) not in scores})
+    best = min(scores, key=scores.get)
+    coarse = dict(scores)
+    # each view's shift again, at the coarse optimum (a start 15° off biases the first one)
+    sc.shift.clear()
+    scores = {best: sc.score(np.radians(best))}
+    for a in np.arange(best - step + 1.0, best + step - 0.5, 1.0):
+        a = float(round(a, 6))
+        if a not in scores:
+            scores[a] = sc.score(np.radians(a))
+    best = min(scores, key=scores.get)
+    lo_s, hi_s = scores.get(round(best - 1.0, 6)), scores.get(round(best + 1.0, 6))
+    turn = best
+    if lo_s is not None and hi_s is not None:
+        curv = lo_s - 2 * scores[best] + hi_s
+        if curv > 0:
+            turn = best + 0.5 * (lo_s - hi_s) / curv
+    contrast = (max(coarse.values()) - min(coarse.values())) / max(min(coarse.values()), 1e-9)
+    info["contrast"] = round(float(contrast), 4)
+    info["score"] = round(float(scores[best]), 5)
+    at_edge = half < 180.0 / max(sym.order, 1) - 1e-6 and abs(best) >= half - 1e-6
+    if contrast < cfg.spin_views_min_contrast or at_edge:   # flat, or the optimum lies beyond the search
+        return T0.copy(), None, info
+    T = T0.copy()
+    T[:3, :3] = T0[:3, :3] @ _rot_z(np.radians(turn))
+    return T, float(turn), info
