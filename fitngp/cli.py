@@ -106,6 +106,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", metavar="N", type=int, help="paper: seeds per curve point")
     p.add_argument("--budget", metavar="SECONDS", type=float, help="paper: field budget per case")
     p.add_argument("--no-curves", action="store_true", help="paper: only the main table and ablations")
+    p.add_argument("--refit", action="store_true",
+                   help="paper: propose and fit every case again on its stored field (after a change to the fit)")
     p.add_argument("--smoke", action="store_true", help=argparse.SUPPRESS)
 
     p = sub.add_parser("config", help="check a config file, or show every key with its default")

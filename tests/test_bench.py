@@ -20,7 +20,9 @@ def test_bench_paper_smoke_writes_every_table_and_plot_and_resumes(tmp_path, cap
     assert {"stamp", "summary", "cases", "curves"} <= set(raw)
     assert raw["stamp"]["cores"] >= 1 and raw["stamp"]["commit"]
     cases = sorted(p.name for p in (out / "cases").glob("*.json"))
-    assert "default-all.json" in cases and "default-no_refine.json" in cases and len(cases) == 7
+    # coverage 180° keeps every view: that point is the "all" case, not a second run of it
+    assert "default-all.json" in cases and "default-no_refine.json" in cases and len(cases) == 6
+    assert raw["curves"]["coverage"]["180.0"][0]["key"] == "default-all"
     # every case scored against the truth of the 5 objects of the default scene
     assert all(json.loads((out / "cases" / c).read_text())["objects"] == 5 for c in cases)
     capsys.readouterr()
@@ -28,3 +30,16 @@ def test_bench_paper_smoke_writes_every_table_and_plot_and_resumes(tmp_path, cap
     assert main(["bench", "paper", "--smoke", "--out", str(out)]) == 0
     assert "already done (resumed)" in capsys.readouterr().out
     assert {c: (out / "cases" / c).stat().st_mtime_ns for c in cases} == stamps
+
+    # --refit: every case is proposed and fitted again on its stored field, which is not retrained
+    fields = {p: p.stat().st_mtime_ns for p in (out / "work").glob("*/field/field.pt")}
+    assert len(fields) == 6
+    assert main(["bench", "paper", "--smoke", "--refit", "--out", str(out)]) == 0
+    assert {p: p.stat().st_mtime_ns for p in fields} == fields
+    refit = {c: json.loads((out / "cases" / c).read_text()) for c in cases}
+    assert all(r.get("refit_commit") for r in refit.values())
+    assert all((out / "cases" / c).stat().st_mtime_ns != stamps[c] for c in cases)
+    # a second refit at the same commit has nothing left to do
+    capsys.readouterr()
+    assert main(["bench", "paper", "--smoke", "--refit", "--out", str(out)]) == 0
+    assert capsys.readouterr().out.count("already done (resumed)") == 6

@@ -28,7 +28,7 @@ def cmd_bench(args) -> int:
             proto = _replace(proto, budget_s=float(args.budget))
         if args.no_curves:
             proto = _replace(proto, views_curve=(), coverage_curve=())
-        md = run_paper(config, out, proto)
+        md = run_paper(config, out, proto, refit=bool(getattr(args, "refit", False)))
         print(md.read_text())
         print(f"written: {md} (+ .json, plots)")
         return 0

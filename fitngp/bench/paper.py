@@ -50,9 +50,10 @@ class Protocol:
 
 FULL = Protocol(("m8_1", "m8_2", "m8_3", "m8_4"), (10, 20, 30, 40, 60, 78), (30.0, 60.0, 90.0, 120.0, 180.0),
                 seeds=8, budget_s=180.0, width=640, height=480, curve_scene_count=4)
-QUICK = Protocol(("m8_1",), (20, 40), (60.0, 120.0), seeds=1, budget_s=180.0, width=640, height=480,
+QUICK = Protocol(("m8_1",), (20, 78), (60.0, 180.0), seeds=1, budget_s=180.0, width=640, height=480,
                  curve_scene_count=1)
-"""One scene, two points per curve, the full 180 s field: 6 fields, ~30 min on 2 CPU cores.
+"""One scene, two points per curve (the second is the whole scan: the "all" case), the full 180 s
+field: 4 fields, ~20 min on 2 CPU cores (6 fields took 36 min beside another job).
 Shorter fields found nothing to fit on this machine: 45 s at 320×240 (12 dB) and 60 s at
 640×480 (27 dB, but found 0–2 of 11 objects)."""
 SMOKE = Protocol(("default",), (8, 16), (60.0, 180.0), seeds=1, budget_s=4.0, width=160, height=120,
@@ -171,6 +172,13 @@ def run_case(config: Any, proto: Protocol, scene: str, scan_root: Path, work: Pa
     if fit_overrides:
         cfg = with_overrides(cfg, fit=fit_overrides)
     root = work / name
+    old = None
+    if reuse_field_from is not None and Path(reuse_field_from).resolve() == root.resolve():
+        old = root.with_name(name + ".refit")   # a refit on the case's own field: keep it aside
+        if old.exists():
+            shutil.rmtree(old)
+        root.rename(old)
+        reuse_field_from = old
     if root.exists():
         shutil.rmtree(root)
     run = RunFolder.create(work, cfg, name=name)
@@ -190,6 +198,8 @@ def run_case(config: Any, proto: Protocol, scene: str, scan_root: Path, work: Pa
         _run_stages(cell, run, stages)
     finally:
         cell.close()
+    if old is not None:
+        shutil.rmtree(old)
     return {"scene": scene, "case": name, "views": len(keep) if keep is not None else None,
             "seconds": round(time.time() - t0, 1), **score_run(run.root)}
 
@@ -260,44 +270,71 @@ def pooled(cases: list[dict]) -> dict[str, float]:
             "success_2": ok2 / n_obj if n_obj else float("nan"), "success_5": ok5 / n_obj if n_obj else float("nan")}
 
 
-def run_paper(config: Any, out: Path, proto: Protocol, log=print) -> Path:
-    """Run (or continue) the protocol; write ``OUT/paper.md``, ``paper.json`` and the plots."""
+def run_paper(config: Any, out: Path, proto: Protocol, log=print, refit: bool = False) -> Path:
+    """Run (or continue) the protocol; write ``OUT/paper.md``, ``paper.json`` and the plots.
+
+    ``refit``: every case whose field is in ``OUT/work/`` is proposed and fitted again on that
+    field (after a change to the proposals or the fit; the fields are not retrained), the others
+    are run. A curve point that keeps every view (78 views, coverage 180°) is the scene's "all"
+    case: it is not run again, and once, not once per seed.
+    """
     out = Path(out)
     work = out / "work"
     work.mkdir(parents=True, exist_ok=True)
     store = CaseStore(out)
+
+    commit = machine_stamp()["commit"]
+
+    def run(key: str, fn) -> dict:
+        done = store.get(key)
+        if refit and (work / key / "field" / "field.pt").is_file() and (done or {}).get("refit_commit") != commit:
+            # stamped with the commit, so that a refit that stops continues where it stopped
+            return store.run(key, lambda: {**fn(reuse_field_from=work / key), "refit_commit": commit}, log,
+                             force=True)
+        return store.run(key, fn, log)
+
     results: dict[str, list[dict]] = {"all": [], "no_refine": [], "no_normals": []}
     for scene in proto.scenes:
         log(f"scene {scene}")
         scan_root = scan_scene(config, proto, scene, work, log)
         case = partial(run_case, config, proto, scene, scan_root, work)
-        results["all"].append(store.run(f"{scene}-all", partial(case, f"{scene}-all"), log))
-        results["no_normals"].append(store.run(
-            f"{scene}-no_normals", partial(case, f"{scene}-no_normals", fit_overrides={"use_normal_samples": False},
-                                           reuse_field_from=work / f"{scene}-all"), log))
-        results["no_refine"].append(store.run(
-            f"{scene}-no_refine", partial(case, f"{scene}-no_refine", field_overrides={"refine_poses": False}), log))
+        results["all"].append(run(f"{scene}-all", partial(case, f"{scene}-all")))
+        if (work / f"{scene}-no_normals" / "field" / "field.pt").is_file():
+            no_normals = partial(case, f"{scene}-no_normals", fit_overrides={"use_normal_samples": False})
+        else:   # the same field as "all", fitted without the normal samples
+            no_normals = partial(case, f"{scene}-no_normals", fit_overrides={"use_normal_samples": False},
+                                 reuse_field_from=work / f"{scene}-all")
+        results["no_normals"].append(run(f"{scene}-no_normals", no_normals))
+        results["no_refine"].append(run(f"{scene}-no_refine",
+                                        partial(case, f"{scene}-no_refine", field_overrides={"refine_poses": False})))
     curves: dict[str, dict[float, list[dict]]] = {"views": {}, "coverage": {}}
-    for scene in proto.scenes[: proto.curve_scene_count]:
+    for si, scene in enumerate(proto.scenes[: proto.curve_scene_count]):
         scan_root = work / f"scan_{scene}"
         case = partial(run_case, config, proto, scene, scan_root, work)
         src = scan_root / "scan"
         all_views = view_indices(src)
         dirs = camera_directions(src)
+        everything = results["all"][si]
         for n in proto.views_curve:
+            if n >= len(all_views):
+                curves["views"].setdefault(n, []).append(everything)
+                continue
             for seed in range(proto.seeds):
                 rng = np.random.default_rng(1000 * seed + n)
                 keep = sorted(rng.choice(all_views, size=min(n, len(all_views)), replace=False).tolist())
                 key = f"{scene}-views{n}-s{seed}"
-                curves["views"].setdefault(n, []).append(store.run(key, partial(case, key, keep), log))
+                curves["views"].setdefault(n, []).append(run(key, partial(case, key, keep)))
         for ang in proto.coverage_curve:
             for seed in range(proto.seeds):
                 rng = np.random.default_rng(7000 + seed)
                 ref = int(rng.choice(all_views))
                 keep = [v for v in all_views
                         if np.degrees(np.arccos(np.clip(dirs[v] @ dirs[ref], -1, 1))) <= ang + 1e-9]
+                if len(keep) == len(all_views):
+                    curves["coverage"].setdefault(ang, []).append(everything)
+                    break
                 key = f"{scene}-cov{int(ang)}-s{seed}"
-                curves["coverage"].setdefault(ang, []).append(store.run(key, partial(case, key, keep), log))
+                curves["coverage"].setdefault(ang, []).append(run(key, partial(case, key, keep)))
     return write_paper_report(out, proto, results, curves)
 
 

@@ -57,8 +57,9 @@ class CaseStore:
                 return None
         return None
 
-    def run(self, key: str, fn: Callable[[], dict], log: Callable[[str], None] = print) -> dict:
-        done = self.get(key)
+    def run(self, key: str, fn: Callable[[], dict], log: Callable[[str], None] = print, force: bool = False) -> dict:
+        """The stored result of ``key``, or ``fn()`` stored (always ``fn()`` when ``force``)."""
+        done = None if force else self.get(key)
         if done is not None:
             log(f"  {key}: already done (resumed)")
             return done
