@@ -208,7 +208,9 @@ def main(argv=None) -> int:
         b, a = rep["camera_error_before"], rep["camera_error_after"]
         print(f"camera pose error vs truth (training views, median): before {b['translation_mm_median']:.2f} mm / "
               f"{b['rotation_deg_median']:.3f}°, after {a['translation_mm_median']:.2f} mm / "
-              f"{a['rotation_deg_median']:.3f}°")
+              f"{a['rotation_deg_median']:.3f}°"
+              + (f"; workspace in the camera frames {b['workspace_mm_median']:.2f} → {a['workspace_mm_median']:.2f} mm"
+                 if "workspace_mm_median" in b else ""))
     pr = rep["pose_refinement"]
     print(f"pose refinement: rollbacks {pr['rollbacks']}, shared correction "
           f"{pr.get('shared_correction_translation_mm', 0):.2f} mm / "

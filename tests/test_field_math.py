@@ -121,3 +121,24 @@ def test_local_rays_focus_on_the_object():
     far = np.nonzero(np.any(np.abs(xy - 0.02) > 0.006, axis=1))[0]
     frac = np.mean([int(i) in kept for i in far])
     assert 0.2 < frac < 0.3, frac
+
+
+def test_workspace_error_sees_a_sideways_offset_that_a_turn_compensates():
+    from fitngp.fitting.field.train import _pose_errors
+    from fitngp.geometry import look_at
+
+    truth = look_at(np.array([0.45, 0.0, 0.30]), np.array([0.45, 0.0, 0.0]), (1.0, 0.0, 0.0))
+    box = (np.array([0.40, -0.05, 0.0]), np.array([0.50, 0.05, 0.02]))
+    shifted = truth.copy()
+    shifted[:3, 3] += truth[:3, 0] * 0.001   # 1 mm along the camera's x
+    e = _pose_errors(np.stack([shifted]), {0: truth}, [0], box)
+    assert abs(e["translation_mm_median"] - 1.0) < 1e-9 and abs(e["workspace_mm_median"] - 1.0) < 1e-6
+    # turning the camera by 1 mm / 0.29 m about its y brings the workspace back; the translation
+    # error stays 1 mm
+    a = np.arctan(0.001 / 0.29)
+    turn = np.array([[np.cos(a), 0, -np.sin(a)], [0, 1, 0], [np.sin(a), 0, np.cos(a)]])
+    both = shifted.copy()
+    both[:3, :3] = shifted[:3, :3] @ turn
+    e2 = _pose_errors(np.stack([both]), {0: truth}, [0], box)
+    assert abs(e2["translation_mm_median"] - 1.0) < 1e-9
+    assert e2["workspace_mm_median"] < 0.25

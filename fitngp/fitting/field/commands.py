@@ -79,7 +79,9 @@ def _train(args) -> int:
         b, a = report["camera_error_before"], report["camera_error_after"]
         print(f"camera error vs truth (median): before {b['translation_mm_median']:.2f} mm / "
               f"{b['rotation_deg_median']:.3f}°, after {a['translation_mm_median']:.2f} mm / "
-              f"{a['rotation_deg_median']:.3f}°")
+              f"{a['rotation_deg_median']:.3f}°"
+              + (f"; workspace in the camera frames {b['workspace_mm_median']:.2f} → {a['workspace_mm_median']:.2f} mm"
+                 if "workspace_mm_median" in b else ""))
     for i, lf in enumerate(report.get("local_fields", [])):
         print(f"local field {i}: {lf['steps']} steps, {lf['seconds']:.1f} s, voxel {lf['voxel_m'] * 1000:.2f} mm")
     return 130 if report["stopped_by"] == "stopped" else 0

@@ -237,13 +237,27 @@ def _truth_cameras(dataset: Dataset, truth: dict | None) -> dict[int, np.ndarray
     return out
 
 
-def _pose_errors(poses: np.ndarray, truth_cams: dict[int, np.ndarray], frames: list[int]) -> dict[str, float] | None:
+def _pose_errors(poses: np.ndarray, truth_cams: dict[int, np.ndarray], frames: list[int],
+                 box: tuple[np.ndarray, np.ndarray] | None = None) -> dict[str, float] | None:
+    """Camera pose errors against the truth: translation (mm) and rotation (deg), and with ``box``
+    (the field's) ``workspace_mm``: how far a 5×5×3 grid of the box moves in each camera's frame,
+    which is the error the images see (a camera's sideways offset and a small turn of it move the
+    workspace alike, and the refinement corrects that sum)."""
     errs = [pose_error(poses[i], truth_cams[i]) for i in frames if i in truth_cams]
     if not errs:
         return None
     e = np.asarray(errs)
-    return {"translation_mm_median": float(np.median(e[:, 0])), "translation_mm_mean": float(e[:, 0].mean()),
-            "rotation_deg_median": float(np.median(e[:, 1])), "rotation_deg_mean": float(e[:, 1].mean())}
+    out = {"translation_mm_median": float(np.median(e[:, 0])), "translation_mm_mean": float(e[:, 0].mean()),
+           "rotation_deg_median": float(np.median(e[:, 1])), "rotation_deg_mean": float(e[:, 1].mean())}
+    if box is not None:
+        lo, hi = (np.asarray(b, float) for b in box)
+        axes = [np.linspace(lo[k], hi[k], n) for k, n in enumerate((5, 5, 3))]
+        grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+        H = np.c_[grid, np.ones(len(grid))].T
+        ws = [np.linalg.norm((np.linalg.inv(poses[i]) @ H)[:3] - (np.linalg.inv(truth_cams[i]) @ H)[:3], axis=0).mean()
+              for i in frames if i in truth_cams]
+        out["workspace_mm_median"] = 1000.0 * float(np.median(ws))
+    return out
 
 
 class _HoldOut:
@@ -539,8 +553,8 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
     report["pose_refinement"]["shared_correction_translation_mm"] = st_mm
     report["pose_refinement"]["shared_correction_rotation_deg"] = sr_deg
     if truth_cams:
-        report["camera_error_before"] = _pose_errors(nominal, truth_cams, train_frames)
-        report["camera_error_after"] = _pose_errors(refined, truth_cams, train_frames)
+        report["camera_error_before"] = _pose_errors(nominal, truth_cams, train_frames, (box_min, box_max))
+        report["camera_error_after"] = _pose_errors(refined, truth_cams, train_frames, (box_min, box_max))
     field.meta = {"phase": "done", "steps": tr.step, "held_out_psnr": final_psnr, "dataset": str(dataset.root)}
     save_final(field, dataset, out_dir, poses, train_frames, report, state, tr.step, elapsed())
     return field, report
