@@ -274,7 +274,7 @@ def fit_stage(ctx: StageContext) -> bool:
         from fitngp.dataset import load_dataset
         from fitngp.fitting.spin_views import PosedViews
 
-        views = PosedViews.from_dataset(load_dataset(ctx.run.scan_dir), fld.refined_poses)
+        views = PosedViews.from_dataset(load_dataset(ctx.run.scan_dir), getattr(fld, "refined_poses", None))
     with torch.no_grad():
         results = fit_objects(fld, catalogue, proposals, fc, progress=progress, table_z=doc.get("table_z"),
                               report=report, views=views)
