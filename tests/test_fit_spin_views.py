@@ -102,3 +102,11 @@ def test_a_washer_has_no_spin(views):
     T0[:3, 3] = [0.45, 0.0, 0.0008]
     T, turn, info = refine_spin_views(views, washer, T0, FitConfig())
     assert turn is None and np.array_equal(T, T0)
+
+
+def test_images_that_do_not_match_their_intrinsics_are_skipped(scene, models, views):
+    obj = next(o for o in scene.objects if o.name == "m8x25_socket_screw_1")
+    T0 = _start(obj, 10.0, [0.0, 0.0, 0.0])
+    small = PosedViews(views.poses, views.intrinsics, lambda i: np.zeros((240, 320, 3), np.uint8))
+    T, turn, info = refine_spin_views(small, models[obj.model], T0, FitConfig())
+    assert turn is None and np.array_equal(T, T0) and info["views"] == 0

@@ -185,7 +185,9 @@ class _Scorer:
             if u0 - pad < 0 or v0 - pad < 0 or u1 + pad > K.width or v1 + pad > K.height:
                 continue   # the feature leaves the image: its crop would be cut
             img = views.image(i)
-            rgb = img[v0:v1, u0:u1].reshape(-1, 3).astype(np.float64)
+            if img.ndim != 3 or img.shape[:2] != (K.height, K.width):
+                continue   # an image that does not match its intrinsics: not this step's to judge
+            rgb = img[v0:v1, u0:u1, :3].reshape(-1, 3).astype(np.float64)
             yy = float(((rgb - rgb.mean(0)) ** 2).sum())
             if yy <= 1e-6:
                 continue
