@@ -110,3 +110,27 @@ def test_images_that_do_not_match_their_intrinsics_are_skipped(scene, models, vi
     small = PosedViews(views.poses, views.intrinsics, lambda i: np.zeros((240, 320, 3), np.uint8))
     T, turn, info = refine_spin_views(small, models[obj.model], T0, FitConfig())
     assert turn is None and np.array_equal(T, T0) and info["views"] == 0
+
+
+@pytest.mark.parametrize("fitted_as", ["m8x25_hex_bolt", "m8x25_socket_screw"])
+def test_the_views_decide_between_models_the_field_cannot_tell_apart(scene, models, views, fitted_as):
+    """An M8x25 socket screw lying down, fitted as the hex bolt or as itself with the other as a
+    runner-up 0.001 behind: the views keep (or restore) the socket screw."""
+    from fitngp.fitting.optimise import _models_from_views
+    from fitngp.fitting.results import FitResult
+
+    obj = next(o for o in scene.objects if o.name == "m8x25_socket_screw_1")
+    names = sorted(models)
+    other = "m8x25_socket_screw" if fitted_as == "m8x25_hex_bolt" else "m8x25_hex_bolt"
+    T = obj.base_T_obj.copy()
+    r = FitResult(name=f"{fitted_as}_1", model=fitted_as, model_index=names.index(fitted_as), base_T_obj=T.copy(),
+                  fitness=0.50, margin=0.001, symmetry=models[fitted_as].symmetry, runner_up=other,
+                  runner_up_model=names.index(other), runner_up_T=T.copy())
+    report: dict = {}
+    out = _models_from_views(views, [r], [models[n] for n in names], [None] * len(names), FitConfig(), report)
+    assert len(out) == 1 and out[0].model == "m8x25_socket_screw" and out[0].name == "m8x25_socket_screw_1"
+    entry = report["model_from_views"][f"{fitted_as}_1"]
+    assert entry["switched"] is (fitted_as == "m8x25_hex_bolt")
+    assert entry["runner_up_score"] != entry["score"]
+    assert out[0].model_from == ("views" if entry["switched"] else "field")
+    assert models["m8x25_socket_screw"].symmetry.rotation_error_deg(out[0].base_T_obj[:3, :3], T[:3, :3]) < 2.0

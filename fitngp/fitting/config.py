@@ -144,6 +144,10 @@ class FitConfig:
     spin_views_step_deg: float = option(5.0, "coarse grid of spins over the symmetry period, deg", gt=0, le=15)
     spin_views_min_contrast: float = option(0.05, "the views' score must vary by this fraction of its minimum "
                                                   "over the period (else the spin is not observable there)", gt=0)
+    views_model_margin: float = option(0.01, "where a result's runner-up is another model within this fitness "
+                                             "margin, the captured views decide between them (0 = never)", ge=0)
+    views_model_gain: float = option(0.03, "the views switch to the runner-up only where it explains them this "
+                                           "fraction better (relative score)", ge=0, lt=1)
     prune: bool = option(True, "fast fit: prune hypotheses (and hopeless models) after each coarse stage")
     keep_min: int = option(8, "never prune a group below this many hypotheses", ge=1)
     chunk_points: int = option(2_000_000, "point lookups per evaluation chunk (memory bound)", ge=10_000)

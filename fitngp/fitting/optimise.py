@@ -436,6 +436,8 @@ def fit_objects(density_field, catalogue, proposals: list, config: FitConfig | N
                 r.base_T_obj = T
                 r.spin_observable = True
                 r.spin_from = "views"
+        if cfg.views_model_margin > 0:
+            results = _models_from_views(views, results, models, counts, cfg, report)
     t_spin = time.perf_counter() - t_spin
     report["results"] = len(results)
     report["hypotheses"] = len(batch)
@@ -448,6 +450,46 @@ def fit_objects(density_field, catalogue, proposals: list, config: FitConfig | N
                          "spin": t_spin, "total": time.perf_counter() - t_start}
     if progress:
         progress("fit", 1.0)
+    return results
+
+
+def _models_from_views(views, results: list, models: list, counts: list, cfg: FitConfig, report: dict) -> list:
+    """Where the field cannot tell a result's model from its runner-up's (margin under
+    ``views_model_margin``: an M8x25 socket screw and an M8x25 hex bolt lying down), score both on
+    the same crops of the captured views (:func:`~fitngp.fitting.spin_views.compare_models`) and
+    keep the one that explains them better by ``views_model_gain``. Names are renumbered."""
+    from fitngp.fitting.spin_views import compare_models, refine_spin_views
+
+    decided = report.setdefault("model_from_views", {})
+    for r in results:
+        if r.runner_up_T is None or r.runner_up_model < 0 or r.margin >= cfg.views_model_margin:
+            continue
+        mb = models[r.runner_up_model]
+        cap = counts[r.runner_up_model]
+        if cap is not None and sum(o.model_index == r.runner_up_model for o in results) >= cap:
+            continue
+        others = [(models[o.model_index].mesh, o.base_T_obj) for o in results if o is not r]
+        Tb, turn_b = r.runner_up_T, None
+        if not mb.symmetry.continuous:
+            Tb, turn_b, _ = refine_spin_views(views, mb, Tb, cfg, others)
+        sa, sb, n = compare_models(views, (models[r.model_index], r.base_T_obj), (mb, Tb), cfg, others)
+        entry = {"fitted": r.model, "runner_up": mb.name, "margin": round(r.margin, 5), "views": n,
+                 "score": None if np.isnan(sa) else round(sa, 5),
+                 "runner_up_score": None if np.isnan(sb) else round(sb, 5), "switched": False}
+        if not np.isnan(sa) and sb < sa * (1.0 - cfg.views_model_gain):
+            entry["switched"] = True
+            r.runner_up, r.model, r.model_index = r.model, mb.name, r.runner_up_model
+            r.base_T_obj, r.symmetry = Tb, mb.symmetry
+            r.fitness -= r.margin   # the runner-up's fitness; the margin stays the field's (small)
+            r.spin_observable = None if mb.symmetry.continuous else turn_b is not None
+            r.spin_from = "views" if turn_b is not None else ""
+            r.model_from = "views"
+            r.runner_up_model, r.runner_up_T = -1, None
+        decided[r.name] = entry
+    seq: dict[str, int] = {}
+    for r in results:
+        seq[r.model] = seq.get(r.model, 0) + 1
+        r.name = f"{r.model}_{seq[r.model]}"
     return results
 
 

@@ -18,7 +18,7 @@ camera frame, t in mm, R row-major, obj_id = catalogue index + 1.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -50,6 +50,11 @@ class FitResult:
     # rely on it), None not applicable / not run; spin_from: "field", "views" or ""
     spin_observable: bool | None = None
     spin_from: str = ""
+    # the runner-up when it is another model (its catalogue index and pose; not written out):
+    # where the field cannot tell the two apart, the views decide (fit.views_model_margin)
+    runner_up_model: int = -1
+    runner_up_T: np.ndarray | None = field(default=None, repr=False)
+    model_from: str = "field"  # "field", or "views" where they overruled the field's choice
 
     @property
     def canonical_T(self) -> np.ndarray:
@@ -75,6 +80,8 @@ class FitResult:
             d["spin_observable"] = self.spin_observable
         if self.spin_from:
             d["spin_from"] = self.spin_from
+        if self.model_from != "field":
+            d["model_from"] = self.model_from
         if self.error is not None:
             d["error"] = self.error
         return d
@@ -153,20 +160,23 @@ def select(cands: list[Candidate], names: list[str], counts: list[int | None], m
     seq = [0] * len(names)
     for k in kept:
         c = cands[k]
-        runner, rname = None, ""
+        runner, rname, rother = None, "", None
         for j in order:
             o = cands[j]
             if j == k or not overlaps(c, o, overlap) or same_pose(c, o, t_thr, r_thr_deg):
                 continue
             runner = o.fitness
             rname = names[o.model_index] + (" (other pose)" if o.model_index == c.model_index else "")
+            rother = o if o.model_index != c.model_index else None
             break
         seq[c.model_index] += 1
         results.append(FitResult(name=f"{names[c.model_index]}_{seq[c.model_index]}", model=names[c.model_index],
                                  model_index=c.model_index, base_T_obj=c.T, fitness=c.fitness,
                                  margin=c.fitness - runner if runner is not None else c.fitness,
                                  symmetry=c.symmetry, proposal=c.proposal, runner_up=rname,
-                                 hypothesis=c.hypothesis))
+                                 hypothesis=c.hypothesis,
+                                 runner_up_model=rother.model_index if rother is not None else -1,
+                                 runner_up_T=rother.T.copy() if rother is not None else None))
     explained = {cands[k].proposal for k in kept}
     unexplained = []
     for p in sorted({c.proposal for c in cands} - explained):

@@ -135,18 +135,26 @@ class _View:
 class _Scorer:
     """Scores spins of one model near one pose over the views that see its spin-sensitive surface."""
 
-    def __init__(self, views: PosedViews, model: ObjectModel, T: np.ndarray, cfg: FitConfig,
-                 others: list[tuple[trimesh.Trimesh, np.ndarray]]):
+    def __init__(self, views: PosedViews | None, model: ObjectModel, T: np.ndarray, cfg: FitConfig,
+                 others: list[tuple[trimesh.Trimesh, np.ndarray]], points: tuple | None = None,
+                 crop_world: np.ndarray | None = None, same_views_as: _Scorer | None = None):
+        """``points``: (P, N) model-frame surface that the views must see and the crops hold (the
+        spin-sensitive surface by default); ``crop_world``: more base-frame points each crop must
+        hold; ``same_views_as``: score on another scorer's views and crops (another model there)."""
         self.model, self.T, self.cfg = model, np.asarray(T, float), cfg
         self.S = int(cfg.spin_views_supersample)
         self.pad = int(np.ceil(cfg.spin_views_shift_px))
         self.labels = _face_labels(model)
         self.n_labels = int(self.labels.max()) + 3           # facets, other object, background
-        P, N = spin_points(model, cfg)
-        self.views = self._select(views, P, N, others)
+        if same_views_as is not None:
+            self.views = same_views_as.views
+        else:
+            P, N = spin_points(model, cfg) if points is None else points
+            self.views = self._select(views, P, N, others, crop_world)
         self.shift: dict[int, tuple[int, int]] = {}
 
-    def _select(self, views: PosedViews, P: np.ndarray, N: np.ndarray, others) -> list[_View]:
+    def _select(self, views: PosedViews, P: np.ndarray, N: np.ndarray, others,
+                crop_world: np.ndarray | None = None) -> list[_View]:
         cfg, T, S, pad = self.cfg, self.T, self.S, self.pad
         mesh = self.model.mesh
         Pw = P @ T[:3, :3].T + T[:3, 3]
@@ -176,7 +184,8 @@ class _Scorer:
             K = views.intrinsics[i]
             base_T_cam = views.poses[i]
             cam_T_base = np.linalg.inv(base_T_cam)
-            pc = Pw[vis] @ cam_T_base[:3, :3].T + cam_T_base[:3, 3]
+            inside = Pw[vis] if crop_world is None else np.concatenate([Pw[vis], crop_world])
+            pc = inside @ cam_T_base[:3, :3].T + cam_T_base[:3, 3]
             if np.any(pc[:, 2] <= 1e-3):
                 continue
             uv = _project(K, pc)
@@ -303,3 +312,21 @@ def refine_spin_views(views: PosedViews, model: ObjectModel, base_T_obj: np.ndar
     T = T0.copy()
     T[:3, :3] = T0[:3, :3] @ _rot_z(np.radians(turn))
     return T, float(turn), info
+
+
+def compare_models(views: PosedViews, a: tuple[ObjectModel, np.ndarray], b: tuple[ObjectModel, np.ndarray],
+                   cfg: FitConfig, others: list[tuple[trimesh.Trimesh, np.ndarray]] | None = None
+                   ) -> tuple[float, float, int]:
+    """(score of model a at its pose, of b at its, views): two fits of one cluster that the field
+    cannot tell apart (an M8x25 socket screw and an M8x25 hex bolt lying down: round head or hex
+    head, margins of 0.0003–0.001), scored on the same crops of the same views by the
+    piecewise-constant colour model (module doc). Each crop holds both models' whole surfaces;
+    the views are those that see a's. Lower is better; (nan, nan, n) with fewer than
+    ``spin_views_min`` views."""
+    (ma, Ta), (mb, Tb) = a, b
+    both = np.concatenate([ma.points @ Ta[:3, :3].T + Ta[:3, 3], mb.points @ Tb[:3, :3].T + Tb[:3, 3]])
+    sa = _Scorer(views, ma, Ta, cfg, list(others or []), points=(ma.points, ma.normals), crop_world=both)
+    if len(sa.views) < cfg.spin_views_min:
+        return float("nan"), float("nan"), len(sa.views)
+    sb = _Scorer(None, mb, Tb, cfg, [], same_views_as=sa)
+    return sa.score(0.0), sb.score(0.0), len(sa.views)
