@@ -286,8 +286,8 @@ def run_paper(config: Any, out: Path, proto: Protocol, log=print, refit: bool = 
     commit = machine_stamp()["commit"]
 
     def run(key: str, fn) -> dict:
-        done = store.get(key)
-        if refit and (work / key / "field" / "field.pt").is_file() and (done or {}).get("refit_commit") != commit:
+        if (refit and (work / key / "field" / "field.pt").is_file()
+                and (store.get(key) or {}).get("refit_commit") != commit):
             # stamped with the commit, so that a refit that stops continues where it stopped
             return store.run(key, lambda: {**fn(reuse_field_from=work / key), "refit_commit": commit}, log,
                              force=True)
@@ -299,12 +299,12 @@ def run_paper(config: Any, out: Path, proto: Protocol, log=print, refit: bool = 
         scan_root = scan_scene(config, proto, scene, work, log)
         case = partial(run_case, config, proto, scene, scan_root, work)
         results["all"].append(run(f"{scene}-all", partial(case, f"{scene}-all")))
-        if (work / f"{scene}-no_normals" / "field" / "field.pt").is_file():
-            no_normals = partial(case, f"{scene}-no_normals", fit_overrides={"use_normal_samples": False})
-        else:   # the same field as "all", fitted without the normal samples
-            no_normals = partial(case, f"{scene}-no_normals", fit_overrides={"use_normal_samples": False},
-                                 reuse_field_from=work / f"{scene}-all")
-        results["no_normals"].append(run(f"{scene}-no_normals", no_normals))
+        # the same field as "all" (copied into its own case, where a refit finds it), fitted
+        # without the normal samples
+        own = (work / f"{scene}-no_normals" / "field" / "field.pt").is_file()
+        shared = {} if own else {"reuse_field_from": work / f"{scene}-all"}
+        results["no_normals"].append(run(f"{scene}-no_normals", partial(
+            case, f"{scene}-no_normals", fit_overrides={"use_normal_samples": False}, **shared)))
         results["no_refine"].append(run(f"{scene}-no_refine",
                                         partial(case, f"{scene}-no_refine", field_overrides={"refine_poses": False})))
     curves: dict[str, dict[float, list[dict]]] = {"views": {}, "coverage": {}}

@@ -269,12 +269,13 @@ def fit_stage(ctx: StageContext) -> bool:
             f = 0.0
         ctx.progress(int(round(1000 * f)), 1000, str(phase), proposals=len(proposals))
 
-    views = None
+    views = dataset = None
     if fc.spin_views:
         from fitngp.dataset import load_dataset
         from fitngp.fitting.spin_views import PosedViews
 
-        views = PosedViews.from_dataset(load_dataset(ctx.run.scan_dir), getattr(fld, "refined_poses", None))
+        dataset = load_dataset(ctx.run.scan_dir)
+        views = PosedViews.from_dataset(dataset, getattr(fld, "refined_poses", None))
     with torch.no_grad():
         results = fit_objects(fld, catalogue, proposals, fc, progress=progress, table_z=doc.get("table_z"),
                               report=report, views=views)
@@ -294,7 +295,7 @@ def fit_stage(ctx: StageContext) -> bool:
                 f"(best {u['best_model']} fitness {u['best_fitness']})", "warning")
     if results and fc.overlay_views > 0:
         try:
-            report["overlays"] = [str(p) for p in _overlays(ctx, results, models, catalogue)]
+            report["overlays"] = [str(p) for p in _overlays(ctx, results, models, catalogue, dataset)]
         except Exception as e:  # overlays are for people: never fail the job over them
             ctx.log(f"overlays not written: {type(e).__name__}: {e}", "warning")
     atomic_write_json(ctx.run.root / "fit_report.json", report)
@@ -303,11 +304,13 @@ def fit_stage(ctx: StageContext) -> bool:
     return True
 
 
-def _overlays(ctx: StageContext, results: list, models: dict, catalogue: Any) -> list[Path]:
-    """The fit's silhouette overlays over a few captured views (the most top-down one first)."""
+def _overlays(ctx: StageContext, results: list, models: dict, catalogue: Any, dataset: Any = None) -> list[Path]:
+    """The fit's silhouette overlays over a few captured views (the most top-down one first);
+    ``dataset``: the scan, when the fit stage already loaded it."""
     from fitngp.dataset import load_dataset
 
-    dataset = load_dataset(ctx.run.scan_dir)
+    if dataset is None:
+        dataset = load_dataset(ctx.run.scan_dir)
     try:
         from fitngp.fitting.overlay import write_overlays
     except ImportError:  # the fit's overlays are not built: surface samples, drawn here

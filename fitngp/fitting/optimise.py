@@ -429,7 +429,7 @@ def fit_objects(density_field, catalogue, proposals: list, config: FitConfig | N
                 continue
             # the views see finer than the field (a 6 mm hex socket): where they see the spin
             # they have the last word (docs/fit.md: 43 instances, field then views)
-            others = [(models[o.model_index].mesh, o.base_T_obj) for o in results if o is not r]
+            others = _others(results, models, r)
             T, turn, info = refine_spin_views(views, m, r.base_T_obj, cfg, others)
             report["spin_views"][r.name] = {"turn_deg": None if turn is None else round(turn, 2), **info}
             if turn is not None:
@@ -453,6 +453,11 @@ def fit_objects(density_field, catalogue, proposals: list, config: FitConfig | N
     return results
 
 
+def _others(results: list, models: list, r) -> list:
+    """(mesh, base_T_obj) of every result but ``r``: what may hide ``r`` in a view."""
+    return [(models[o.model_index].mesh, o.base_T_obj) for o in results if o is not r]
+
+
 def _models_from_views(views, results: list, models: list, counts: list, cfg: FitConfig, report: dict) -> list:
     """Where the field cannot tell a result's model from its runner-up's (margin under
     ``views_model_margin``: an M8x25 socket screw and an M8x25 hex bolt lying down), score both on
@@ -468,7 +473,7 @@ def _models_from_views(views, results: list, models: list, counts: list, cfg: Fi
         cap = counts[r.runner_up_model]
         if cap is not None and sum(o.model_index == r.runner_up_model for o in results) >= cap:
             continue
-        others = [(models[o.model_index].mesh, o.base_T_obj) for o in results if o is not r]
+        others = _others(results, models, r)
         Tb, turn_b = r.runner_up_T, None
         if not mb.symmetry.continuous:
             Tb, turn_b, _ = refine_spin_views(views, mb, Tb, cfg, others)

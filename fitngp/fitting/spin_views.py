@@ -42,6 +42,7 @@ import numpy as np
 import trimesh
 
 from fitngp.fitting.config import FitConfig
+from fitngp.fitting.field.data import pixel_dirs
 from fitngp.fitting.models import ObjectModel
 from fitngp.fitting.spin import spin_points
 from fitngp.fitting.symmetry import _rot_z
@@ -97,32 +98,17 @@ def _face_labels(model: ObjectModel, cos_tol: float = float(np.cos(np.radians(12
     return model.meta[key]
 
 
-def _pixel_rays(K, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Unit ray directions (camera frame) through pixel coordinates ``u``, ``v`` (any shape)."""
-    if any(abs(d) > 0 for d in K.dist):
-        import cv2
-
-        pts = np.stack([u.ravel(), v.ravel()], -1).astype(np.float64)[:, None]
-        xy = cv2.undistortPoints(pts, K.K, np.asarray(K.dist, np.float64))[:, 0]
-        d = np.concatenate([xy, np.ones((len(xy), 1))], 1)
-    else:
-        d = np.stack([(u.ravel() - K.cx) / K.fx, (v.ravel() - K.cy) / K.fy, np.ones(u.size)], -1)
-    return d / np.linalg.norm(d, axis=1, keepdims=True)
-
-
 def _project(K, pc: np.ndarray) -> np.ndarray:
-    if any(abs(d) > 0 for d in K.dist):
-        import cv2
+    """(N, 3) camera-frame points → (N, 2) pixels, with the camera's distortion."""
+    import cv2
 
-        uv, _ = cv2.projectPoints(pc.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), K.K, np.asarray(K.dist, np.float64))
-        return uv[:, 0]
-    return np.stack([K.fx * pc[:, 0] / pc[:, 2] + K.cx, K.fy * pc[:, 1] / pc[:, 2] + K.cy], -1)
+    uv, _ = cv2.projectPoints(pc.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), K.K, np.asarray(K.dist, np.float64))
+    return uv[:, 0]
 
 
 @dataclass
 class _View:
     index: int
-    visible: float
     box: tuple[int, int, int, int]   # u0, v0, u1, v1 (pixels, exclusive ends)
     origins_m: np.ndarray            # supersampled rays of the padded crop, base frame
     dirs_m: np.ndarray
@@ -177,10 +163,10 @@ class _Scorer:
             vis = idx[~blocked]
             if len(vis) < cfg.spin_views_min_visible * len(P):
                 continue
-            cands.append((len(vis) / len(P), i, vis))
+            cands.append((len(vis), i, vis))
         cands.sort(key=lambda c: -c[0])
         out = []
-        for frac, i, vis in cands[: cfg.spin_views_max]:
+        for _, i, vis in cands[: cfg.spin_views_max]:
             K = views.intrinsics[i]
             base_T_cam = views.poses[i]
             cam_T_base = np.linalg.inv(base_T_cam)
@@ -203,14 +189,14 @@ class _Scorer:
             uu = (u0 - pad) + (np.arange((u1 - u0 + 2 * pad) * S) + 0.5) / S - 0.5
             vv = (v0 - pad) + (np.arange((v1 - v0 + 2 * pad) * S) + 0.5) / S - 0.5
             U, V = np.meshgrid(uu, vv)
-            d = _pixel_rays(K, U, V) @ base_T_cam[:3, :3].T
+            d = pixel_dirs(K, U, V) @ base_T_cam[:3, :3].T
             o = np.broadcast_to(base_T_cam[:3, 3], d.shape).copy()
             other_t = np.full(len(d), np.inf)
             if other_mesh is not None:
                 locs, ray_idx, _ = other_mesh.ray.intersects_location(o, d, multiple_hits=False)
                 if len(ray_idx):
                     other_t[ray_idx] = np.linalg.norm(locs - o[ray_idx], axis=1)
-            out.append(_View(i, frac, (u0, v0, u1, v1), o, d, other_t, rgb, yy, float((rgb ** 2).sum())))
+            out.append(_View(i, (u0, v0, u1, v1), o, d, other_t, rgb, yy, float((rgb ** 2).sum())))
         return out
 
     def _label_image(self, view: _View, T: np.ndarray) -> np.ndarray:

@@ -11,11 +11,11 @@ from fitngp.dataset import Dataset, DatasetError
 from fitngp.drivers.base import Intrinsics
 
 
-def camera_dirs(K: Intrinsics) -> np.ndarray:
-    """(H·W, 3) unit ray directions in the camera frame (OpenCV axes), pixel centres at integers,
-    undistorted when the camera has distortion."""
-    u, v = np.meshgrid(np.arange(K.width, dtype=np.float64), np.arange(K.height, dtype=np.float64))
-    pix = np.stack([u.ravel(), v.ravel()], 1)
+def pixel_dirs(K: Intrinsics, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """(N, 3) float64 unit ray directions in the camera frame (OpenCV axes) through the pixel
+    coordinates ``u``, ``v`` (any shape, pixel centres at integers), undistorted when the camera
+    has distortion."""
+    pix = np.stack([np.ravel(u), np.ravel(v)], 1).astype(np.float64)
     if any(abs(c) > 0 for c in K.dist):
         import cv2
 
@@ -25,7 +25,13 @@ def camera_dirs(K: Intrinsics) -> np.ndarray:
         x = (pix[:, 0] - K.cx) / K.fx
         y = (pix[:, 1] - K.cy) / K.fy
     d = np.stack([x, y, np.ones_like(x)], 1)
-    return (d / np.linalg.norm(d, axis=1, keepdims=True)).astype(np.float32)
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def camera_dirs(K: Intrinsics) -> np.ndarray:
+    """(H·W, 3) float32 unit ray directions of every pixel (:func:`pixel_dirs`), row by row."""
+    u, v = np.meshgrid(np.arange(K.width, dtype=np.float64), np.arange(K.height, dtype=np.float64))
+    return pixel_dirs(K, u, v).astype(np.float32)
 
 
 def downscale_image(img: np.ndarray, factor: int) -> np.ndarray:
