@@ -108,6 +108,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-curves", action="store_true", help="paper: only the main table and ablations")
     p.add_argument("--refit", action="store_true",
                    help="paper: propose and fit every case again on its stored field (after a change to the fit)")
+    p.add_argument("--jobs", metavar="N", type=int, default=1,
+                   help="paper: run N cases at once in worker processes (each with cores/N threads)")
+    p.add_argument("--report", action="store_true",
+                   help="paper: run nothing; write the report from the cases stored so far")
     p.add_argument("--smoke", action="store_true", help=argparse.SUPPRESS)
 
     p = sub.add_parser("config", help="check a config file, or show every key with its default")

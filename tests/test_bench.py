@@ -43,3 +43,26 @@ def test_bench_paper_smoke_writes_every_table_and_plot_and_resumes(tmp_path, cap
     capsys.readouterr()
     assert main(["bench", "paper", "--smoke", "--refit", "--out", str(out)]) == 0
     assert capsys.readouterr().out.count("already done (resumed)") == 6
+
+
+def test_bench_paper_runs_cases_in_parallel_workers_and_reports_a_partial_run(tmp_path, capsys):
+    out = tmp_path / "bench"
+    assert main(["bench", "paper", "--smoke", "--jobs", "2", "--out", str(out)]) == 0
+    log = capsys.readouterr().out
+    cases = sorted(p.name for p in (out / "cases").glob("*.json"))
+    assert len(cases) == 6 and "6 of 6 cases done" in (out / "paper.md").read_text()
+    # the case without normal samples fits the "all" case's field: it starts only once that is done
+    assert log.index("default-all: done") < log.index("default-no_normals: started")
+    results = {c: json.loads((out / "cases" / c).read_text()) for c in cases}
+    assert all(r["objects"] == 5 and r["wall_s"] > 0 and r["commit"] for r in results.values())
+    # a partial store: the report is written from what is done, names what is missing, runs nothing
+    (out / "cases" / "default-views8-s0.json").unlink()
+    stamps = {p: p.stat().st_mtime_ns for p in (out / "cases").glob("*.json")}
+    assert main(["bench", "paper", "--smoke", "--report", "--out", str(out)]) == 0
+    md = (out / "paper.md").read_text()
+    assert "5 of 6 cases done; 1 not run yet" in md
+    assert json.loads((out / "paper.json").read_text())["missing"] == ["default-views8-s0"]
+    assert {p: p.stat().st_mtime_ns for p in (out / "cases").glob("*.json")} == stamps
+    assert not (out / "cases" / "default-views8-s0.json").exists()
+    assert main(["bench", "paper", "--smoke", "--jobs", "0", "--out", str(out)]) == 2
+    assert "--jobs 0" in capsys.readouterr().err

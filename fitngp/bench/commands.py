@@ -28,7 +28,12 @@ def cmd_bench(args) -> int:
             proto = _replace(proto, budget_s=float(args.budget))
         if args.no_curves:
             proto = _replace(proto, views_curve=(), coverage_curve=())
-        md = run_paper(config, out, proto, refit=bool(getattr(args, "refit", False)))
+        jobs = getattr(args, "jobs", None)
+        jobs = 1 if jobs is None else int(jobs)
+        if jobs < 1:
+            raise InputError(f"--jobs {jobs}: the number of cases run at once must be at least 1")
+        md = run_paper(config, out, proto, refit=bool(getattr(args, "refit", False)), jobs=jobs,
+                       report_only=bool(getattr(args, "report", False)))
         print(md.read_text())
         print(f"written: {md} (+ .json, plots)")
         return 0

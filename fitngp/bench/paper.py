@@ -22,6 +22,7 @@ from __future__ import annotations
 import json
 import shutil
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
@@ -201,7 +202,7 @@ def run_case(config: Any, proto: Protocol, scene: str, scan_root: Path, work: Pa
     if old is not None:
         shutil.rmtree(old)
     return {"scene": scene, "case": name, "views": len(keep) if keep is not None else None,
-            "seconds": round(time.time() - t0, 1), **score_run(run.root)}
+            "seconds": round(time.time() - t0, 1), "commit": machine_stamp()["commit"], **score_run(run.root)}
 
 
 def score_run(root: Path) -> dict:
@@ -270,75 +271,195 @@ def pooled(cases: list[dict]) -> dict[str, float]:
             "success_2": ok2 / n_obj if n_obj else float("nan"), "success_5": ok5 / n_obj if n_obj else float("nan")}
 
 
-def run_paper(config: Any, out: Path, proto: Protocol, log=print, refit: bool = False) -> Path:
-    """Run (or continue) the protocol; write ``OUT/paper.md``, ``paper.json`` and the plots.
+@dataclass
+class PlannedCase:
+    """One case of the protocol: its key, the call that computes it, and the case whose field it
+    reuses (which must be finished first)."""
 
-    ``refit``: every case whose field is in ``OUT/work/`` is proposed and fitted again on that
-    field (after a change to the proposals or the fit; the fields are not retrained), the others
-    are run. A curve point that keeps every view (78 views, coverage 180°) is the scene's "all"
-    case: it is not run again, and once, not once per seed.
+    key: str
+    fn: Callable[..., dict]
+    after: str | None = None
+
+
+def plan_paper(config: Any, out: Path, proto: Protocol, log=print) -> tuple[list[PlannedCase], dict]:
+    """Every case of the protocol in the order it runs, and how the tables are made of them.
+
+    The curves run seed by seed over every scene and point (seed 0 of everything, then seed 1, …),
+    so that a long run stopped part way has whole seeds to report. A curve point that keeps every
+    view (78 views, coverage ≥ 90° on the M8 scans) is the scene's "all" case, once.
     """
-    out = Path(out)
-    work = out / "work"
+    work = Path(out) / "work"
     work.mkdir(parents=True, exist_ok=True)
-    store = CaseStore(out)
-
-    commit = machine_stamp()["commit"]
-
-    def run(key: str, fn) -> dict:
-        if (refit and (work / key / "field" / "field.pt").is_file()
-                and (store.get(key) or {}).get("refit_commit") != commit):
-            # stamped with the commit, so that a refit that stops continues where it stopped
-            return store.run(key, lambda: {**fn(reuse_field_from=work / key), "refit_commit": commit}, log,
-                             force=True)
-        return store.run(key, fn, log)
-
-    results: dict[str, list[dict]] = {"all": [], "no_refine": [], "no_normals": []}
+    plan: list[PlannedCase] = []
+    layout: dict = {"all": [], "no_refine": [], "no_normals": [], "views": {}, "coverage": {}}
     for scene in proto.scenes:
         log(f"scene {scene}")
         scan_root = scan_scene(config, proto, scene, work, log)
         case = partial(run_case, config, proto, scene, scan_root, work)
-        results["all"].append(run(f"{scene}-all", partial(case, f"{scene}-all")))
+        plan.append(PlannedCase(f"{scene}-all", partial(case, f"{scene}-all")))
         # the same field as "all" (copied into its own case, where a refit finds it), fitted
         # without the normal samples
         own = (work / f"{scene}-no_normals" / "field" / "field.pt").is_file()
         shared = {} if own else {"reuse_field_from": work / f"{scene}-all"}
-        results["no_normals"].append(run(f"{scene}-no_normals", partial(
-            case, f"{scene}-no_normals", fit_overrides={"use_normal_samples": False}, **shared)))
-        results["no_refine"].append(run(f"{scene}-no_refine",
-                                        partial(case, f"{scene}-no_refine", field_overrides={"refine_poses": False})))
-    curves: dict[str, dict[float, list[dict]]] = {"views": {}, "coverage": {}}
-    for si, scene in enumerate(proto.scenes[: proto.curve_scene_count]):
-        scan_root = work / f"scan_{scene}"
-        case = partial(run_case, config, proto, scene, scan_root, work)
-        src = scan_root / "scan"
-        all_views = view_indices(src)
-        dirs = camera_directions(src)
-        everything = results["all"][si]
-        for n in proto.views_curve:
-            if n >= len(all_views):
-                curves["views"].setdefault(n, []).append(everything)
-                continue
-            for seed in range(proto.seeds):
+        plan.append(PlannedCase(f"{scene}-no_normals",
+                                partial(case, f"{scene}-no_normals", fit_overrides={"use_normal_samples": False},
+                                        **shared), after=None if own else f"{scene}-all"))
+        plan.append(PlannedCase(f"{scene}-no_refine",
+                                partial(case, f"{scene}-no_refine", field_overrides={"refine_poses": False})))
+        for k in ("all", "no_normals", "no_refine"):
+            layout[k].append(f"{scene}-{k}")
+    curve_scenes = proto.scenes[: proto.curve_scene_count]
+    views: dict[str, list[int]] = {}
+    dirs: dict[str, dict[int, np.ndarray]] = {}
+    for scene in curve_scenes:
+        src = work / f"scan_{scene}" / "scan"
+        views[scene] = view_indices(src)
+        dirs[scene] = camera_directions(src)
+    for seed in range(proto.seeds):
+        for scene in curve_scenes:
+            case = partial(run_case, config, proto, scene, work / f"scan_{scene}", work)
+            all_views = views[scene]
+            for n in proto.views_curve:
+                pts = layout["views"].setdefault(n, [])
+                if n >= len(all_views):
+                    if seed == 0:
+                        pts.append(f"{scene}-all")
+                    continue
                 rng = np.random.default_rng(1000 * seed + n)
-                keep = sorted(rng.choice(all_views, size=min(n, len(all_views)), replace=False).tolist())
+                keep = sorted(rng.choice(all_views, size=n, replace=False).tolist())
                 key = f"{scene}-views{n}-s{seed}"
-                curves["views"].setdefault(n, []).append(run(key, partial(case, key, keep)))
-        for ang in proto.coverage_curve:
-            for seed in range(proto.seeds):
+                plan.append(PlannedCase(key, partial(case, key, keep)))
+                pts.append(key)
+            for ang in proto.coverage_curve:
+                pts = layout["coverage"].setdefault(ang, [])
                 rng = np.random.default_rng(7000 + seed)
                 ref = int(rng.choice(all_views))
                 keep = [v for v in all_views
-                        if np.degrees(np.arccos(np.clip(dirs[v] @ dirs[ref], -1, 1))) <= ang + 1e-9]
+                        if np.degrees(np.arccos(np.clip(dirs[scene][v] @ dirs[scene][ref], -1, 1))) <= ang + 1e-9]
                 if len(keep) == len(all_views):
-                    curves["coverage"].setdefault(ang, []).append(everything)
-                    break
+                    if f"{scene}-all" not in pts:
+                        pts.append(f"{scene}-all")
+                    continue
                 key = f"{scene}-cov{int(ang)}-s{seed}"
-                curves["coverage"].setdefault(ang, []).append(run(key, partial(case, key, keep)))
-    return write_paper_report(out, proto, results, curves)
+                plan.append(PlannedCase(key, partial(case, key, keep)))
+                pts.append(key)
+    return plan, layout
 
 
-def write_paper_report(out: Path, proto: Protocol, results: dict, curves: dict) -> Path:
+def run_paper(config: Any, out: Path, proto: Protocol, log=print, refit: bool = False, jobs: int = 1,
+              report_only: bool = False) -> Path:
+    """Run (or continue) the protocol; write ``OUT/paper.md``, ``paper.json`` and the plots.
+
+    ``refit``: every case whose field is in ``OUT/work/`` is proposed and fitted again on that
+    field (after a change to the proposals or the fit; the fields are not retrained), the others
+    are run. Each case is stamped with the commit it was fitted at, so a refit that stops
+    continues where it stopped.
+
+    ``jobs``: cases run in that many worker processes at once, each with its share of the cores
+    (``cores // jobs`` torch threads). A case that reuses another's field waits for it.
+
+    ``report_only``: run nothing; write the report from the cases stored so far (a long run that is
+    still going, or one stopped part way). The protocol line says how many cases are missing.
+    """
+    out = Path(out)
+    store = CaseStore(out)
+    commit = machine_stamp()["commit"]
+    plan, layout = plan_paper(config, out, proto, log)
+    work = out / "work"
+
+    def todo(c: PlannedCase) -> Callable[[], dict] | None:
+        """What to compute for ``c`` (None: its stored result stands)."""
+        stored = store.get(c.key)
+        if refit and (work / c.key / "field" / "field.pt").is_file() and (stored or {}).get("refit_commit") != commit:
+            return partial(_stamped, partial(c.fn, reuse_field_from=work / c.key), commit)
+        if stored is not None:
+            return None
+        return partial(_stamped, c.fn, commit) if refit else c.fn
+
+    done: dict[str, dict] = {}
+    pending = []
+    for c in plan:
+        fn = None if report_only else todo(c)
+        if fn is None:
+            if store.get(c.key) is not None:
+                log(f"  {c.key}: already done (resumed)")
+                done[c.key] = store.get(c.key)
+        else:
+            pending.append((c, fn))
+    if pending:
+        log(f"{len(pending)} case(s) to run of {len(plan)}, {jobs} at a time")
+    if jobs <= 1:
+        for c, fn in pending:
+            done[c.key] = store.run(c.key, fn, log, force=True)
+    else:
+        done.update(_run_parallel(pending, store, jobs, log))
+    missing = [c.key for c in plan if c.key not in done]
+    results = {k: [done[key] for key in layout[k] if key in done] for k in ("all", "no_refine", "no_normals")}
+    curves = {k: {x: [done[key] for key in keys if key in done] for x, keys in layout[k].items()}
+              for k in ("views", "coverage")}
+    curves = {k: {x: cs for x, cs in v.items() if cs} for k, v in curves.items()}
+    return write_paper_report(out, proto, results, curves, planned=len(plan), missing=missing)
+
+
+def _stamped(fn: Callable[..., dict], commit: str) -> dict:
+    return {**fn(), "refit_commit": commit}
+
+
+def _worker_init(threads: int) -> None:
+    import os
+
+    os.environ["OMP_NUM_THREADS"] = str(threads)
+    try:
+        import torch
+
+        torch.set_num_threads(threads)
+    except ImportError:  # reported by the field itself
+        pass
+
+
+def _timed(fn: Callable[[], dict]) -> dict:
+    t0 = time.time()
+    return {**fn(), "wall_s": round(time.time() - t0, 2)}
+
+
+def _run_parallel(pending: list, store: CaseStore, jobs: int, log) -> dict[str, dict]:
+    """Run the cases in ``jobs`` spawned worker processes; each result is stored as it finishes."""
+    import multiprocessing
+    import os
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+    threads = max(1, (os.cpu_count() or 1) // jobs)
+    waiting = list(pending)
+    keys = {c.key for c, _ in pending}
+    finished: dict[str, dict] = {}
+    running: dict = {}
+    ctx = multiprocessing.get_context("spawn")  # never fork a process that holds torch threads
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_worker_init,
+                             initargs=(threads,)) as pool:
+        while waiting or running:
+            for item in list(waiting):
+                c, fn = item
+                if len(running) >= jobs:
+                    break
+                if c.after is not None and c.after in keys and c.after not in finished:
+                    continue   # its field is not trained yet
+                waiting.remove(item)
+                log(f"  {c.key}: started")
+                running[pool.submit(_timed, fn)] = c
+            if not running:
+                raise RuntimeError(f"cases wait on cases that cannot run: {[c.key for c, _ in waiting]}")
+            ready, _ = wait(list(running), return_when=FIRST_COMPLETED)
+            for fut in ready:
+                c = running.pop(fut)
+                result = {**fut.result(), "key": c.key}
+                store.put(c.key, result)
+                finished[c.key] = result
+                log(f"  {c.key}: done in {result['wall_s']:.0f} s ({len(finished)}/{len(pending)})")
+    return finished
+
+
+def write_paper_report(out: Path, proto: Protocol, results: dict, curves: dict, planned: int | None = None,
+                       missing: list[str] | None = None) -> Path:
     stamp = machine_stamp(_device())
     summary = {k: pooled(v) for k, v in results.items()}
     rows = []
@@ -380,8 +501,17 @@ def write_paper_report(out: Path, proto: Protocol, results: dict, curves: dict) 
                   if proto.views_curve or proto.coverage_curve else "curves not run (--no-curves)")
     proto_txt = (f"scenes {', '.join(proto.scenes)}; {proto.width}×{proto.height}; field budget {proto.budget_s:g} s; "
                  f"{curves_txt}")
+    every = {c["key"]: c for cs in results.values() for c in cs}
+    every.update({c["key"]: c for v in curves.values() for cs in v.values() for c in cs})
+    commits = sorted({c.get("refit_commit") or c.get("commit") or "unknown" for c in every.values()})
+    if planned is not None:
+        proto_txt += f"\n\n{len(every)} of {planned} cases done"
+        if missing:
+            proto_txt += (f"; {len(missing)} not run yet (the figures below are over the cases done; rerun the "
+                          f"same command to continue)")
+        proto_txt += f"; fitted at commit(s) {', '.join(commits)}."
     sections.insert(0, ("Protocol", proto_txt))
-    raw = {"protocol": proto.__dict__, "summary": summary, "cases": results,
+    raw = {"protocol": proto.__dict__, "summary": summary, "cases": results, "missing": missing or [],
            "curves": {k: {str(x): cs for x, cs in v.items()} for k, v in curves.items()}, "plots": plots}
     return write_report(out, "paper", "fitngp bench paper — the paper's protocol on the simulated cell",
                         stamp, sections, raw)

@@ -65,7 +65,11 @@ class CaseStore:
             return done
         t0 = time.time()
         result = fn()
-        result = {**result, "key": key, "wall_s": round(time.time() - t0, 2)}
+        return self.put(key, {**result, "wall_s": round(time.time() - t0, 2)})
+
+    def put(self, key: str, result: dict) -> dict:
+        """Store ``result`` as the finished case ``key`` (atomically: a crash leaves the old one)."""
+        result = {**result, "key": key}
         atomic_write_json(self.path(key), result)
         return result
 
