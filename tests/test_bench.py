@@ -64,5 +64,14 @@ def test_bench_paper_runs_cases_in_parallel_workers_and_reports_a_partial_run(tm
     assert json.loads((out / "paper.json").read_text())["missing"] == ["default-views8-s0"]
     assert {p: p.stat().st_mtime_ns for p in (out / "cases").glob("*.json")} == stamps
     assert not (out / "cases" / "default-views8-s0.json").exists()
+    # a refit stopped part way leaves the case's folder aside with its field: the next refit uses it
+    work = out / "work"
+    field_mtime = (work / "default-no_refine" / "field" / "field.pt").stat().st_mtime_ns
+    (work / "default-no_refine").rename(work / "default-no_refine.refit")
+    (work / "default-no_refine" / "scan").mkdir(parents=True)
+    assert main(["bench", "paper", "--smoke", "--refit", "--jobs", "2", "--out", str(out)]) == 0
+    assert (work / "default-no_refine" / "field" / "field.pt").stat().st_mtime_ns == field_mtime
+    assert not (work / "default-no_refine.refit").exists()
+    assert json.loads((out / "cases" / "default-no_refine.json").read_text())["refit_commit"]
     assert main(["bench", "paper", "--smoke", "--jobs", "0", "--out", str(out)]) == 2
     assert "--jobs 0" in capsys.readouterr().err

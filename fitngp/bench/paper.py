@@ -176,9 +176,12 @@ def run_case(config: Any, proto: Protocol, scene: str, scan_root: Path, work: Pa
     old = None
     if reuse_field_from is not None and Path(reuse_field_from).resolve() == root.resolve():
         old = root.with_name(name + ".refit")   # a refit on the case's own field: keep it aside
-        if old.exists():
-            shutil.rmtree(old)
-        root.rename(old)
+        if (old / "field" / "field.pt").is_file():
+            pass   # a refit that stopped part way: the field it kept aside is the case's field
+        else:
+            if old.exists():
+                shutil.rmtree(old)
+            root.rename(old)
         reuse_field_from = old
     if root.exists():
         shutil.rmtree(root)
@@ -370,7 +373,8 @@ def run_paper(config: Any, out: Path, proto: Protocol, log=print, refit: bool = 
     def todo(c: PlannedCase) -> Callable[[], dict] | None:
         """What to compute for ``c`` (None: its stored result stands)."""
         stored = store.get(c.key)
-        if refit and (work / c.key / "field" / "field.pt").is_file() and (stored or {}).get("refit_commit") != commit:
+        has_field = any((work / k / "field" / "field.pt").is_file() for k in (c.key, c.key + ".refit"))
+        if refit and has_field and (stored or {}).get("refit_commit") != commit:
             return partial(_stamped, partial(c.fn, reuse_field_from=work / c.key), commit)
         if stored is not None:
             return None
@@ -423,10 +427,14 @@ def _timed(fn: Callable[[], dict]) -> dict:
 
 
 def _run_parallel(pending: list, store: CaseStore, jobs: int, log) -> dict[str, dict]:
-    """Run the cases in ``jobs`` spawned worker processes; each result is stored as it finishes."""
+    """Run the cases in ``jobs`` spawned worker processes; each result is stored as it finishes.
+
+    Stopping the benchmark (Ctrl-C, or SIGTERM) stops the workers too; the cases they were running
+    are run again by the next invocation (a refit that stopped part way finds its field again).
+    """
     import multiprocessing
     import os
-    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+    import signal
 
     threads = max(1, (os.cpu_count() or 1) // jobs)
     waiting = list(pending)
@@ -434,8 +442,13 @@ def _run_parallel(pending: list, store: CaseStore, jobs: int, log) -> dict[str, 
     finished: dict[str, dict] = {}
     running: dict = {}
     ctx = multiprocessing.get_context("spawn")  # never fork a process that holds torch threads
-    with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_worker_init,
-                             initargs=(threads,)) as pool:
+    pool = ctx.Pool(processes=jobs, initializer=_worker_init, initargs=(threads,), maxtasksperchild=1)
+
+    def stop(signum, frame):
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    old = signal.signal(signal.SIGTERM, stop)
+    try:
         while waiting or running:
             for item in list(waiting):
                 c, fn = item
@@ -445,16 +458,24 @@ def _run_parallel(pending: list, store: CaseStore, jobs: int, log) -> dict[str, 
                     continue   # its field is not trained yet
                 waiting.remove(item)
                 log(f"  {c.key}: started")
-                running[pool.submit(_timed, fn)] = c
+                running[c.key] = (c, pool.apply_async(_timed, (fn,)))
             if not running:
                 raise RuntimeError(f"cases wait on cases that cannot run: {[c.key for c, _ in waiting]}")
-            ready, _ = wait(list(running), return_when=FIRST_COMPLETED)
-            for fut in ready:
-                c = running.pop(fut)
-                result = {**fut.result(), "key": c.key}
-                store.put(c.key, result)
-                finished[c.key] = result
-                log(f"  {c.key}: done in {result['wall_s']:.0f} s ({len(finished)}/{len(pending)})")
+            for key, (_c, res) in list(running.items()):
+                if not res.ready():
+                    continue
+                del running[key]
+                result = store.put(key, res.get())
+                finished[key] = result
+                log(f"  {key}: done in {result['wall_s']:.0f} s ({len(finished)}/{len(pending)})")
+            time.sleep(0.5)
+        pool.close()
+    except BaseException:
+        pool.terminate()
+        raise
+    finally:
+        pool.join()
+        signal.signal(signal.SIGTERM, old)
     return finished
 
 
