@@ -513,8 +513,9 @@ def write_paper_report(out: Path, proto: Protocol, results: dict, curves: dict, 
                            xlabel, "median pair error", f"{curve} curve ({proto.seeds} seed(s) per point)",
                            reference={"5 mm / 5°": 5.0})
         plots[curve] = path_t.name
-        table = markdown_table([xlabel, "pair mm", "pair °", "found", "runs"],
-                               [[x, t, r, f"{pooled(cs)['found']}/{pooled(cs)['objects']}", len(cs)]
+        table = markdown_table([xlabel, "pair mm", "pair °", "found", "runs", "per-run mm", "per-run °"],
+                               [[x, t, r, f"{pooled(cs)['found']}/{pooled(cs)['objects']}", len(cs),
+                                 _spread(cs, "pair_translation_mm"), _spread(cs, "pair_rotation_deg")]
                                 for (x, cs), t, r in zip(pts, ys_t, ys_r)])
         sections.append((f"{curve.capitalize()} curve", f"![{curve}]({path_t.name})\n\n{table}"))
     n_curve = min(proto.curve_scene_count, len(proto.scenes))
@@ -536,6 +537,12 @@ def write_paper_report(out: Path, proto: Protocol, results: dict, curves: dict, 
            "curves": {k: {str(x): cs for x, cs in v.items()} for k, v in curves.items()}, "plots": plots}
     return write_report(out, "paper", "fitngp bench paper — the paper's protocol on the simulated cell",
                         stamp, sections, raw)
+
+
+def _spread(cases: list[dict], key: str) -> str:
+    """The range of the runs' own medians at a curve point (how much one seed or scene moves it)."""
+    meds = [_median(c[key]) for c in cases if c[key]]
+    return f"{min(meds):.2f}–{max(meds):.2f}" if meds else "-"
 
 
 def _device() -> str:
