@@ -510,7 +510,9 @@ def write_paper_report(out: Path, proto: Protocol, results: dict, curves: dict, 
         ys_t = [pooled(cs)["pair_mm"] for _, cs in pts]
         ys_r = [pooled(cs)["pair_deg"] for _, cs in pts]
         path_t = line_plot(out / f"paper_{curve}.png", xs, {"translation (mm)": ys_t, "rotation (deg)": ys_r},
-                           xlabel, "median pair error", f"{curve} curve ({proto.seeds} seed(s) per point)",
+                           xlabel, "median pair error",
+                           f"{curve} curve ({proto.seeds} seed(s) per point"
+                           + (f"; {planned - len(missing)} of {planned} cases done)" if missing and planned else ")"),
                            reference={"5 mm / 5°": 5.0})
         plots[curve] = path_t.name
         table = markdown_table([xlabel, "pair mm", "pair °", "found", "runs", "per-run mm", "per-run °"],
