@@ -28,8 +28,7 @@ def cmd_bench(args) -> int:
             proto = _replace(proto, budget_s=float(args.budget))
         if args.no_curves:
             proto = _replace(proto, views_curve=(), coverage_curve=())
-        jobs = getattr(args, "jobs", None)
-        jobs = 1 if jobs is None else int(jobs)
+        jobs = int(getattr(args, "jobs", 1))
         if jobs < 1:
             raise InputError(f"--jobs {jobs}: the number of cases run at once must be at least 1")
         md = run_paper(config, out, proto, refit=bool(getattr(args, "refit", False)), jobs=jobs,

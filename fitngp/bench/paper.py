@@ -176,9 +176,8 @@ def run_case(config: Any, proto: Protocol, scene: str, scan_root: Path, work: Pa
     old = None
     if reuse_field_from is not None and Path(reuse_field_from).resolve() == root.resolve():
         old = root.with_name(name + ".refit")   # a refit on the case's own field: keep it aside
-        if (old / "field" / "field.pt").is_file():
-            pass   # a refit that stopped part way: the field it kept aside is the case's field
-        else:
+        # where a refit stopped part way, the field it kept aside is the case's field: keep using it
+        if not (old / "field" / "field.pt").is_file():
             if old.exists():
                 shutil.rmtree(old)
             root.rename(old)
@@ -370,11 +369,13 @@ def run_paper(config: Any, out: Path, proto: Protocol, log=print, refit: bool = 
     plan, layout = plan_paper(config, out, proto, log)
     work = out / "work"
 
-    def todo(c: PlannedCase) -> Callable[[], dict] | None:
+    def todo(c: PlannedCase, stored: dict | None) -> Callable[[], dict] | None:
         """What to compute for ``c`` (None: its stored result stands)."""
-        stored = store.get(c.key)
-        has_field = any((work / k / "field" / "field.pt").is_file() for k in (c.key, c.key + ".refit"))
-        if refit and has_field and (stored or {}).get("refit_commit") != commit:
+        if report_only:
+            return None
+        if refit and stored is not None and stored.get("refit_commit") == commit:
+            return None
+        if refit and any((work / k / "field" / "field.pt").is_file() for k in (c.key, c.key + ".refit")):
             return partial(_stamped, partial(c.fn, reuse_field_from=work / c.key), commit)
         if stored is not None:
             return None
@@ -383,18 +384,18 @@ def run_paper(config: Any, out: Path, proto: Protocol, log=print, refit: bool = 
     done: dict[str, dict] = {}
     pending = []
     for c in plan:
-        fn = None if report_only else todo(c)
-        if fn is None:
-            if store.get(c.key) is not None:
-                log(f"  {c.key}: already done (resumed)")
-                done[c.key] = store.get(c.key)
-        else:
+        stored = store.get(c.key)
+        fn = todo(c, stored)
+        if fn is not None:
             pending.append((c, fn))
+        elif stored is not None:
+            log(f"  {c.key}: already done (resumed)")
+            done[c.key] = stored
     if pending:
         log(f"{len(pending)} case(s) to run of {len(plan)}, {jobs} at a time")
     if jobs <= 1:
         for c, fn in pending:
-            done[c.key] = store.run(c.key, fn, log, force=True)
+            done[c.key] = store.put(c.key, _timed(fn))
     else:
         done.update(_run_parallel(pending, store, jobs, log))
     missing = [c.key for c in plan if c.key not in done]

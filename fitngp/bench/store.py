@@ -11,7 +11,7 @@ import os
 import platform
 import subprocess
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -38,7 +38,7 @@ def machine_stamp(device: str = "cpu") -> dict[str, Any]:
 
 
 class CaseStore:
-    """A folder of finished cases; ``run(key, fn)`` returns the stored result or computes and stores it."""
+    """A folder of finished cases: ``get(key)`` the stored result (or None), ``put(key, result)``."""
 
     def __init__(self, out: Path):
         self.dir = Path(out) / "cases"
@@ -56,16 +56,6 @@ class CaseStore:
             except json.JSONDecodeError:
                 return None
         return None
-
-    def run(self, key: str, fn: Callable[[], dict], log: Callable[[str], None] = print, force: bool = False) -> dict:
-        """The stored result of ``key``, or ``fn()`` stored (always ``fn()`` when ``force``)."""
-        done = None if force else self.get(key)
-        if done is not None:
-            log(f"  {key}: already done (resumed)")
-            return done
-        t0 = time.time()
-        result = fn()
-        return self.put(key, {**result, "wall_s": round(time.time() - t0, 2)})
 
     def put(self, key: str, result: dict) -> dict:
         """Store ``result`` as the finished case ``key`` (atomically: a crash leaves the old one)."""
