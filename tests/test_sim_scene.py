@@ -140,3 +140,27 @@ def test_sim_imports_no_torch_textual_or_calibration():
             "'fitngp.fitting', 'fitngp.cell') if m in sys.modules]; print(bad); sys.exit(1 if bad else 0)")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_benchmark_scenes_are_the_measured_ones():
+    """The m8_1..m8_4 scenes come from the procedural meshes and trimesh's stable poses, so a new
+    manifold3d or trimesh can quietly turn them into other scenes (manifold3d 4.0 moved 11 of the 43
+    objects by 0.2-1.8 mm): the stored benchmark results would then no longer be comparable with
+    new runs. Compared as placed geometry, so a pose that differs by a symmetry of the part (as
+    trimesh 5's stable poses do for some parts) is the same scene."""
+    import json
+    from pathlib import Path
+
+    from scipy.spatial import cKDTree
+
+    stored = json.loads((Path(__file__).parent / "data" / "benchmark_scenes.json").read_text())
+    for name in ["m8_1", "m8_2", "m8_3", "m8_4"]:
+        objs = load_scene(name).objects
+        assert [o.name for o in objs] == [s["name"] for s in stored[name]], name
+        for o, s in zip(objs, stored[name]):
+            was = o.mesh.copy().apply_transform(np.asarray(s["base_T_obj"])).vertices
+            moved_mm = 1000 * cKDTree(was).query(o.world_mesh().vertices)[0].max()
+            assert moved_mm < 0.05, (
+                f"scene {name} object {o.name}: a vertex moved {moved_mm:.2f} mm from the scene in "
+                "tests/data/benchmark_scenes.json: a dependency (manifold3d, trimesh?) changed the "
+                "simulated scenes; pin it (pyproject.toml) or rerun the benchmark and regenerate the file")
