@@ -25,6 +25,9 @@ def test_bench_paper_smoke_writes_every_table_and_plot_and_resumes(tmp_path, cap
     assert raw["curves"]["coverage"]["180.0"][0]["key"] == "default-all"
     # every case scored against the truth of the 5 objects of the default scene
     assert all(json.loads((out / "cases" / c).read_text())["objects"] == 5 for c in cases)
+    # the field's budget is wall-clock time: each case records how far its field got in it
+    assert all(json.loads((out / "cases" / c).read_text())["field_steps"] > 0 for c in cases)
+    assert "Field steps in the budget: median" in md
     capsys.readouterr()
     stamps = {c: (out / "cases" / c).stat().st_mtime_ns for c in cases}
     assert main(["bench", "paper", "--smoke", "--out", str(out)]) == 0
@@ -75,3 +78,14 @@ def test_bench_paper_runs_cases_in_parallel_workers_and_reports_a_partial_run(tm
     assert json.loads((out / "cases" / "default-no_refine.json").read_text())["refit_commit"]
     assert main(["bench", "paper", "--smoke", "--jobs", "0", "--out", str(out)]) == 2
     assert "--jobs 0" in capsys.readouterr().err
+
+
+def test_speed_line_flags_cases_whose_field_got_far_fewer_steps():
+    from fitngp.bench.paper import _speed_line
+
+    fast = [{"field_steps": n} for n in (500, 480, 520, 510)]
+    assert "median 505, 480–520 over the 4 case(s)" in _speed_line(fast)
+    assert "under 60%" not in _speed_line(fast)
+    slow = _speed_line(fast + [{"field_steps": 162}, {"field_steps": None}])
+    assert "over the 5 case(s)" in slow and "1 got under 60% of the median" in slow
+    assert _speed_line([{"field_s": 180}]) == ""     # cases stored before steps were recorded

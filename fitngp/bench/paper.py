@@ -241,6 +241,8 @@ def score_run(root: Path) -> dict:
             "abs_translation_mm": abs_t, "abs_rotation_deg": abs_r,
             "pair_translation_mm": pm.tolist(), "pair_rotation_deg": pd.tolist(),
             "psnr": field_report.get("held_out_psnr"), "field_s": field_report.get("elapsed_s"),
+            # the budget is wall-clock time, so how far the field got in it is the machine's speed
+            "field_steps": field_report.get("steps"), "field_rays_per_s": field_report.get("rays_per_s"),
             "fit_s": fit_report.get("seconds") or fit_report.get("elapsed_s")}
 
 
@@ -535,11 +537,27 @@ def write_paper_report(out: Path, proto: Protocol, results: dict, curves: dict, 
             proto_txt += (f"; {len(missing)} not run yet (the figures below are over the cases done; rerun the "
                           f"same command to continue)")
         proto_txt += f"; fitted at commit(s) {', '.join(commits)}."
+    proto_txt += _speed_line(list(every.values()))
     sections.insert(0, ("Protocol", proto_txt))
     raw = {"protocol": proto.__dict__, "summary": summary, "cases": results, "missing": missing or [],
            "curves": {k: {str(x): cs for x, cs in v.items()} for k, v in curves.items()}, "plots": plots}
     return write_report(out, "paper", "fitngp bench paper — the paper's protocol on the simulated cell",
                         stamp, sections, raw)
+
+
+def _speed_line(cases: list[dict]) -> str:
+    """How many steps the fields got in their wall-clock budget: a slower (or busier) machine gives
+    fewer steps and worse fields, so cases measured at very different speeds do not compare."""
+    steps = [c["field_steps"] for c in cases if isinstance(c.get("field_steps"), (int, float))]
+    if not steps:
+        return ""
+    med = float(np.median(steps))
+    txt = (f"\n\nField steps in the budget: median {med:.0f}, {min(steps):.0f}–{max(steps):.0f} over the "
+           f"{len(steps)} case(s) that recorded them")
+    slow = sum(s < 0.6 * med for s in steps)
+    if slow:
+        txt += f"; {slow} got under 60% of the median (a slower or busier machine: compare with care)"
+    return txt + "."
 
 
 def _spread(cases: list[dict], key: str) -> str:
