@@ -27,7 +27,7 @@ def test_bench_paper_smoke_writes_every_table_and_plot_and_resumes(tmp_path, cap
     assert all(json.loads((out / "cases" / c).read_text())["objects"] == 5 for c in cases)
     # the field's budget is wall-clock time: each case records how far its field got in it
     assert all(json.loads((out / "cases" / c).read_text())["field_steps"] > 0 for c in cases)
-    assert "Field steps in the budget: median" in md
+    assert "Field steps in the budget: median" in md and "Cases run on: " in md
     capsys.readouterr()
     stamps = {c: (out / "cases" / c).stat().st_mtime_ns for c in cases}
     assert main(["bench", "paper", "--smoke", "--out", str(out)]) == 0
@@ -89,3 +89,5 @@ def test_speed_line_flags_cases_whose_field_got_far_fewer_steps():
     slow = _speed_line(fast + [{"field_steps": 162}, {"field_steps": None}])
     assert "over the 5 case(s)" in slow and "1 got under 60% of the median" in slow
     assert _speed_line([{"field_s": 180}]) == ""     # cases stored before steps were recorded
+    mixed = _speed_line([{"cpu": "Intel Xeon"}, {"cpu": "AMD EPYC"}, {"cpu": "AMD EPYC"}, {}])
+    assert mixed == "\n\nCases run on: AMD EPYC (2), Intel Xeon (1), 1 not recorded."

@@ -203,8 +203,10 @@ def run_case(config: Any, proto: Protocol, scene: str, scan_root: Path, work: Pa
         cell.close()
     if old is not None:
         shutil.rmtree(old)
+    stamp = machine_stamp()
     return {"scene": scene, "case": name, "views": len(keep) if keep is not None else None,
-            "seconds": round(time.time() - t0, 1), "commit": machine_stamp()["commit"], **score_run(run.root)}
+            "seconds": round(time.time() - t0, 1), **{k: stamp[k] for k in ("commit", "cpu", "cores")},
+            **score_run(run.root)}
 
 
 def score_run(root: Path) -> dict:
@@ -546,14 +548,24 @@ def write_paper_report(out: Path, proto: Protocol, results: dict, curves: dict, 
 
 
 def _speed_line(cases: list[dict]) -> str:
-    """How many steps the fields got in their wall-clock budget: a slower (or busier) machine gives
-    fewer steps and worse fields, so cases measured at very different speeds do not compare."""
+    """Where the cases ran and how many steps their fields got in the wall-clock budget: a slower
+    (or busier) machine gives fewer steps and worse fields, so such cases do not compare."""
+    cpus: dict[str, int] = {}
+    for c in cases:
+        if c.get("cpu"):
+            cpus[c["cpu"]] = cpus.get(c["cpu"], 0) + 1
+    txt = ""
+    if cpus:
+        txt += "\n\nCases run on: " + ", ".join(f"{k} ({n})" for k, n in sorted(cpus.items()))
+        if len(cases) > sum(cpus.values()):
+            txt += f", {len(cases) - sum(cpus.values())} not recorded"
+        txt += "."
     steps = [c["field_steps"] for c in cases if isinstance(c.get("field_steps"), (int, float))]
     if not steps:
-        return ""
+        return txt
     med = float(np.median(steps))
-    txt = (f"\n\nField steps in the budget: median {med:.0f}, {min(steps):.0f}–{max(steps):.0f} over the "
-           f"{len(steps)} case(s) that recorded them")
+    txt += (f"\n\nField steps in the budget: median {med:.0f}, {min(steps):.0f}–{max(steps):.0f} over the "
+            f"{len(steps)} case(s) that recorded them")
     slow = sum(s < 0.6 * med for s in steps)
     if slow:
         txt += f"; {slow} got under 60% of the median (a slower or busier machine: compare with care)"
