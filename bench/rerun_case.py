@@ -16,7 +16,6 @@ import argparse
 import json
 import statistics
 import sys
-import time
 from pathlib import Path
 
 
@@ -45,15 +44,14 @@ def main(argv: list[str] | None = None) -> int:
 
     import torch
 
-    from fitngp.bench.paper import FULL, plan_paper
+    from fitngp.bench.paper import FULL, _timed, plan_paper
     from fitngp.config import load_config
 
     torch.set_num_threads(args.threads)
     out = Path(args.out)
     plan, _ = plan_paper(load_config(args.config), out, FULL)
     case = next(c for c in plan if c.key == args.key)
-    t0 = time.time()
-    now = {**case.fn(), "wall_s": round(time.time() - t0, 1)}
+    now = _timed(case.fn)
     (out / f"{args.key}.json").write_text(json.dumps(now, indent=1))
     print(_line("stored", json.loads(stored_file.read_text())))
     print(_line("now", now))

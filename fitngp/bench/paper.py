@@ -22,6 +22,7 @@ from __future__ import annotations
 import json
 import shutil
 import time
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import partial
@@ -550,15 +551,12 @@ def write_paper_report(out: Path, proto: Protocol, results: dict, curves: dict, 
 def _speed_line(cases: list[dict]) -> str:
     """Where the cases ran and how many steps their fields got in the wall-clock budget: a slower
     (or busier) machine gives fewer steps and worse fields, so such cases do not compare."""
-    cpus: dict[str, int] = {}
-    for c in cases:
-        if c.get("cpu"):
-            cpus[c["cpu"]] = cpus.get(c["cpu"], 0) + 1
+    cpus = Counter(c["cpu"] for c in cases if c.get("cpu"))
     txt = ""
     if cpus:
         txt += "\n\nCases run on: " + ", ".join(f"{k} ({n})" for k, n in sorted(cpus.items()))
-        if len(cases) > sum(cpus.values()):
-            txt += f", {len(cases) - sum(cpus.values())} not recorded"
+        if len(cases) > cpus.total():
+            txt += f", {len(cases) - cpus.total()} not recorded"
         txt += "."
     steps = [c["field_steps"] for c in cases if isinstance(c.get("field_steps"), (int, float))]
     if not steps:
