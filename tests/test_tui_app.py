@@ -7,6 +7,7 @@ import time
 
 import pytest
 from test_tui_fakecell import fake_cell as make_fake_cell
+from test_tui_fakecell import table_rows
 
 from fitngp.cell.machine import State
 from fitngp.drivers.base import ArmStatus
@@ -38,8 +39,8 @@ def test_full_job_by_keys_reaches_results(fake_cell):
             await wait_for(pilot, lambda: fake_cell.machine.state is State.READY, what="ready")
             await pilot.press("s")
             await wait_for(pilot, lambda: isinstance(app.screen, ResultsScreen), what="results screen")
-            table = app.screen.query_one("DataTable")
-            assert table.row_count == len(fake_cell.results) == 2
+            assert len(fake_cell.results) == 2
+            await wait_for(pilot, lambda: table_rows(app) == 2, what="the results table's 2 rows")
             assert fake_cell.machine.state is State.DONE
             await pilot.press("b")
             assert app.screen is app.operator
@@ -144,7 +145,12 @@ def test_progress_of_any_stage_shows_without_breaking_the_ui(fake_cell):
             fake_cell.channel.publish(Progress("report", 1, 1, "report.md written"))
             fake_cell.channel.publish(Progress("bake", 3, 10, "baking"))  # a stage with no row yet
             fake_cell.channel.publish(Progress("scan", 2, 5, image="/nonexistent.png"))  # unreadable image
-            await pilot.pause(0.2)
+            def shown() -> bool:  # the three messages arrive from another thread: wait for the last one's effect
+                empty = app.operator.query("#latest .image-empty")
+                return bool(app.operator.query("#stage-bake")) and bool(empty) and "cannot show" in str(
+                    empty.first().render())
+
+            await wait_for(pilot, shown, what="the bake stage's row and the unreadable image's note")
             assert app.operator.query_one("#stage-bake").query_one(".stage-detail").render()
             assert "cannot show" in str(app.operator.query_one("#latest .image-empty").render())
             await pilot.press("space")

@@ -162,3 +162,17 @@ def test_fake_cell_runs_a_job(tmp_path):
     assert cell.state is State.READY
     assert cell.run_job() is State.DONE
     assert len(cell.results) == 2 and (cell.run_dir / "poses.json").exists()
+
+
+def table_rows(app) -> int:
+    """Rows of the screen's DataTable; -1 until the screen has mounted one.
+
+    The results screen becomes ``app.screen`` when it is pushed and fills its table in
+    ``on_mount``, a moment later: a slow machine can see the screen with an empty table.
+    """
+    from textual.css.query import NoMatches
+
+    try:
+        return app.screen.query_one("DataTable").row_count
+    except NoMatches:
+        return -1

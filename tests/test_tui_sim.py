@@ -12,6 +12,7 @@ import json
 import time
 
 import pytest
+from test_tui_fakecell import table_rows
 
 from fitngp.cell.cell import Cell
 from fitngp.cell.machine import Stage, State
@@ -84,8 +85,8 @@ def test_scan_train_fit_by_keys_reaches_results(tmp_path):
             n_images = len(list((cell.run_dir / "scan").rglob("*.png")))
             assert n_images >= VIEWS
             assert app.operator.query_one("#latest").path is not None  # a captured image was shown
-            await pilot.pause(0.1)
-            assert app.screen.query_one("DataTable").row_count == len(cell.results) == 1
+            assert len(cell.results) == 1
+            await wait_for(pilot, lambda: table_rows(app) == 1, what="the results table's row")
     try:
         asyncio.run(main())
     finally:
@@ -164,9 +165,8 @@ def test_full_real_job_reaches_results(tmp_path):
             await wait_for(pilot, lambda: isinstance(app.screen, ResultsScreen) or cell.state is State.FAULT,
                            timeout=600, what="the results screen")
             assert cell.state is State.DONE, cell.last_error
-            await pilot.pause(0.1)
             # the UI's part: the table shows what the run fitted (how many is the pipeline's business)
-            assert app.screen.query_one("DataTable").row_count == len(cell.results)
+            await wait_for(pilot, lambda: table_rows(app) == len(cell.results), what="the results table's rows")
             assert (cell.run_dir / "poses.json").is_file()
     try:
         asyncio.run(main())
