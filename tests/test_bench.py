@@ -92,3 +92,23 @@ def test_speed_line_flags_cases_whose_field_got_far_fewer_steps():
     assert _speed_line([{"field_s": 180}]) == ""     # cases stored before steps were recorded
     mixed = _speed_line([{"cpu": "Intel Xeon"}, {"cpu": "AMD EPYC"}, {"cpu": "AMD EPYC"}, {}])
     assert mixed == "\n\nCases run on: AMD EPYC (2), Intel Xeon (1), 1 not recorded."
+
+
+def test_curve_points_are_split_by_machine_only_where_machines_mix():
+    from fitngp.bench.paper import _by_machine
+
+    def case(err: float, cpu: str | None = None, steps: int | None = None) -> dict:
+        c = {"pair_translation_mm": [err, err], "pair_rotation_deg": [1.0, 1.0], "abs_translation_mm": [err],
+             "abs_rotation_deg": [1.0], "objects": 2, "found": 2, "field_steps": steps}
+        return c if cpu is None else {**c, "cpu": cpu}
+
+    one = {"views": {10: [case(1.0, "AMD EPYC", 400), case(1.2, "AMD EPYC", 420)]}}
+    assert _by_machine(one) is None                       # one machine: nothing to split
+    mixed = {"views": {10: [case(1.0), case(1.1), case(2.0, "AMD EPYC", 400)], 20: [case(1.0)]},
+             "coverage": {30.0: [case(3.0, "AMD EPYC", 380)]}}
+    table = _by_machine(mixed)
+    lines = [ln for ln in table.splitlines() if ln.startswith("| 10 views")]
+    assert len(lines) == 2                                # the mixed point, one row per machine
+    assert "| 10 views | AMD EPYC | 1 | 2/2 | 2.00 |" in table and "| 400 |" in table
+    assert "| 10 views | not recorded | 2 | 4/4 |" in table
+    assert "20 views" not in table and "30°" not in table  # points from one machine only are left out

@@ -526,6 +526,9 @@ def write_paper_report(out: Path, proto: Protocol, results: dict, curves: dict, 
                                  _spread(cs, "pair_translation_mm"), _spread(cs, "pair_rotation_deg")]
                                 for (x, cs), t, r in zip(pts, ys_t, ys_r)])
         sections.append((f"{curve.capitalize()} curve", f"![{curve}]({path_t.name})\n\n{table}"))
+    by_machine = _by_machine(curves)
+    if by_machine:
+        sections.append(("Curve points by machine", by_machine))
     n_curve = min(proto.curve_scene_count, len(proto.scenes))
     curves_txt = (f"{proto.seeds} seed(s) per curve point; curves on {n_curve} scene(s)"
                   if proto.views_curve or proto.coverage_curve else "curves not run (--no-curves)")
@@ -568,6 +571,40 @@ def _speed_line(cases: list[dict]) -> str:
     if slow:
         txt += f"; {slow} got under 60% of the median (a slower or busier machine: compare with care)"
     return txt + "."
+
+
+def _by_machine(curves: dict) -> str | None:
+    """The curve points whose runs came from more than one machine, split by machine.
+
+    The field's budget is wall-clock time, so the machine is part of a case; where one curve point
+    mixes runs of two CPUs (a protocol continued elsewhere), this shows whether they agree. Cases
+    stored before the CPU was recorded are "not recorded". None when every case ran on one machine.
+    """
+    def machine(c: dict) -> str:
+        return c.get("cpu") or "not recorded"
+
+    if len({machine(c) for v in curves.values() for cs in v.values() for c in cs}) < 2:
+        return None
+    rows = []
+    for curve, unit in (("views", " views"), ("coverage", "°")):
+        for x, cs in sorted(curves.get(curve, {}).items()):
+            groups: dict[str, list[dict]] = {}
+            for c in cs:
+                groups.setdefault(machine(c), []).append(c)
+            if len(groups) < 2:
+                continue
+            for name, g in sorted(groups.items()):
+                s = pooled(g)
+                steps = [c["field_steps"] for c in g if isinstance(c.get("field_steps"), (int, float))]
+                rows.append([f"{float(x):g}{unit}", name, len(g), f"{s['found']}/{s['objects']}", s["pair_mm"],
+                             s["pair_deg"], _spread(g, "pair_translation_mm"),
+                             f"{np.median(steps):.0f}" if steps else "-"])
+    if not rows:
+        return None
+    return ("Where a point's runs came from different machines (different seeds, so the split also "
+            "compares seeds):\n\n"
+            + markdown_table(["point", "machine", "runs", "found", "pair mm", "pair °", "per-run mm",
+                              "field steps"], rows))
 
 
 def _spread(cases: list[dict], key: str) -> str:
