@@ -561,7 +561,7 @@ def _speed_line(cases: list[dict]) -> str:
         if len(cases) > cpus.total():
             txt += f", {len(cases) - cpus.total()} not recorded"
         txt += "."
-    steps = [c["field_steps"] for c in cases if isinstance(c.get("field_steps"), (int, float))]
+    steps = _field_steps(cases)
     if not steps:
         return txt
     med = float(np.median(steps))
@@ -583,8 +583,6 @@ def _by_machine(curves: dict) -> str | None:
     def machine(c: dict) -> str:
         return c.get("cpu") or "not recorded"
 
-    if len({machine(c) for v in curves.values() for cs in v.values() for c in cs}) < 2:
-        return None
     rows = []
     for curve, unit in (("views", " views"), ("coverage", "°")):
         for x, cs in sorted(curves.get(curve, {}).items()):
@@ -595,7 +593,7 @@ def _by_machine(curves: dict) -> str | None:
                 continue
             for name, g in sorted(groups.items()):
                 s = pooled(g)
-                steps = [c["field_steps"] for c in g if isinstance(c.get("field_steps"), (int, float))]
+                steps = _field_steps(g)
                 rows.append([f"{float(x):g}{unit}", name, len(g), f"{s['found']}/{s['objects']}", s["pair_mm"],
                              s["pair_deg"], _spread(g, "pair_translation_mm"),
                              f"{np.median(steps):.0f}" if steps else "-"])
@@ -605,6 +603,11 @@ def _by_machine(curves: dict) -> str | None:
             "compares seeds):\n\n"
             + markdown_table(["point", "machine", "runs", "found", "pair mm", "pair °", "per-run mm",
                               "field steps"], rows))
+
+
+def _field_steps(cases: list[dict]) -> list[float]:
+    """The field steps of the cases that recorded them (those stored before did not)."""
+    return [c["field_steps"] for c in cases if isinstance(c.get("field_steps"), (int, float))]
 
 
 def _spread(cases: list[dict], key: str) -> str:
