@@ -10,7 +10,7 @@ def test_bench_paper_smoke_writes_every_table_and_plot_and_resumes(tmp_path, cap
     out = tmp_path / "bench"
     assert main(["bench", "paper", "--smoke", "--out", str(out)]) == 0
     md = (out / "paper.md").read_text()
-    for heading in ("Main result and ablations", "Per scene", "Views curve", "Coverage curve"):
+    for heading in ("Main result and ablations", "Per scene", "Views curve", "Coverage curve", "Curve points by seed"):
         assert heading in md
     for row in ("without camera pose refinement", "without normal samples", "1.60", "17.30", "43.20"):
         assert row in md
@@ -92,6 +92,25 @@ def test_speed_line_flags_cases_whose_field_got_far_fewer_steps():
     assert _speed_line([{"field_s": 180}]) == ""     # cases stored before steps were recorded
     mixed = _speed_line([{"cpu": "Intel Xeon"}, {"cpu": "AMD EPYC"}, {"cpu": "AMD EPYC"}, {}])
     assert mixed == "\n\nCases run on: AMD EPYC (2), Intel Xeon (1), 1 not recorded."
+
+
+def test_curve_points_are_split_by_seed_pooled_over_scenes():
+    from fitngp.bench.paper import _by_seed
+
+    def case(key: str, err: float, found: int = 2) -> dict:
+        return {"key": key, "pair_translation_mm": [err] * found, "pair_rotation_deg": [1.0] * found,
+                "abs_translation_mm": [err] * found, "abs_rotation_deg": [1.0] * found, "objects": 2, "found": found}
+
+    assert _by_seed({"views": {78: [case("m8_1-all", 1.0)]}}) is None   # only "all" cases: no seed
+    curves = {"views": {10: [case("m8_1-views10-s0", 1.0), case("m8_2-views10-s0", 3.0),
+                             case("m8_1-views10-s4", 2.5, found=0)],
+                        78: [case("m8_1-all", 9.0)]},
+              "coverage": {30.0: [case("m8_1-cov30-s4", 4.0, found=1)], 180.0: [case("m8_1-all", 9.0)]}}
+    table = _by_seed(curves)
+    assert "| seed | 10 views | 30° |" in table          # the "all"-only points are left out
+    assert "| 0 | 4/4 · 2.00 | - |" in table             # pooled over both scenes; seed 0 ran no 30°
+    assert "| 4 | 0/2 · - | 1/2 · 4.00 |" in table       # nothing found: no median to show
+    assert "9.00" not in table                            # the "all" case belongs to no seed
 
 
 def test_curve_points_are_split_by_machine_only_where_machines_mix():

@@ -529,6 +529,9 @@ def write_paper_report(out: Path, proto: Protocol, results: dict, curves: dict, 
     by_machine = _by_machine(curves)
     if by_machine:
         sections.append(("Curve points by machine", by_machine))
+    by_seed = _by_seed(curves)
+    if by_seed:
+        sections.append(("Curve points by seed", by_seed))
     n_curve = min(proto.curve_scene_count, len(proto.scenes))
     curves_txt = (f"{proto.seeds} seed(s) per curve point; curves on {n_curve} scene(s)"
                   if proto.views_curve or proto.coverage_curve else "curves not run (--no-curves)")
@@ -603,6 +606,39 @@ def _by_machine(curves: dict) -> str | None:
             "compares seeds):\n\n"
             + markdown_table(["point", "machine", "runs", "found", "pair mm", "pair °", "per-run mm",
                               "field steps"], rows))
+
+
+def _seed(c: dict) -> int | None:
+    """The seed of a curve case, from its key (`m8_1-views10-s4`); None for a scene's "all" case."""
+    tail = str(c.get("key") or c.get("case") or "").rsplit("-", 1)[-1]
+    return int(tail[1:]) if tail[:1] == "s" and tail[1:].isdigit() else None
+
+
+def _by_seed(curves: dict) -> str | None:
+    """Each seed's runs at each curve point, pooled over the scenes: objects found and pair median.
+
+    A seed draws the same view subsets (and coverage reference view) on every scene, so a hard
+    subset shows as one row that is worse at several points. A scene's "all" case, which some points
+    borrow, belongs to no seed and is left out. None when no curve case is stored.
+    """
+    cols = [(curve, x, f"{float(x):g}{unit}") for curve, unit in (("views", " views"), ("coverage", "°"))
+            for x in sorted(curves.get(curve, {}))
+            if any(_seed(c) is not None for c in curves[curve][x])]
+    seeds = sorted({_seed(c) for curve, x, _ in cols for c in curves[curve][x]} - {None})
+    if not seeds:
+        return None
+    rows = []
+    for seed in seeds:
+        row: list[Any] = [seed]
+        for curve, x, _ in cols:
+            g = [c for c in curves[curve][x] if _seed(c) == seed]
+            s = pooled(g) if g else None
+            mm = f"{s['pair_mm']:.2f}" if s and np.isfinite(s["pair_mm"]) else "-"
+            row.append(f"{s['found']}/{s['objects']} · {mm}" if s else "-")
+        rows.append(row)
+    return ("Objects found and median pair error (mm) of each seed's runs, pooled over the scenes "
+            "(a seed draws the same views on every scene):\n\n"
+            + markdown_table(["seed"] + [name for _, _, name in cols], rows))
 
 
 def _field_steps(cases: list[dict]) -> list[float]:
