@@ -3,9 +3,9 @@
     .venv/bin/python bench/seed_views.py
     .venv/bin/python bench/seed_views.py --scan docs/bench/paper_full/work/scan_m8_1/scan --seeds 8
 
-A seed draws the same view subsets on every scene (``fitngp bench paper``'s plan: the random
-subsets from ``default_rng(1000 · seed + n)``, the coverage reference view from
-``default_rng(7000 + seed)``), so whether a seed is hard is a question about where its views are.
+A seed draws the same view subsets on every scene (``fitngp.bench.paper.random_views`` and
+``coverage_views``, the functions the protocol's plan uses), so whether a seed is hard is a
+question about where its views are.
 For each coverage point and seed this prints the reference view's elevation and its azimuth
 from the simulated key light (``fitngp.sim.scene.default_lights``: 0° is a camera on the light's
 side, 180° one that looks towards the light, at the objects' shaded sides), the cone's size, the
@@ -46,7 +46,7 @@ def main(argv: list[str] | None = None) -> int:
               f"scans into OUT/work/scan_SCENE/scan) or pass --scan", file=sys.stderr)
         return 2
 
-    from fitngp.bench.paper import camera_directions, view_indices
+    from fitngp.bench.paper import camera_directions, coverage_reference, coverage_views, random_views, view_indices
     from fitngp.sim.scene import default_lights
 
     truth = json.loads((scan / "truth.json").read_text())
@@ -78,8 +78,7 @@ def main(argv: list[str] | None = None) -> int:
               "| light side | found |")
         print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
         for seed in range(args.seeds):
-            ref = int(np.random.default_rng(7000 + seed).choice(views))
-            keep = [v for v in views if np.degrees(np.arccos(np.clip(dirs[v] @ dirs[ref], -1, 1))) <= ang + 1e-9]
+            ref, keep = coverage_reference(views, seed), coverage_views(views, dirs, ang, seed)
             found = _found(cases, f"cov{ang}", seed) if len(keep) < len(views) else "(all views)"
             print(f"| {seed} | {ref} | {elevation(ref):.0f} | {from_light(ref):.0f} | {cols(keep)} | {found} |")
         print()
@@ -88,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
         print("| seed | views | mean elev ° | mean from light ° | light side | found |")
         print("| --- | --- | --- | --- | --- | --- |")
         for seed in range(args.seeds):
-            keep = sorted(np.random.default_rng(1000 * seed + n).choice(views, size=n, replace=False).tolist())
+            keep = random_views(views, n, seed)
             print(f"| {seed} | {cols(keep)} | {_found(cases, f'views{n}', seed)} |")
         print()
     return 0

@@ -131,3 +131,26 @@ def test_curve_points_are_split_by_machine_only_where_machines_mix():
     assert "| 10 views | AMD EPYC | 1 | 2/2 | 2.00 |" in table and "| 400 |" in table
     assert "| 10 views | not recorded | 2 | 4/4 |" in table
     assert "20 views" not in table and "30°" not in table  # points from one machine only are left out
+
+
+def test_curve_subsets_are_the_protocols_draws_and_respect_their_angle():
+    import numpy as np
+
+    from fitngp.bench.paper import coverage_reference, coverage_views, random_views
+
+    views = list(range(78))
+    # the draw the stored runs used (m8_1-views10-s4's scan holds these views): a change here
+    # would make the cases still to run a different protocol from the ones stored
+    assert random_views(views, 10, 4) == [2, 8, 10, 13, 18, 29, 34, 54, 55, 61]
+    assert random_views(views, 10, 4) != random_views(views, 10, 5)
+    assert len(set(random_views(views, 40, 0))) == 40
+    rng = np.random.default_rng(0)
+    d = rng.normal(size=(78, 3))
+    d[:, 2] = np.abs(d[:, 2])                              # a hemisphere of camera directions
+    dirs = {v: d[v] / np.linalg.norm(d[v]) for v in views}
+    ref = dirs[coverage_reference(views, 4)]
+    keep = coverage_views(views, dirs, 30.0, 4)
+    assert coverage_reference(views, 4) in keep
+    angle = {v: np.degrees(np.arccos(np.clip(dirs[v] @ ref, -1, 1))) for v in views}
+    assert all(angle[v] <= 30 for v in keep) and all(angle[v] > 30 for v in set(views) - set(keep))
+    assert coverage_views(views, dirs, 180.0, 4) == views

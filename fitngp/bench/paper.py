@@ -80,7 +80,7 @@ def scan_scene(config: Any, proto: Protocol, scene: str, work: Path, log=print) 
     from fitngp.cell.machine import Stage, State
     from fitngp.cell.runs import RunFolder
 
-    root = work / f"scan_{scene}"
+    root = work / f"scan_{Path(scene).stem}"   # a built-in scene's name, or a scene YAML's file name
     if root.is_dir() and RunFolder.open(root).is_done(Stage.SCAN):
         return root
     cfg = _base_config(config, proto)
@@ -158,6 +158,24 @@ def camera_directions(scan: Path) -> dict[int, np.ndarray]:
     centre = np.mean(list(pos.values()), axis=0)
     centre[2] = 0.0
     return {k: (p - centre) / np.linalg.norm(p - centre) for k, p in pos.items()}
+
+
+def random_views(views: list[int], n: int, seed: int) -> list[int]:
+    """The views-curve subset: ``n`` of the scan's views drawn with ``default_rng(1000 · seed + n)``
+    (so a seed draws the same views on every scene of the same scan poses)."""
+    return sorted(np.random.default_rng(1000 * seed + n).choice(views, size=n, replace=False).tolist())
+
+
+def coverage_reference(views: list[int], seed: int) -> int:
+    """The coverage curve's reference view of ``seed``, drawn with ``default_rng(7000 + seed)``."""
+    return int(np.random.default_rng(7000 + seed).choice(views))
+
+
+def coverage_views(views: list[int], dirs: dict[int, np.ndarray], angle: float, seed: int) -> list[int]:
+    """The coverage-curve subset: the views within ``angle`` degrees of the seed's reference view, as
+    seen from the scan centre (``dirs``: :func:`camera_directions`)."""
+    ref = dirs[coverage_reference(views, seed)]
+    return [v for v in views if np.degrees(np.arccos(np.clip(dirs[v] @ ref, -1, 1))) <= angle + 1e-9]
 
 
 def run_case(config: Any, proto: Protocol, scene: str, scan_root: Path, work: Path, name: str,
@@ -332,17 +350,13 @@ def plan_paper(config: Any, out: Path, proto: Protocol, log=print) -> tuple[list
                     if seed == 0:
                         pts.append(f"{scene}-all")
                     continue
-                rng = np.random.default_rng(1000 * seed + n)
-                keep = sorted(rng.choice(all_views, size=n, replace=False).tolist())
+                keep = random_views(all_views, n, seed)
                 key = f"{scene}-views{n}-s{seed}"
                 plan.append(PlannedCase(key, partial(case, key, keep)))
                 pts.append(key)
             for ang in proto.coverage_curve:
                 pts = layout["coverage"].setdefault(ang, [])
-                rng = np.random.default_rng(7000 + seed)
-                ref = int(rng.choice(all_views))
-                keep = [v for v in all_views
-                        if np.degrees(np.arccos(np.clip(dirs[scene][v] @ dirs[scene][ref], -1, 1))) <= ang + 1e-9]
+                keep = coverage_views(all_views, dirs[scene], ang, seed)
                 if len(keep) == len(all_views):
                     if f"{scene}-all" not in pts:
                         pts.append(f"{scene}-all")
