@@ -17,18 +17,11 @@ from __future__ import annotations
 import argparse
 import json
 import re
-import statistics
 import sys
+from functools import partial
 from pathlib import Path
 
-
-def _line(name: str, case: dict) -> str:
-    def med(k: str) -> str:
-        return f"{statistics.median(case[k]):.2f}" if case.get(k) else "-"
-
-    return (f"{name:22s} found {case['found']}/{case['objects']}  pair {med('pair_translation_mm')} mm / "
-            f"{med('pair_rotation_deg')}°  field steps {case.get('field_steps', '-')}  PSNR "
-            f"{case.get('psnr') or float('nan'):.2f} dB")
+from rerun_case import _line  # bench/ is the script's folder: the same one-line summary of a case
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -52,6 +45,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from fitngp.bench.paper import (
         FULL,
+        _timed,
         camera_directions,
         coverage_views,
         random_views,
@@ -92,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
         keep = random_views(views, x, seed) if kind == "views" else coverage_views(
             views, camera_directions(src), float(x), seed)
         name = f"{Path(sc).stem}-{kind}{x}-s{seed}"
-        results[label] = run_case(cfg, FULL, sc, root, work, name, keep)
+        results[label] = _timed(partial(run_case, cfg, FULL, sc, root, work, name, keep))
         (out / f"{name}.json").write_text(json.dumps(results[label], indent=1))
         print(f"{label}: {len(keep)} views", flush=True)
     stored = Path(args.stored) / f"{args.key}.json"
