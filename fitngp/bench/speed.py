@@ -41,13 +41,39 @@ def run_speed(config: Any, out: Path, quick: bool = False) -> Path:
     stages = {k: v.get("seconds") for k, v in meta["stages"].items()}
     field = json.loads((run / "field" / "report.json").read_text())
     fit = json.loads((run / "fit_report.json").read_text())
-    n_obj = max(1, int(fit.get("results", 0)))
     from fitngp.cell.scan import plan_scan
 
     plan = plan_scan(cfg, cfg.arm.home)
-    rows = [
-        ["scan: arm time (trajectories + settle + capture, planned)", f"{plan.arm_time_s:.1f} s",
-         f"{len(plan.moves)} views"],
+    rows = speed_rows(stages, field, fit, plan.arm_time_s, len(plan.moves), (w, h), wall)
+    stamp = machine_stamp(_device())
+    raw = {"stages_s": stages, "wall_s": wall, "field": {k: field.get(k) for k in (
+        "steps", "rays_per_s", "samples_per_s", "samples_per_ray", "held_out_psnr", "occupied_fraction", "device")},
+        "fit": {k: fit.get(k) for k in ("seconds", "results", "proposals", "point_lookups")},
+        "fit_s_per_object": fit_seconds(fit) / max(1, int(fit.get("results", 0))),
+        "scan_arm_time_s": plan.arm_time_s, "resolution": [w, h], "budget_s": budget, "run": str(run)}
+    return write_report(out, "speed" + ("_quick" if quick else ""), "fitngp bench speed", stamp,
+                        [("Stages", markdown_table(["what", "time", "detail"], rows))], raw)
+
+
+def fit_seconds(fit: dict) -> float:
+    """The fit's own time from a ``fit_report.json``: its ``seconds`` is a dict of stages (bake,
+    optimise, polish, spin, total) as the fitter writes it; a bare number is taken as the total."""
+    secs = fit.get("seconds")
+    if isinstance(secs, dict):
+        return float(secs.get("total", float("nan")))
+    return float(secs) if secs is not None else float("nan")
+
+
+def speed_rows(stages: dict, field: dict, fit: dict, arm_time_s: float, n_views: int,
+               resolution: tuple[int, int], wall_s: float) -> list[list[str]]:
+    """The table of ``fitngp bench speed`` from a job's stage times, field report and fit report."""
+    w, h = resolution
+    n_obj = max(1, int(fit.get("results", 0)))
+    fit_s = fit_seconds(fit)
+    parts = fit.get("seconds") if isinstance(fit.get("seconds"), dict) else {}
+    split = ", ".join(f"{k} {v:.1f} s" for k, v in parts.items() if k != "total")
+    return [
+        ["scan: arm time (trajectories + settle + capture, planned)", f"{arm_time_s:.1f} s", f"{n_views} views"],
         ["scan: wall time in sim (incl. rendering)", f"{stages.get('scan', 0):.1f} s", f"{w}×{h}, 3×3 AA"],
         ["field: training (budget)", f"{stages.get('field', 0):.1f} s",
          f"{field.get('steps')} steps, PSNR {field.get('held_out_psnr', float('nan')):.2f} dB"],
@@ -55,14 +81,7 @@ def run_speed(config: Any, out: Path, quick: bool = False) -> Path:
          f"{field.get('samples_per_s', float('nan')):.0f} samples/s, {field.get('samples_per_ray')} per ray"],
         ["proposals", f"{stages.get('propose', 0):.1f} s", f"{fit.get('proposals')} clusters"],
         ["fit (all objects, one batch) + report", f"{stages.get('fit', 0):.1f} s",
-         f"{fit.get('results')} objects, {fit.get('seconds', float('nan')):.1f} s fitting = "
-         f"{fit.get('seconds', 0.0) / n_obj:.1f} s/object"],
-        ["whole job (wall)", f"{wall:.1f} s", f"device {field.get('device')}"],
+         f"{fit.get('results')} objects, {fit_s:.1f} s fitting = {fit_s / n_obj:.1f} s/object"
+         + (f" ({split})" if split else "")],
+        ["whole job (wall)", f"{wall_s:.1f} s", f"device {field.get('device')}"],
     ]
-    stamp = machine_stamp(_device())
-    raw = {"stages_s": stages, "wall_s": wall, "field": {k: field.get(k) for k in (
-        "steps", "rays_per_s", "samples_per_s", "samples_per_ray", "held_out_psnr", "occupied_fraction", "device")},
-        "fit": {k: fit.get(k) for k in ("seconds", "results", "proposals", "point_lookups")},
-        "scan_arm_time_s": plan.arm_time_s, "resolution": [w, h], "budget_s": budget, "run": str(run)}
-    return write_report(out, "speed" + ("_quick" if quick else ""), "fitngp bench speed", stamp,
-                        [("Stages", markdown_table(["what", "time", "detail"], rows))], raw)
