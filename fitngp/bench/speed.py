@@ -49,7 +49,7 @@ def run_speed(config: Any, out: Path, quick: bool = False) -> Path:
     raw = {"stages_s": stages, "wall_s": wall, "field": {k: field.get(k) for k in (
         "steps", "rays_per_s", "samples_per_s", "samples_per_ray", "held_out_psnr", "occupied_fraction", "device")},
         "fit": {k: fit.get(k) for k in ("seconds", "results", "proposals", "point_lookups")},
-        "fit_s_per_object": fit_seconds(fit) / max(1, int(fit.get("results", 0))),
+        "fit_s_per_object": fit_seconds_per_object(fit),
         "scan_arm_time_s": plan.arm_time_s, "resolution": [w, h], "budget_s": budget, "run": str(run)}
     return write_report(out, "speed" + ("_quick" if quick else ""), "fitngp bench speed", stamp,
                         [("Stages", markdown_table(["what", "time", "detail"], rows))], raw)
@@ -64,13 +64,16 @@ def fit_seconds(fit: dict) -> float:
     return float(secs) if secs is not None else float("nan")
 
 
+def fit_seconds_per_object(fit: dict) -> float:
+    return fit_seconds(fit) / max(1, int(fit.get("results", 0)))
+
+
 def speed_rows(stages: dict, field: dict, fit: dict, arm_time_s: float, n_views: int,
                resolution: tuple[int, int], wall_s: float) -> list[list[str]]:
     """The table of ``fitngp bench speed`` from a job's stage times, field report and fit report."""
     w, h = resolution
-    n_obj = max(1, int(fit.get("results", 0)))
-    fit_s = fit_seconds(fit)
-    parts = fit.get("seconds") if isinstance(fit.get("seconds"), dict) else {}
+    secs = fit.get("seconds")
+    parts = secs if isinstance(secs, dict) else {}
     split = ", ".join(f"{k} {v:.1f} s" for k, v in parts.items() if k != "total")
     return [
         ["scan: arm time (trajectories + settle + capture, planned)", f"{arm_time_s:.1f} s", f"{n_views} views"],
@@ -81,7 +84,7 @@ def speed_rows(stages: dict, field: dict, fit: dict, arm_time_s: float, n_views:
          f"{field.get('samples_per_s', float('nan')):.0f} samples/s, {field.get('samples_per_ray')} per ray"],
         ["proposals", f"{stages.get('propose', 0):.1f} s", f"{fit.get('proposals')} clusters"],
         ["fit (all objects, one batch) + report", f"{stages.get('fit', 0):.1f} s",
-         f"{fit.get('results')} objects, {fit_s:.1f} s fitting = {fit_s / n_obj:.1f} s/object"
+         f"{fit.get('results')} objects, {fit_seconds(fit):.1f} s fitting = {fit_seconds_per_object(fit):.1f} s/object"
          + (f" ({split})" if split else "")],
         ["whole job (wall)", f"{wall_s:.1f} s", f"device {field.get('device')}"],
     ]
