@@ -356,7 +356,11 @@ class CalibrationFlow:
     :meth:`check_board`, :meth:`plan`, :meth:`capture`, :meth:`solve`, :meth:`validate`,
     :meth:`save`; :meth:`run_all` does them in order (headless) and :meth:`run_step` is what the
     UI's wizard calls. ``sim_world``: the simulated world (its truth joins the report; while the
-    flow runs, the simulated table holds the board and no parts)."""
+    flow runs, the simulated table holds the board and no parts).
+
+    The flow moves the arm and changes the simulated table, so only the cell may run it: the
+    pipeline's calibrate stage (:meth:`run_all`) and :meth:`fitngp.cell.cell.Cell.run_wizard_step`
+    (:meth:`run_step`), both from READY only."""
 
     def __init__(self, config, arm, camera, out: str | Path, *, sim_world=None, progress: Progress = _no_progress,
                  log: Callable[[str], None] = lambda s: None, should_stop: Callable[[], bool] | None = None):
@@ -383,8 +387,8 @@ class CalibrationFlow:
         self.timings: dict[str, float] = {}
         self._scene_before = None
         self._swapped = False
-        if sim_world is not None:
-            self._put_board_on_table()
+        # the board goes on the simulated table when a step runs, never here: building the flow
+        # (the wizard opens) must not change the world a job may be scanning
 
     # --- the simulated table --------------------------------------------------------------
 
@@ -490,6 +494,8 @@ class CalibrationFlow:
         change), UnsafePlan and driver faults (exit 1)."""
         t0 = time.perf_counter()
         try:
+            if self.sim_world is not None:
+                self._put_board_on_table()
             self.capture()
             if self.should_stop():
                 return CalibrationOutcome(False, self.calibration_plan, self.captures, timings=self.timings)

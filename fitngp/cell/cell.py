@@ -24,6 +24,7 @@ import logging
 import threading
 import time
 import traceback
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -78,6 +79,7 @@ class Cell:
         self._pause_ev = threading.Event()
         self._abort_ev = threading.Event()
         self._busy = threading.Lock()  # one blocking job at a time
+        self._wizard_halted = False  # a wizard step ended in STOPPED / FAULT: clear it, never resume it
         self._last_logged: dict[str, float] = {}
         self.machine.subscribe(self.channel.publish)
         self._unsub = self.channel.subscribe(self._on_message)
@@ -160,8 +162,9 @@ class Cell:
         interrupted stage, which re-reads the arm's joints and re-plans."""
         with self._job():
             with self._lock:
-                if not self.machine.allowed(Resume()):
-                    raise TransitionError(self.state, Resume())
+                reason = self.refusal("resume", in_job=True)
+                if reason is not None:
+                    raise TransitionError(self.state, Resume(), reason)
             refusal = self._devices_ready()
             if refusal is not None:
                 self.channel.log(f"cannot resume: {refusal}", "error")
@@ -184,6 +187,94 @@ class Cell:
                 self._clear_requests()
                 self.machine.handle(Start(Stage.CALIBRATE))
             return self._drive()
+
+    def run_wizard_step(self, flow: Any, step: str, update: Callable[[Any], None]) -> Any:
+        """Run one calibration-wizard step (``flow.run_step(step, update)``) under the cell's
+        authority over motion, and return its result.
+
+        A wizard step moves the arm (capture) or changes the simulated table (the board goes on
+        it), so it runs like a stage: only from READY (or DONE), as READY → CALIBRATING → READY,
+        one job at a time, with STOP, abort and the fault policy of every stage. Anywhere else it
+        raises :class:`TransitionError` before the flow is called. A driver fault leaves the cell
+        in FAULT, a STOP in STOPPED (the wizard's ``a`` clears either; the step is then repeated,
+        never resumed); any other failure (the board not found, too few views) ends the step and
+        the cell is READY again. The failure is raised again for the wizard to show.
+        """
+        with self._job():
+            with self._lock:
+                reason = self.refusal("calibrate", in_job=True)
+                if reason is not None:
+                    raise TransitionError(self.state, Start(Stage.CALIBRATE), reason)
+                self._clear_requests()
+                self.machine.handle(Start(Stage.CALIBRATE))
+                self._wizard_halted = False
+            try:
+                result = flow.run_step(step, update)
+            except DriverFault as e:
+                self._on_fault(Stage.CALIBRATE, e)
+                self._wizard_halted = self.state in _WAITING
+                raise
+            except Exception:
+                with self._lock:
+                    if self.state in ACTIVE:
+                        try:
+                            self.arm.stop()
+                        except Exception:
+                            log.exception("arm.stop() raised")
+                        self.machine.handle(Abort())  # not a device fault: the step failed, the cell is ready
+                    self._wizard_halted = self.state in _WAITING
+                raise
+            with self._lock:
+                if self._stop_ev.is_set() or self.state is not State.CALIBRATING:
+                    self._wizard_halted = self.state in _WAITING
+                elif self._abort_ev.is_set():
+                    self.machine.handle(Abort())
+                else:
+                    self._finish(Stage.CALIBRATE)
+            return result
+
+    def refusal(self, command: str, *, in_job: bool = False) -> str | None:
+        """Why ``command`` cannot act now, in words for the operator; None when it can.
+
+        ``command``: ``connect``, ``run_job`` (start), ``resume``, ``pause``, ``abort`` or
+        ``calibrate`` (open the calibration wizard or run one of its steps). This is the one
+        place the UI and the headless runner ask before sending a command; the commands
+        themselves check again under the cell's lock (with ``in_job=True``: the caller holds the
+        one-job-at-a-time guard itself).
+        """
+        state = self.state
+        event = {"connect": Connect(), "run_job": Start(Stage.SCAN), "resume": Resume(), "pause": Pause(),
+                 "abort": Abort(), "calibrate": Start(Stage.CALIBRATE)}.get(command)
+        if event is None:
+            raise ValueError(f"unknown cell command {command!r}")
+        waits_for_worker = command in ("connect", "run_job", "resume", "calibrate")
+        resting = state not in ACTIVE and state is not State.CONNECTING
+        if waits_for_worker and not in_job and self._busy.locked() and resting:
+            return f"the cell is {state.value} and its stage is still ending: wait until it has stopped"
+        if command == "calibrate" and state is State.IDLE:
+            return "the cell is not connected: connect first (c)"
+        if command == "resume" and self._wizard_halted and self.machine.resume_to is State.CALIBRATING:
+            return ("a calibration step was interrupted: clear it in the calibration wizard (a) and repeat "
+                    "the step; calibration is never resumed half-way")
+        if self.machine.allowed(event):
+            return None
+        if command == "calibrate":
+            if state in ACTIVE or state in _WAITING:
+                what = "a calibration step" if state is State.CALIBRATING else "a job"
+                return (f"the cell is {state.value}: calibration moves the arm and changes the table, so it "
+                        f"starts only from READY; {what} holds the arm now — let it finish, or abort it (a)")
+            return f"calibration starts only from READY; the cell is {state.value}"
+        if command == "connect":
+            return f"already connected: the cell is {state.value}"
+        if command == "run_job":
+            if state is State.IDLE:
+                return "the cell is not connected: connect first (c)"
+            return f"a job starts only from READY or DONE; the cell is {state.value}"
+        if command == "resume":
+            return f"nothing to resume: the cell is {state.value}"
+        if command == "pause":
+            return f"nothing runs to pause: the cell is {state.value}"
+        return f"nothing to abort: the cell is {state.value}"
 
     # --- immediate commands (any thread) ----------------------------------------------------
 
@@ -211,7 +302,8 @@ class Cell:
         """End the job, keep what is on disk. A running stage is asked to end (and the arm stops)."""
         with self._lock:
             if not self.machine.allowed(Abort()):
-                raise TransitionError(self.state, Abort())
+                raise TransitionError(self.state, Abort(), self.refusal("abort") or "")
+            calibrating = State.CALIBRATING in (self.state, self.machine.resume_to)
             if self.state in ACTIVE:
                 self._abort_ev.set()
                 running = True
@@ -227,7 +319,8 @@ class Cell:
                 self.arm.stop()
             except Exception:
                 log.exception("arm.stop() raised")
-        self.channel.log("job aborted; the run folder keeps what was done")
+        self.channel.log("calibration step ended; the previous calibration files are unchanged" if calibrating
+                         else "job aborted; the run folder keeps what was done")
 
     def close(self) -> None:
         """Stop the arm and release every device (safe to call twice)."""
@@ -250,7 +343,8 @@ class Cell:
 
         def __enter__(self) -> None:
             if not self.cell._busy.acquire(blocking=False):
-                raise TransitionError(self.cell.state, "another job is running")
+                raise TransitionError(self.cell.state, "job", f"the cell is {self.cell.state.value} and another "
+                                      "job or stage is still running: wait until it has ended")
 
         def __exit__(self, *exc: object) -> None:
             self.cell._busy.release()

@@ -142,10 +142,11 @@ EVENT_TYPES = (Connect, Start, Pause, Resume, Abort, Stop, Fault, StageFinished)
 class TransitionError(RuntimeError):
     """An event not allowed in the current state. Nothing happened."""
 
-    def __init__(self, state: State, event: object):
+    def __init__(self, state: State, event: object, reason: str = ""):
         self.state = state
         self.event = event
-        super().__init__(f"{type(event).__name__} is not allowed while the cell is {state.value}")
+        self.reason = reason
+        super().__init__(reason or f"{type(event).__name__} is not allowed while the cell is {state.value}")
 
 
 @dataclass(frozen=True)

@@ -9,17 +9,26 @@ from textual.containers import Horizontal, Vertical
 from textual.screen import Screen
 from textual.widgets import Footer, Static
 
-from fitngp.cell.machine import Abort, Connect, Pause, Resume, Stage, Start, State, Transition
+from fitngp.cell.machine import State, Transition
 from fitngp.cell.progress import LogLine, Progress
 from fitngp.tui.images import ImagePane
-from fitngp.tui.widgets import LOGGED_STAGES, STATE_STYLE, STOP_BINDING, CellLog, FaultBanner, StageBars, device_lines
+from fitngp.tui.widgets import (
+    LOGGED_STAGES,
+    STATE_STYLE,
+    STOP_BINDING,
+    CellLog,
+    ExplainsDisabledKeys,
+    FaultBanner,
+    StageBars,
+    device_lines,
+)
 
-# the machine event each key sends, so a key the state does not allow shows disabled in the footer
-ACTION_EVENTS = {"connect": Connect(), "start": Start(Stage.SCAN), "pause": Pause(), "resume": Resume(),
-                 "abort": Abort()}
+# the cell command behind each key: a key the cell refuses now shows disabled and says why
+ACTION_COMMANDS = {"connect": "connect", "start": "run_job", "pause": "pause", "resume": "resume",
+                   "abort": "abort", "calibrate": "calibrate"}
 
 
-class OperatorScreen(Screen):
+class OperatorScreen(ExplainsDisabledKeys, Screen):
     """The base screen. Keys here: c s p r a; STOP (space, escape) is the app's, on every screen."""
 
     BINDINGS = [
@@ -121,10 +130,20 @@ class OperatorScreen(Screen):
         if action == "sim_pendant":  # only the simulated arm has a pendant in software
             arm = self.app.cell.arm
             return hasattr(arm, "clear_protective_stop") and _status(arm) == "protective_stop"
-        event = ACTION_EVENTS.get(action)
-        if event is None:
+        if action not in ACTION_COMMANDS:
             return True
-        return True if self.app.cell.machine.allowed(event) else None  # None: shown, disabled
+        return True if self.why_disabled(action) is None else None  # None: shown, disabled
+
+    def why_disabled(self, action: str) -> str | None:
+        """The cell's reason a key cannot act now (:meth:`fitngp.cell.cell.Cell.refusal`)."""
+        command = ACTION_COMMANDS.get(action)
+        if command is None:
+            return None
+        cell = self.app.cell
+        if action == "calibrate" and cell.machine.state is State.IDLE:
+            # the wizard opens unconnected (it offers to connect); its steps need READY
+            return cell.refusal("connect")
+        return cell.refusal(command)
 
     def action_connect(self) -> None:
         self.app.cell_call("connect")
@@ -145,6 +164,10 @@ class OperatorScreen(Screen):
         self.app.show_results()
 
     def action_calibrate(self) -> None:
+        reason = self.why_disabled("calibrate")  # checked again: the state may have changed since the key
+        if reason is not None:
+            self.app.note(f"Calibrate: {reason}", "warning")
+            return
         self.app.show_wizard()
 
     def action_sim_pendant(self) -> None:

@@ -17,6 +17,29 @@ STOP_BINDING = Binding("space", "app.stop", "STOP", key_display="space/esc")
 """First in every screen's BINDINGS so that STOP comes first in the footer: the App's priority
 binding for the same key replaces it in place (and is the one that acts)."""
 
+class ExplainsDisabledKeys:
+    """Mixin for a screen: a key whose action is disabled now (``check_action`` returned None, so
+    the footer shows it dimmed) says why when pressed, in a notification and in the log, instead
+    of doing nothing. The screen answers :meth:`why_disabled` for its actions."""
+
+    def why_disabled(self, action: str) -> str | None:
+        return None
+
+    def on_key(self, event) -> None:
+        for binding in getattr(self, "BINDINGS", ()):
+            if not isinstance(binding, Binding) or event.key not in binding.key.split(","):
+                continue
+            if self.check_action(binding.action, ()) is not None:
+                continue
+            reason = self.why_disabled(binding.action)
+            if reason:
+                event.stop()
+                self.app.note(f"{binding.description}: {reason}", "warning")
+                self.app.notify(reason, title=f"{binding.description} is not available", severity="warning",
+                                timeout=5)
+            return
+
+
 STAGE_TITLES = {"calibrate": "calibrate", "scan": "scan", "field": "field", "propose": "propose",
                 "fit": "fit", "report": "report"}
 """Stage rows in the order shown; a stage not named here gets a row when it first reports."""

@@ -26,7 +26,7 @@ from textual.screen import Screen
 from textual.widgets import DataTable, Footer, Static
 
 from fitngp.tui.images import ImagePane
-from fitngp.tui.widgets import STOP_BINDING
+from fitngp.tui.widgets import STOP_BINDING, ExplainsDisabledKeys
 
 STEPS: tuple[tuple[str, str], ...] = (
     ("board", "Board check"),
@@ -87,8 +87,13 @@ class StepUpdate(Message):
         self.error = error
 
 
-class CalibrationWizard(Screen):
-    """The wizard screen. ``flow`` defaults to :func:`default_flow` on the app's cell."""
+class CalibrationWizard(ExplainsDisabledKeys, Screen):
+    """The wizard screen. ``flow`` defaults to :func:`default_flow` on the app's cell.
+
+    The wizard moves nothing itself: each step runs through
+    :meth:`fitngp.cell.cell.Cell.run_wizard_step`, so the cell's state machine stays the one
+    authority over motion (a step runs only from READY, as CALIBRATING, and STOP, faults and
+    the one-job-at-a-time rule apply as to any stage)."""
 
     BINDINGS = [
         STOP_BINDING,
@@ -226,15 +231,31 @@ class CalibrationWizard(Screen):
             return True if self.running is None and self.cell_halted() and \
                 self.app.cell.machine.allowed(Abort()) else False
         if action == "run_step":
-            prior_ok = all(self.status[n] == "ok" for n, _ in STEPS[: self.index])
-            return True if self.running is None and prior_ok and self.flow is not None and \
-                not self.cell_halted() and not self.cell_unconnected() else None
+            return True if self.why_disabled("run_step") is None else None
+        if action == "abandon":
+            return True if self.running is None else None
         if action == "next_step":
             return True if self.running is None and self.status[self.step] == "ok" and \
                 self.index < len(STEPS) - 1 else None
         if action == "previous_step":
             return True if self.running is None and self.index > 0 else None
         return True
+
+    def why_disabled(self, action: str) -> str | None:
+        if action == "run_step":
+            if self.running is not None:
+                return f"the {dict(STEPS)[self.running].lower()} step is running: wait, or STOP (space)"
+            earlier = [title for n, title in STEPS[: self.index] if self.status[n] != "ok"]
+            if earlier:
+                return f"run the earlier steps first: {', '.join(earlier)}"
+            if self.flow is None:
+                return "the calibration flow is not available"
+            return self.app.cell.refusal("calibrate")
+        if action == "abandon" and self.running is not None:
+            return "a step is running: STOP it first (space), then x leaves the wizard"
+        if action == "next_step" and self.running is None and self.status[self.step] != "ok":
+            return "this step has not succeeded yet: enter runs it"
+        return None
 
     def action_run_step(self) -> None:
         if self.check_action("run_step", ()) is not True:
@@ -257,7 +278,7 @@ class CalibrationWizard(Screen):
             self.post_message(StepUpdate(name, result))
 
         try:
-            result = self.flow.run_step(name, update)
+            result = self.app.cell.run_wizard_step(self.flow, name, update)
         except Exception as e:  # noqa: BLE001 - any failure is shown and the step can be repeated
             self.post_message(StepUpdate(name, None, f"{type(e).__name__}: {e}"))
             return
@@ -300,6 +321,8 @@ class CalibrationWizard(Screen):
             self.refresh_view()
 
     def action_abandon(self) -> None:
+        if self.check_action("abandon", ()) is not True:
+            return
         if self.flow is not None:
             try:
                 self.flow.abandon()
