@@ -183,10 +183,20 @@ def default_lights(centre: tuple[float, float], table_z: float) -> list[Light]:
 
 
 def _stable(m: trimesh.Trimesh) -> tuple[np.ndarray, np.ndarray]:
+    """Stable resting rotations, most likely first, in an order that does not depend on the CPU.
+
+    A part that rolls (a screw on its side) has dozens of resting faces of equal likelihood;
+    trimesh returns them in the convex hull's facet order with likelihoods equal only to the last
+    bits, and both differ between CPUs (an Intel and an AMD machine put 3 socket screws and 2 bolts
+    of the benchmark scenes on other faces). So likelihoods are rounded to 1e-6 and ties are broken
+    by the rotation itself (its entries rounded to 1e-6, lexicographically)."""
     T, p = m.compute_stable_poses(n_samples=1, sigma=0.0)
-    order = np.argsort(-np.asarray(p), kind="stable")
-    T, p = np.asarray(T)[order], np.asarray(p)[order]
-    return np.asarray([t[:3, :3] for t in T]), p / p.sum()
+    R = np.asarray([np.asarray(t)[:3, :3] for t in T])
+    p = np.round(np.asarray(p, float), 6)
+    keys = np.round(R.reshape(len(R), 9), 6) + 0.0  # + 0.0: -0.0 and 0.0 sort alike
+    order = np.lexsort(tuple(keys[:, j] for j in range(8, -1, -1)) + (-p,))
+    R, p = R[order], p[order]
+    return R, p / p.sum()
 
 
 @functools.cache
