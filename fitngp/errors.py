@@ -7,3 +7,13 @@ class InputError(ValueError):
 
 class JobFailed(RuntimeError):
     """The job ran but could not finish; the message says why. Exit 1."""
+
+
+class QualityGateFailed(JobFailed):
+    """A stage finished but its result is below a quality gate (a starved field, nothing found).
+    ``gate`` names the option that set the threshold; ``hint`` says what to try. Exit 1."""
+
+    def __init__(self, message: str, gate: str, hint: str):
+        super().__init__(message)
+        self.gate = gate
+        self.hint = hint

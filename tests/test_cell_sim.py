@@ -28,9 +28,12 @@ from fitngp.drivers.base import ArmStatus
 TINY = {
     "camera": {"width": 64, "height": 48},
     "scan": {"views": 8, "min_views": 4, "seed": 1},
+    # 8 steps: the plumbing, not a field worth fitting, so the quality gates are off here
+    # (test_a_starved_field_fails_its_gate_and_exits_1 turns them on)
     "field": {"max_steps": 8, "local_fields": False, "batch_rays": 256, "budget_s": 120,
-              "voxel_schedule": [0.008], "schedule_at": [0.0], "eval_every_s": 100, "warmup_steps": 4},
-    "fit": {"hypotheses": 8, "iterations": 10, "surface_points": 128},
+              "voxel_schedule": [0.008], "schedule_at": [0.0], "eval_every_s": 100, "warmup_steps": 4,
+              "gate_min_psnr_db": 0, "gate_min_step_fraction": 0, "gate_max_occupied": 1},
+    "fit": {"hypotheses": 8, "iterations": 10, "surface_points": 128, "gate_min_objects": 0},
 }
 K_FAULT = 3
 
@@ -258,3 +261,25 @@ def test_propose_and_fit_stages_on_an_ideal_field_write_poses_with_errors(tmp_pa
     assert list(run.overlays_dir.glob("*.png"))
     text = run.report_path.read_text()
     assert "error mm" in text and "Ground truth: " in text and "overlays/" in text
+
+
+def test_a_starved_field_fails_its_gate_and_exits_1(tmp_path, capsys):
+    """The TINY job's 8-step field with the default quality gates: the job ends failed (exit 1,
+    run.json "fault"), with the gate's name and what to try, never "done" with nothing found."""
+    import yaml
+
+    from fitngp.cli import main
+
+    tiny = {**TINY, "field": {k: v for k, v in TINY["field"].items() if not k.startswith("gate_")},
+            "fit": {k: v for k, v in TINY["fit"].items() if not k.startswith("gate_")}}
+    cfg = tmp_path / "tiny.yaml"
+    cfg.write_text(yaml.safe_dump({"extends": str(Path(__file__).resolve().parents[1] / "config" / "sim.yaml"),
+                                   **tiny}))
+    assert main(["run", "--headless", "--sim", "--config", str(cfg), "--out", str(tmp_path / "runs")]) == 1
+    out = capsys.readouterr().out
+    assert "quality gate field.gate_min_psnr_db" in out and "what to do:" in out
+    (run,) = [p for p in (tmp_path / "runs").iterdir() if p.is_dir()]
+    meta = json.loads((run / "run.json").read_text())
+    assert meta["state"] == "fault" and "gate_min_psnr_db" in meta["fault"]["cause"]
+    assert meta["stages"]["field"]["status"] == "fault"
+    assert (run / "field" / "report.json").is_file()  # the field's results are kept

@@ -198,3 +198,29 @@ def test_building_the_wizard_flow_leaves_the_simulated_world_alone(tmp_path):
         assert not any(p.name == "charuco_board" for p in (scene.patches if scene else []))
     finally:
         cell.close()
+
+
+def test_a_quality_gate_failure_shows_a_banner_with_the_gate_and_what_to_try(tmp_path):
+    from fitngp.errors import QualityGateFailed
+    from fitngp.tui.widgets import FaultBanner
+
+    cell = fake_cell(tmp_path / "runs")
+
+    def starved_fit(ctx):
+        raise QualityGateFailed("quality gate fit.gate_min_objects: 0 objects fitted at 3 proposals",
+                                "fit.gate_min_objects", "check the catalogue")
+
+    cell.pipeline.stages[Stage.FIT] = starved_fit
+
+    async def main():
+        app = make_app(cell.config, cell, image_renderer="halfcell")
+        async with app.run_test(size=(120, 40)) as pilot:
+            await pilot.press("c")
+            await wait_for(pilot, lambda: cell.state is State.READY, what="ready")
+            await pilot.press("s")
+            await wait_for(pilot, lambda: cell.state is State.FAULT, what="the gate's failure")
+            await pilot.pause(0.1)
+            banner = str(app.operator.query_one(FaultBanner).render())
+            assert "fit.gate_min_objects" in banner and "check the catalogue" in banner
+            assert not isinstance(app.screen, type(None)) and cell.results == []
+    asyncio.run(main())

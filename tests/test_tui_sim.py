@@ -32,7 +32,11 @@ def tiny_config(tmp_path, **sim):
     config = load_config()
     return with_overrides(config, scan={"views": VIEWS, "min_views": 3, "settle_s": 0.0},
                           camera={"width": 96, "height": 72}, cell={"runs_dir": str(tmp_path / "runs")},
-                          field={"budget_s": 5.0, "max_steps": 200}, fit={"hypotheses": 8, "iterations": 20},
+                          # a step budget (a wall-clock one starves on a busy machine); gates off: the UI's
+                          # part is shown whatever the tiny field finds
+                          field={"budget_s": 300.0, "max_steps": 40, "gate_min_psnr_db": 0,
+                                 "gate_min_step_fraction": 0, "gate_max_occupied": 1},
+                          fit={"hypotheses": 8, "iterations": 20, "gate_min_objects": 0},
                           sim=sim)
 
 

@@ -502,8 +502,9 @@ class Cell:
                     self.run.mark(stage, "fault", fault=kind, cause=str(e))
                 self._log({"kind": "error", "stage": stage.value, "error": f"{kind}: {e}", "traceback": tb})
             self.channel.log(f"the {stage.value} stage failed: {kind}: {e}", "error")
-            self.machine.handle(Fault(f"{stage.value} failed: {kind}: {e}", "see the run's log.jsonl; fix the "
-                                      "cause, then resume (the stage reruns on the saved data)", "error"))
+            hint = getattr(e, "hint", "") or ("see the run's log.jsonl; fix the cause, then resume (the stage "
+                                              "reruns on the saved data)")
+            self.machine.handle(Fault(f"{stage.value} failed: {kind}: {e}", hint, "error"))
 
     def _load_results(self) -> None:
         import json

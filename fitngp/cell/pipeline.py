@@ -197,7 +197,14 @@ def field_stage(ctx: StageContext) -> bool:
     if not stopped:
         psnr = rep.get("held_out_psnr")
         ctx.log(f"field trained: {rep.get('steps')} steps in {rep.get('elapsed_s')} s"
-                + (f", held-out PSNR {psnr:.2f} dB" if isinstance(psnr, (int, float)) else ""))
+                + (f", held-out PSNR {psnr:.2f} dB" if isinstance(psnr, (int, float)) else "")
+                + f", {100 * float(rep.get('occupied_fraction') or 0):.0f}% of the box occupied")
+        if rep.get("stopped_by") == "time_cap":
+            ctx.log(f"the wall-clock cap (field.budget_s {cfg.budget_s:g} s) ended training at {rep.get('steps')} "
+                    f"of {cfg.max_steps} steps: the machine is slower or busier than the budget assumes", "warning")
+        from fitngp.fitting.gates import field_gate_failures, raise_on
+
+        raise_on(field_gate_failures(rep, cfg), "field")
     return not stopped
 
 
@@ -301,6 +308,9 @@ def fit_stage(ctx: StageContext) -> bool:
     atomic_write_json(ctx.run.root / "fit_report.json", report)
     write_report(ctx.run, cfg)
     ctx.channel.progress("report", 1, 1, "report.md written")
+    from fitngp.fitting.gates import fit_gate_failures, raise_on
+
+    raise_on(fit_gate_failures(len(results), len(proposals), len(report.get("unexplained", [])), fc), "fit")
     return True
 
 

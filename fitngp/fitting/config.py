@@ -12,8 +12,12 @@ class FieldConfig:
     """The radiance field."""
 
     device: str = option("auto", "torch device: auto (CUDA when present), cpu, cuda, cuda:N")
-    budget_s: float = option(180.0, "wall-clock training budget, s", gt=0)
-    max_steps: int = option(100000, "training step budget", ge=1)
+    budget_s: float = option(600.0, "wall-clock cap of the whole field stage, s: training ends on max_steps "
+                                    "(the budget); the cap ending it first is reported (report.json stopped_by: "
+                                    "time_cap) and fails the step gate", gt=0)
+    max_steps: int = option(800, "step budget of the global field (the same field on a fast or a busy machine)",
+                            ge=1)
+    local_steps: int = option(60, "step budget of each local field", ge=1)
     seed: int = option(0, "seed for determinism", ge=0)
     refine_poses: bool = option(True, "learn a per-frame SE(3) correction of the camera poses")
     threads: int = option(0, "torch CPU threads (0 = all cores)", ge=0)
@@ -61,10 +65,20 @@ class FieldConfig:
     max_pose_rotation_deg: float = option(2.0, "clamp of each frame's rotation correction, deg", gt=0)
     per_frame_lr_scale: float = option(0.0, "per-frame corrections' learning rate / the shared one's (0: shared only)",
                                        ge=0)
+    pose_accumulate: int = option(1, "training steps whose pose gradients add up before one pose update", ge=1)
+    pose_pivot: bool = option(False, "per-frame rotations turn the camera about the point it looks at (the field "
+                                     "box's centre depth), not about its centre: decouples them from translation")
     lambda_pose_prior: float = option(0.0, "weight of a Gaussian prior on the corrections (sigma = clamp / 3)",
                                       ge=0)
     rollback_psnr_drop: float = option(0.5, "roll back pose refinement when held-out PSNR drops this much, dB",
                                        gt=0)
+    # --- quality gates: a field below them ends the job "failed" (exit 1), never "done"
+    gate_min_psnr_db: float = option(18.0, "held-out PSNR the field must reach, dB (0: off)", ge=0)
+    gate_min_step_fraction: float = option(
+        0.5, "fraction of max_steps the global field must reach before the wall-clock cap (budget_s) stops it "
+             "(0: off)", ge=0, le=1)
+    gate_max_occupied: float = option(0.5, "largest fraction of the field's box left occupied (fog; 1: off)",
+                                      gt=0, le=1)
     # --- local fields around proposals
     local_fields: bool = option(True, "train fine local fields around occupied clusters after the global field")
     local_voxel: float = option(0.0005, "density voxel of the local fields, m", gt=0)
@@ -162,6 +176,10 @@ class FitConfig:
                                      "diameter overlap: only the fitter one is kept", ge=0, le=2)
     seed: int = option(0, "seed of the surface samples", ge=0)
     device: str = option("auto", "torch device for the fit: auto (the density field's), cpu, cuda")
+    gate_min_objects: int = option(1, "a job that fits fewer objects than this ends failed, not done (0: off)", ge=0)
+    gate_min_explained: float = option(
+        0.0, "fraction of the proposals a fitted object must explain (distractors are legitimately "
+             "unexplained; 0: off)", ge=0, le=1)
     # detector-free proposals
     proposal_voxel_m: float = option(0.001, "voxel of the workspace density bake for proposals, m", gt=0)
     proposal_occupancy: float = option(0.5, "occupancy that counts as matter in the proposal bake", gt=0, lt=1)

@@ -100,6 +100,7 @@ class _Trainer:
         self.opt = _make_optimiser(model, cfg)
         self.pose_lr_scale = 1.0
         self.pose_opt = self._pose_opt()
+        self._pose_grads = 0  # steps whose pose gradients wait for the next pose update
         self.step = 0
         self.level = 0
         self.losses: list[float] = []
@@ -179,12 +180,19 @@ class _Trainer:
                 prior = ((self.poses.rho / st) ** 2).sum(1) + ((self.poses.phi / sr) ** 2).sum(1)
                 loss = loss + c.lambda_pose_prior * prior[fr].mean()
             self.opt.zero_grad(set_to_none=True)
-            self.pose_opt.zero_grad(set_to_none=True)
+            if not pose_on:
+                self.pose_opt.zero_grad(set_to_none=True)
             loss.backward()
             if not frozen:  # in the pose-only window the field holds still and cannot absorb the error
                 self.opt.step()
-            if pose_on:
+            # the pose gradients add up over pose_accumulate steps before one pose update: a step's
+            # batch holds only ~batch_rays / frames rays of each frame, and Adam, which normalises
+            # each parameter's step, turns such noisy per-frame gradients into a random walk
+            self._pose_grads += 1 if pose_on else 0
+            if pose_on and self._pose_grads >= c.pose_accumulate:
                 self.pose_opt.step()
+                self.pose_opt.zero_grad(set_to_none=True)
+                self._pose_grads = 0
                 self.poses.clamp_(c.max_pose_translation, c.max_pose_rotation_deg * DEG)
         self.step += 1
         self.samples_per_ray = float(out["n_samples"]) / B
@@ -295,7 +303,7 @@ class _HoldOut:
         nom = poses.nominal.cpu().numpy()
         rho, phi = predict_corrections(nom[train_frames, :3, 3], poses.rho[train_frames].cpu().numpy(),
                                        poses.phi[train_frames].cpu().numpy(), nom[self.frames, :3, 3])
-        tmp = PoseCorrections(nom[self.frames], device=model.device)
+        tmp = PoseCorrections(nom[self.frames], device=model.device, pivot=poses.pivot_world)
         tmp.rho.data.copy_(torch.from_numpy(rho).float())
         tmp.phi.data.copy_(torch.from_numpy(phi).float())
         tmp.rho_shared.data.copy_(poses.rho_shared)
@@ -335,7 +343,12 @@ def _check_region(region) -> tuple[np.ndarray, np.ndarray]:
 def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, progress: ProgressFn | None = None,
                 should_stop: Callable[[], bool] | None = None, region=None, resume: bool = False,
                 keep_snapshots: list | None = None) -> tuple[Field, dict[str, Any]]:
-    """Train the field on ``dataset`` within ``config.budget_s`` seconds / ``config.max_steps`` steps.
+    """Train the field on ``dataset`` for ``config.max_steps`` global steps (and
+    ``config.local_steps`` per local field), within the wall-clock cap ``config.budget_s``.
+
+    The step budget makes the field the same on a fast and on a busy machine (same seed, same
+    device ⇒ same field); the cap only guards against a machine too slow for it, and when it ends
+    training first the report's ``stopped_by`` is ``time_cap`` (the quality gates then fail the job).
 
     ``region``: optional ``(box_min, box_max)`` (base, m) of the field's box; by default a box
     of ``half_extent_xy`` around the point the cameras look at, from the table plane up to
@@ -371,7 +384,7 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
 
     model = FieldModel(box_min, box_max, cfg.voxel_schedule[0], cfg.colour_voxel_ratio, cfg.colour_features,
                        cfg.table_texel, cfg.density_scale, cfg.step_ratio, device=dev)
-    poses = PoseCorrections(nominal, device=dev)
+    poses = PoseCorrections(nominal, device=dev, pivot=(box_min + box_max) / 2 if cfg.pose_pivot else None)
     local_frac = cfg.local_budget_fraction if cfg.local_fields else 0.0
     global_budget = cfg.budget_s * (1.0 - local_frac)
     tr = _Trainer(model, rays, poses, cfg, tuple(cfg.voxel_schedule), tuple(cfg.schedule_at), cfg.refine_poses,
@@ -411,7 +424,7 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
     snapshot_has_pose_steps = False
     last_eval = time.perf_counter()
     loss_ema = None
-    stopped_by = "budget"
+    stopped_by = "max_steps"
     psnr = state["best_psnr"]
     t_loop0 = time.perf_counter()
     steps0 = tr.step
@@ -419,7 +432,9 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
     while True:
         frac = max(tr.step / cfg.max_steps, elapsed() / global_budget) if global_budget > 0 else 1.0
         if frac >= 1.0:
-            stopped_by = "budget" if tr.step < cfg.max_steps else "max_steps"
+            # the step budget is the normal end (the same field on a fast or a busy machine); the
+            # wall-clock cap ending it first is a starved field, and the report says so
+            stopped_by = "time_cap" if tr.step < cfg.max_steps else "max_steps"
             break
         if should_stop is not None and should_stop():
             stopped_by = "stopped"
@@ -527,6 +542,7 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
                     break
                 lm, rep = train_local_field(dataset, lo, hi, cfg, poses=refined, init_from=model,
                                             budget_s=max(1.0, min(per, cfg.budget_s - elapsed())),
+                                            max_steps=cfg.local_steps,
                                             frames=train_frames, images=images, progress=progress,
                                             phase=f"local {bi + 1}/{len(boxes)}", t0=elapsed(),
                                             should_stop=should_stop)
@@ -693,6 +709,8 @@ def train_local_field(dataset: Dataset, box_min, box_max, config: FieldConfig, p
     el = time.perf_counter() - t_start
     model.update_occupancy(cfg.occupancy_threshold, dilate=False)
     rep = {"box_min": lo.tolist(), "box_max": hi.tolist(), "voxel_m": model.voxel, "rays": len(rays),
+           "stopped_by": "max_steps" if tr.step >= steps else ("stopped" if should_stop is not None and should_stop()
+                                                               else "time_cap"),
            "rays_in_box": all_rays,
            "steps": tr.step, "seconds": round(el, 2), "train_psnr": _psnr(float(np.mean(tr.losses[-50:])))
            if tr.losses else None, "rays_per_s": round(tr.step * min(cfg.batch_rays, len(rays)) / max(el, 1e-9), 1),
