@@ -124,6 +124,9 @@ def main(argv: list[str] | None = None) -> int:
     for kv in a.set:
         k, v = kv.split("=", 1)
         cur = getattr(cfg, k)
+        if isinstance(cur, tuple):
+            over[k] = tuple(float(x) for x in v.split(",") if x)
+            continue
         over[k] = type(cur)(float(v)) if isinstance(cur, (int, float)) and not isinstance(cur, bool) else \
             (v.lower() in ("1", "true", "yes") if isinstance(cur, bool) else v)
     cfg = replace(cfg, max_steps=a.steps, budget_s=1e6, local_fields=False, **over)

@@ -7,6 +7,7 @@ ends at its next safe point and the run folder stays resumable (``fitngp run --r
 
 from __future__ import annotations
 
+import signal
 import threading
 import time
 from pathlib import Path
@@ -17,7 +18,7 @@ from fitngp.cell.machine import Fault, Stage, State, Transition
 from fitngp.cell.progress import LogLine, Progress
 from fitngp.cell.report import truth_summary
 
-EXIT_DONE, EXIT_FAILED, EXIT_INTERRUPTED = 0, 1, 130
+EXIT_DONE, EXIT_FAILED, EXIT_INTERRUPTED, EXIT_TERMINATED = 0, 1, 130, 143
 
 
 class _Display:
@@ -98,34 +99,51 @@ def _fmt_metric(k: str, v: float) -> str:
     return f"{k} {v}"
 
 
-def _in_worker(fn: Any, *args: Any) -> tuple[threading.Thread, dict]:
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (a service manager, ``kill``): handled like Ctrl-C, exit code 143."""
+
+
+def _in_worker(fn: Any, *args: Any) -> tuple[threading.Thread, dict, threading.Event]:
     box: dict[str, Any] = {}
+    done = threading.Event()
 
     def target() -> None:
         try:
             box["result"] = fn(*args)
         except BaseException as e:  # handed to the main thread
             box["error"] = e
+        finally:
+            done.set()
 
     t = threading.Thread(target=target, name="fitngp-cell", daemon=True)
     t.start()
-    return t, box
+    return t, box, done
 
 
-def _wait(cell: Cell, t: threading.Thread, console: Any) -> bool:
-    """Join the worker; Ctrl-C stops the arm. Returns True if the operator interrupted."""
-    interrupted = False
-    while t.is_alive():
+def _wait(cell: Cell, done: threading.Event, console: Any) -> str | None:
+    """Wait for the worker; Ctrl-C or SIGTERM stops the arm, and the wait goes on until the stage
+    has reached its safe point. Returns None, ``"interrupt"`` or ``"terminate"``.
+
+    The worker's own ``done`` event is what ends the wait, never ``Thread.is_alive()``: on
+    CPython 3.11 a ``join(timeout)`` that Ctrl-C interrupts can mark the still-running thread as
+    stopped, and the devices would then be closed under a running stage."""
+    why: str | None = None
+    while not done.is_set():
         try:
-            t.join(0.2)
-        except KeyboardInterrupt:
-            if not interrupted:
-                console.print("[bold yellow]Ctrl-C: stopping the arm; the run folder stays resumable[/]")
+            done.wait(0.2)
+        except KeyboardInterrupt as e:
+            if why is None:
+                why = "terminate" if isinstance(e, Terminated) else "interrupt"
+                what = "SIGTERM" if why == "terminate" else "Ctrl-C"
+                console.print(f"[bold yellow]{what}: stopping the arm; the run folder stays resumable[/]")
                 cell.stop()
-                interrupted = True
             else:
                 console.print("[yellow]still stopping: waiting for the stage to reach a safe point[/]")
-    return interrupted
+    return why
+
+
+def _on_sigterm(signum: int, frame: Any) -> None:
+    raise Terminated()
 
 
 def run_headless(cell: Cell, resume_dir: Path | None = None, stage: Stage = Stage.SCAN, console: Any = None) -> int:
@@ -140,27 +158,32 @@ def run_headless(cell: Cell, resume_dir: Path | None = None, stage: Stage = Stag
     display = _Display(console)
     con = display.console
     unsub = cell.channel.subscribe(display)
-    interrupted = False
+    why: str | None = None
+    old_term = None
+    if threading.current_thread() is threading.main_thread():
+        old_term = signal.signal(signal.SIGTERM, _on_sigterm)
     try:
         with display:
-            t, box = _in_worker(cell.connect)
-            interrupted = _wait(cell, t, con)
+            _t, box, done = _in_worker(cell.connect)
+            why = _wait(cell, done, con)
             if "error" in box:
                 raise box["error"]
             if cell.state is not State.READY:
-                return _finish(cell, con, interrupted)
-            t, box = _in_worker(cell.run_job, stage, resume_dir)
-            interrupted = _wait(cell, t, con) or interrupted
+                return _finish(cell, con, why)
+            _t, box, done = _in_worker(cell.run_job, stage, resume_dir)
+            why = _wait(cell, done, con) or why
             if "error" in box:
                 raise box["error"]
-        return _finish(cell, con, interrupted)
+        return _finish(cell, con, why)
     finally:
+        if old_term is not None:
+            signal.signal(signal.SIGTERM, old_term)
         unsub()
         chan_log.removeHandler(null)
         cell.close()
 
 
-def _finish(cell: Cell, con: Any, interrupted: bool) -> int:
+def _finish(cell: Cell, con: Any, why: str | None) -> int:
     state = cell.state
     where = f" (run folder {cell.run_dir})" if cell.run_dir else ""
     if state is State.DONE:
@@ -180,7 +203,9 @@ def _finish(cell: Cell, con: Any, interrupted: bool) -> int:
     con.print(f"the job ended {state.value}{where}")
     if resume:
         con.print(resume)
-    return EXIT_INTERRUPTED if interrupted or state is State.STOPPED else EXIT_FAILED
+    if why == "terminate":
+        return EXIT_TERMINATED
+    return EXIT_INTERRUPTED if why or state is State.STOPPED else EXIT_FAILED
 
 
 def print_results(objects: list[dict], con: Any) -> None:

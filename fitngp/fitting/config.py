@@ -65,6 +65,13 @@ class FieldConfig:
     max_pose_rotation_deg: float = option(2.0, "clamp of each frame's rotation correction, deg", gt=0)
     per_frame_lr_scale: float = option(0.0, "per-frame corrections' learning rate / the shared one's (0: shared only)",
                                        ge=0)
+    pose_align_at: tuple[float, ...] = option(
+        (), "fractions of the global budget at which a pose alignment round runs (the field held still, every "
+            "frame fitted on its own textured rays)")
+    pose_align_iterations: int = option(30, "Adam iterations of a pose alignment round", ge=1)
+    pose_align_rays: int = option(96, "rays per frame per iteration of a pose alignment round", ge=8)
+    pose_align_lr_translation: float = option(2e-4, "starting learning rate of a round's translations, m", gt=0)
+    pose_align_lr_rotation: float = option(1e-3, "starting learning rate of a round's rotations, rad", gt=0)
     pose_accumulate: int = option(1, "training steps whose pose gradients add up before one pose update", ge=1)
     pose_pivot: bool = option(False, "per-frame rotations turn the camera about the point it looks at (the field "
                                      "box's centre depth), not about its centre: decouples them from translation")

@@ -53,6 +53,9 @@ class RayTable:
     dirs_cam: torch.Tensor
     rgb: torch.Tensor
     pixel: torch.Tensor
+    texture: torch.Tensor | None = None
+    """(R,) float32 image gradient magnitude at each ray's pixel (grey levels per pixel): where a
+    camera pose can be read from the image (edges, print), for the pose alignment rounds."""
 
     def __len__(self) -> int:
         return int(self.frame.shape[0])
@@ -67,7 +70,7 @@ def box_rays(dataset: Dataset, frames: list[int], poses: np.ndarray, box_min: np
     """All pixels of ``frames`` (at 1/``factor`` resolution) whose ray under ``poses[i]``
     enters the box and reaches the table plane (``box_min[2]``) inside its footprint shrunk by
     ``margin`` — so every ray ends inside the box and no background model is needed."""
-    fr_l, dirs_l, rgb_l, pix_l = [], [], [], []
+    fr_l, dirs_l, rgb_l, pix_l, tex_l = [], [], [], [], []
     cache: dict[Intrinsics, np.ndarray] = {}
     lo = np.asarray(box_min, float)
     hi = np.asarray(box_max, float)
@@ -106,13 +109,25 @@ def box_rays(dataset: Dataset, frames: list[int], poses: np.ndarray, box_min: np
         dirs_l.append(dc[idx])
         rgb_l.append(img.reshape(-1, 3)[idx])
         pix_l.append(idx)
+        tex_l.append(texture_magnitude(img).reshape(-1)[idx])
     if not fr_l:
         raise DatasetError(f"{dataset.root}: no pixel of the training views sees the table inside the field's box "
                            f"{np.round(lo, 3).tolist()} – {np.round(hi, 3).tolist()}; check the box or the poses")
     return RayTable(torch.from_numpy(np.concatenate(fr_l)).to(device),
                     torch.from_numpy(np.concatenate(dirs_l)).to(device),
                     torch.from_numpy(np.concatenate(rgb_l)).to(device),
-                    torch.from_numpy(np.concatenate(pix_l)).to(device))
+                    torch.from_numpy(np.concatenate(pix_l)).to(device),
+                    torch.from_numpy(np.concatenate(tex_l)).to(device))
+
+
+def texture_magnitude(img: np.ndarray) -> np.ndarray:
+    """(H, W) float32 gradient magnitude of the grey image (Sobel, grey levels per pixel)."""
+    import cv2
+
+    g = cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_RGB2GRAY).astype(np.float32)
+    gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3) / 8.0
+    gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3) / 8.0
+    return np.sqrt(gx * gx + gy * gy)
 
 
 def scan_centre(poses: np.ndarray, table_z: float) -> np.ndarray:

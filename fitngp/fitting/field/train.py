@@ -203,6 +203,64 @@ class _Trainer:
         return v
 
 
+def align_poses(tr: _Trainer, iterations: int, rays_per_frame: int, lr_translation: float,
+                lr_rotation: float) -> dict[str, float]:
+    """One pose alignment round: the field held still, every frame's correction (and the shared
+    one) is fitted to ``rays_per_frame`` of its own rays per iteration, drawn where the image has
+    texture (a pose is read from edges and print, not from flat paint), with Adam at a learning
+    rate that decays to a tenth. In joint training a frame owns ~batch / frames rays of a step,
+    too few for a clean gradient of its six numbers; here each frame gets its own batch.
+
+    Keeps the result only if it lowered the photometric error on a fixed check set of rays; returns
+    the error before and after and whether it was kept."""
+    m, rays, poses, c = tr.model, tr.rays, tr.poses, tr.cfg
+    frames = torch.unique(rays.frame)
+    counts = torch.bincount(rays.frame, minlength=int(poses.nominal.shape[0])).float()
+    w = (rays.texture if rays.texture is not None else torch.ones(len(rays), device=m.device)).float() + 1.0
+    per_frame = torch.zeros_like(counts).index_add_(0, rays.frame, w)
+    w = w / per_frame[rays.frame]  # every frame draws the same share, its textured rays first
+    n = int(len(frames)) * rays_per_frame
+    params = [poses.rho, poses.phi, poses.rho_shared, poses.phi_shared]
+    opt = _adam([{"params": [poses.rho, poses.rho_shared], "lr": lr_translation},
+                 {"params": [poses.phi, poses.phi_shared], "lr": lr_rotation}])
+    grids = [p for p in m.parameters() if p.requires_grad]
+    for p in grids:
+        p.requires_grad_(False)  # only the poses learn: no gradient work for the grids
+
+    def loss_on(idx: torch.Tensor) -> torch.Tensor:
+        R, t = poses.rotation_translation()
+        fr = rays.frame[idx]
+        d = (R[fr] @ rays.dirs_cam[idx][:, :, None])[:, :, 0]
+        out = m.render(RayBundle(t[fr], d), colour=True)
+        return ((out["rgb"] - rays.rgb[idx].float() / 255.0) ** 2).mean()
+
+    check = torch.multinomial(w, min(n, 1 << 15), replacement=True, generator=tr.gen)
+    before_state = _get_poses(poses)
+    try:
+        with torch.no_grad():
+            before = float(loss_on(check))
+        for k in range(iterations):
+            scale = 0.1 ** (k / max(iterations - 1, 1))
+            opt.param_groups[0]["lr"] = lr_translation * scale
+            opt.param_groups[1]["lr"] = lr_rotation * scale
+            idx = torch.multinomial(w, n, replacement=True, generator=tr.gen)
+            opt.zero_grad(set_to_none=True)
+            loss_on(idx).backward()
+            opt.step()
+            poses.clamp_(c.max_pose_translation, c.max_pose_rotation_deg * DEG)
+        with torch.no_grad():
+            after = float(loss_on(check))
+    finally:
+        for p in grids:
+            p.requires_grad_(True)
+        for p in params:
+            p.grad = None
+    kept = after < before
+    if not kept:
+        _set_poses(poses, before_state)
+    return {"loss_before": before, "loss_after": after, "kept": kept}
+
+
 def _get_poses(p: PoseCorrections) -> dict[str, torch.Tensor]:
     return {k: getattr(p, k).detach().cpu().clone() for k in ("rho", "phi", "rho_shared", "phi_shared")}
 
@@ -428,6 +486,7 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
     psnr = state["best_psnr"]
     t_loop0 = time.perf_counter()
     steps0 = tr.step
+    align_next = sum(1 for a in cfg.pose_align_at if tr.step / cfg.max_steps > a)  # a resumed run skips done rounds
     samples_total = 0.0
     while True:
         frac = max(tr.step / cfg.max_steps, elapsed() / global_budget) if global_budget > 0 else 1.0
@@ -447,6 +506,12 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
                             "poses": snapshot["poses"] if snapshot_has_pose_steps else _get_poses(poses)}
             state["best_psnr"] = None
             state["events"].append({"step": tr.step, "event": "voxel", "voxel_m": model.voxel})
+        if tr.refine and align_next < len(cfg.pose_align_at) and frac >= cfg.pose_align_at[align_next]:
+            res = align_poses(tr, cfg.pose_align_iterations, cfg.pose_align_rays, cfg.pose_align_lr_translation,
+                              cfg.pose_align_lr_rotation)
+            align_next += 1
+            state["events"].append({"step": tr.step, "event": "pose_align", **res})
+            snapshot_has_pose_steps = snapshot_has_pose_steps or res["kept"]
         pose_was_on = tr.pose_only(frac) or (tr.refine and cfg.pose_start <= frac < cfg.pose_stop
                                              and tr.step >= cfg.warmup_steps)
         loss = tr.train_step(frac)
@@ -747,7 +812,8 @@ def _focus_rays(rays: RayTable, model: FieldModel, poses: np.ndarray, other_frac
     keep = (hits | other).nonzero().flatten()
     if keep.numel() < 1024:
         return rays
-    return RayTable(rays.frame[keep], rays.dirs_cam[keep], rays.rgb[keep], rays.pixel[keep])
+    return RayTable(rays.frame[keep], rays.dirs_cam[keep], rays.rgb[keep], rays.pixel[keep],
+                    None if rays.texture is None else rays.texture[keep])
 
 
 def _local_cfg(cfg: FieldConfig) -> FieldConfig:
