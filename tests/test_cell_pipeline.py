@@ -490,7 +490,15 @@ def test_abort_mid_move_stops_the_arm_and_ends_the_job(make_cell):
     cell = make_cell()
     cell.arm.block_view = 3
     cell.connect()
-    threading.Timer(0.2, cell.abort).start()
+
+    def abort_once_blocked() -> None:  # mid-move at view 3, however slow the machine is
+        t0 = time.monotonic()
+        while cell.arm.block_view is not None and time.monotonic() - t0 < 30:
+            time.sleep(0.005)
+        time.sleep(0.05)
+        cell.abort()
+
+    threading.Thread(target=abort_once_blocked).start()
     assert cell.run_job() is State.READY
     assert "arm.stop" in cell.events
     assert [v for v, _ in frames_of(cell.run_dir)] == [0, 1, 2]
