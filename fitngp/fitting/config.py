@@ -72,6 +72,9 @@ class FieldConfig:
     pose_align_rays: int = option(96, "rays per frame per iteration of a pose alignment round", ge=8)
     pose_align_lr_translation: float = option(2e-4, "starting learning rate of a round's translations, m", gt=0)
     pose_align_lr_rotation: float = option(1e-3, "starting learning rate of a round's rotations, rad", gt=0)
+    holdout_align_iterations: int = option(
+        20, "with per-frame refinement, Adam iterations that align each held-out view's pose before its PSNR is "
+            "measured (its own error is random: neighbours cannot predict it)", ge=0)
     pose_accumulate: int = option(1, "training steps whose pose gradients add up before one pose update", ge=1)
     pose_pivot: bool = option(False, "per-frame rotations turn the camera about the point it looks at (the field "
                                      "box's centre depth), not about its centre: decouples them from translation")

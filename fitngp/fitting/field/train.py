@@ -18,7 +18,15 @@ import torch
 
 from fitngp.dataset import Dataset, DatasetError, cam_to_gl
 from fitngp.fitting.config import FieldConfig
-from fitngp.fitting.field.data import RayTable, box_rays, camera_dirs, downscale_image, intrinsics_at, scan_centre
+from fitngp.fitting.field.data import (
+    RayTable,
+    box_rays,
+    camera_dirs,
+    downscale_image,
+    intrinsics_at,
+    scan_centre,
+    texture_magnitude,
+)
 from fitngp.fitting.field.field import Field, read_checkpoint, resolve_device
 from fitngp.fitting.field.model import FieldModel, RayBundle
 from fitngp.fitting.field.poses import DEG, PoseCorrections, predict_corrections
@@ -203,58 +211,75 @@ class _Trainer:
         return v
 
 
-def align_poses(tr: _Trainer, iterations: int, rays_per_frame: int, lr_translation: float,
-                lr_rotation: float) -> dict[str, float]:
-    """One pose alignment round: the field held still, every frame's correction (and the shared
-    one) is fitted to ``rays_per_frame`` of its own rays per iteration, drawn where the image has
-    texture (a pose is read from edges and print, not from flat paint), with Adam at a learning
-    rate that decays to a tenth. In joint training a frame owns ~batch / frames rays of a step,
-    too few for a clean gradient of its six numbers; here each frame gets its own batch.
-
-    Keeps the result only if it lowered the photometric error on a fixed check set of rays; returns
-    the error before and after and whether it was kept."""
-    m, rays, poses, c = tr.model, tr.rays, tr.poses, tr.cfg
-    frames = torch.unique(rays.frame)
-    counts = torch.bincount(rays.frame, minlength=int(poses.nominal.shape[0])).float()
-    w = (rays.texture if rays.texture is not None else torch.ones(len(rays), device=m.device)).float() + 1.0
-    per_frame = torch.zeros_like(counts).index_add_(0, rays.frame, w)
-    w = w / per_frame[rays.frame]  # every frame draws the same share, its textured rays first
-    n = int(len(frames)) * rays_per_frame
-    params = [poses.rho, poses.phi, poses.rho_shared, poses.phi_shared]
-    opt = _adam([{"params": [poses.rho, poses.rho_shared], "lr": lr_translation},
-                 {"params": [poses.phi, poses.phi_shared], "lr": lr_rotation}])
+def fit_frame_poses(model: FieldModel, poses: PoseCorrections, frame: torch.Tensor, dirs_cam: torch.Tensor,
+                    rgb: torch.Tensor, weight: torch.Tensor, iterations: int, n_rays: int, lr_translation: float,
+                    lr_rotation: float, generator: torch.Generator, shared: bool = True,
+                    limits: tuple[float, float] | None = None) -> tuple[float, float]:
+    """Fit the per-frame corrections of ``poses`` (and, with ``shared``, the shared one) to the
+    rays ``frame`` / ``dirs_cam`` / ``rgb`` (float in [0, 1]) with the field held still: each
+    iteration draws ``n_rays`` rays with probability ``weight`` (Adam, learning rates decaying to
+    a tenth). Returns the photometric error of a fixed check set of rays before and after."""
+    m = model
+    params = [poses.rho, poses.phi] + ([poses.rho_shared, poses.phi_shared] if shared else [])
+    opt = _adam([{"params": params[0::2], "lr": lr_translation}, {"params": params[1::2], "lr": lr_rotation}])
     grids = [p for p in m.parameters() if p.requires_grad]
     for p in grids:
         p.requires_grad_(False)  # only the poses learn: no gradient work for the grids
 
     def loss_on(idx: torch.Tensor) -> torch.Tensor:
         R, t = poses.rotation_translation()
-        fr = rays.frame[idx]
-        d = (R[fr] @ rays.dirs_cam[idx][:, :, None])[:, :, 0]
+        fr = frame[idx]
+        d = (R[fr] @ dirs_cam[idx][:, :, None])[:, :, 0]
         out = m.render(RayBundle(t[fr], d), colour=True)
-        return ((out["rgb"] - rays.rgb[idx].float() / 255.0) ** 2).mean()
+        return ((out["rgb"] - rgb[idx]) ** 2).mean()
 
-    check = torch.multinomial(w, min(n, 1 << 15), replacement=True, generator=tr.gen)
-    before_state = _get_poses(poses)
+    check = torch.multinomial(weight, min(n_rays, 1 << 15), replacement=True, generator=generator)
     try:
-        with torch.no_grad():
-            before = float(loss_on(check))
-        for k in range(iterations):
-            scale = 0.1 ** (k / max(iterations - 1, 1))
-            opt.param_groups[0]["lr"] = lr_translation * scale
-            opt.param_groups[1]["lr"] = lr_rotation * scale
-            idx = torch.multinomial(w, n, replacement=True, generator=tr.gen)
-            opt.zero_grad(set_to_none=True)
-            loss_on(idx).backward()
-            opt.step()
-            poses.clamp_(c.max_pose_translation, c.max_pose_rotation_deg * DEG)
-        with torch.no_grad():
-            after = float(loss_on(check))
+        with torch.enable_grad():
+            with torch.no_grad():
+                before = float(loss_on(check))
+            for k in range(iterations):
+                scale = 0.1 ** (k / max(iterations - 1, 1))
+                opt.param_groups[0]["lr"] = lr_translation * scale
+                opt.param_groups[1]["lr"] = lr_rotation * scale
+                idx = torch.multinomial(weight, n_rays, replacement=True, generator=generator)
+                opt.zero_grad(set_to_none=True)
+                loss_on(idx).backward()
+                opt.step()
+                if limits is not None:
+                    poses.clamp_(*limits)
+            with torch.no_grad():
+                after = float(loss_on(check))
     finally:
         for p in grids:
             p.requires_grad_(True)
         for p in params:
             p.grad = None
+    return before, after
+
+
+def frame_weights(frame: torch.Tensor, texture: torch.Tensor | None, n_frames: int) -> torch.Tensor:
+    """Sampling weights of rays: every frame draws the same share, its textured rays first (a
+    pose is read from edges and print, not from flat paint)."""
+    w = (texture if texture is not None else torch.ones(frame.shape[0], device=frame.device)).float() + 1.0
+    per_frame = torch.zeros(n_frames, device=frame.device).index_add_(0, frame, w)
+    return w / per_frame[frame]
+
+
+def align_poses(tr: _Trainer, iterations: int, rays_per_frame: int, lr_translation: float,
+                lr_rotation: float) -> dict[str, float]:
+    """One pose alignment round: the field held still, every frame's correction (and the shared
+    one) is fitted to ``rays_per_frame`` of its own rays per iteration (:func:`fit_frame_poses`).
+    In joint training a frame owns ~batch / frames rays of a step, too few for a clean gradient
+    of its six numbers; here each frame gets its own batch. Keeps the result only if it lowered
+    the photometric error; returns the error before and after and whether it was kept."""
+    rays, poses, c = tr.rays, tr.poses, tr.cfg
+    w = frame_weights(rays.frame, rays.texture, int(poses.nominal.shape[0]))
+    n = int(torch.unique(rays.frame).numel()) * rays_per_frame
+    before_state = _get_poses(poses)
+    before, after = fit_frame_poses(tr.model, poses, rays.frame, rays.dirs_cam, rays.rgb.float() / 255.0, w,
+                                    iterations, n, lr_translation, lr_rotation, tr.gen,
+                                    limits=(c.max_pose_translation, c.max_pose_rotation_deg * DEG))
     kept = after < before
     if not kept:
         _set_poses(poses, before_state)
@@ -334,7 +359,8 @@ class _HoldOut:
 
     def __init__(self, dataset: Dataset, frames: list[int], factor: int, device: torch.device, seed: int = 0):
         self.frames = frames
-        fr_l, d_l, c_l = [], [], []
+        self.align = (0, 64, 2e-4, 1e-3)  # iterations, rays per frame, learning rates (set by train_field)
+        fr_l, d_l, c_l, t_l = [], [], [], []
         for k, i in enumerate(frames):
             f = dataset.frames[i]
             K = intrinsics_at(f.intrinsics, factor)
@@ -346,10 +372,13 @@ class _HoldOut:
             fr_l.append(torch.full((d.shape[0],), k, dtype=torch.long))
             d_l.append(d)
             c_l.append(torch.from_numpy(img[:K.height, :K.width].reshape(-1, 3).copy()).float() / 255)
+            t_l.append(torch.from_numpy(texture_magnitude(img[:K.height, :K.width]).reshape(-1)))
+        self.own: dict[str, torch.Tensor] | None = None  # the held-out frames' own corrections, warm-started
         if frames:
             self.frame = torch.cat(fr_l).to(device)
             self.dirs = torch.cat(d_l).to(device)
             self.rgb = torch.cat(c_l).to(device)
+            self.weight = frame_weights(self.frame, torch.cat(t_l).to(device), len(frames))
             g = torch.Generator().manual_seed(seed)
             self.subset = torch.randperm(self.frame.shape[0], generator=g)[:16384].to(device)
 
@@ -366,6 +395,18 @@ class _HoldOut:
         tmp.phi.data.copy_(torch.from_numpy(phi).float())
         tmp.rho_shared.data.copy_(poses.rho_shared)
         tmp.phi_shared.data.copy_(poses.phi_shared)
+        iters, per_frame, lr_t, lr_r = self.align
+        if iters > 0:
+            # test-time alignment: a held-out frame's own error is random, so a correction
+            # predicted from its neighbours cannot find it; without this the held-out PSNR falls
+            # as the trained frames' poses improve, and the guardrail takes that for divergence
+            if self.own is not None:
+                tmp.rho.data.copy_(self.own["rho"])
+                tmp.phi.data.copy_(self.own["phi"])
+            g = torch.Generator(device=model.device).manual_seed(len(self.frames))
+            fit_frame_poses(model, tmp, self.frame, self.dirs, self.rgb, self.weight, iters,
+                            per_frame * len(self.frames), lr_t, lr_r, g, shared=False)
+            self.own = {"rho": tmp.rho.detach().clone(), "phi": tmp.phi.detach().clone()}
         R, t = tmp.rotation_translation()
         sel = torch.arange(self.frame.shape[0], device=model.device) if full else self.subset
         se, n = 0.0, 0
@@ -437,6 +478,8 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
     images: dict = {}
     rays = box_rays(dataset, train_frames, nominal, box_min, box_max, cfg.downscale, dev, images=images)
     hold = _HoldOut(dataset, hold_frames, cfg.eval_downscale, dev)
+    if cfg.refine_poses and cfg.per_frame_lr_scale > 0 or cfg.pose_align_at:
+        hold.align = (cfg.holdout_align_iterations, 64, cfg.pose_align_lr_translation, cfg.pose_align_lr_rotation)
     truth = _load_truth(dataset.root)
     truth_cams = _truth_cameras(dataset, truth)
 
