@@ -27,8 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from fitngp.drivers.base import Intrinsics
-from fitngp.geometry import CV_TO_GL
+from fitngp.camera import Intrinsics, cam_to_gl, gl_to_cam
 from fitngp.io import atomic_write_json, read_image, write_image
 
 
@@ -94,16 +93,6 @@ def _intrinsics_from(d: dict, base: dict, where: str) -> Intrinsics:
                           tuple(float(merged.get(k, 0.0)) for k in ("k1", "k2", "p1", "p2", "k3")))
     except (TypeError, ValueError) as e:
         raise DatasetError(f"{where}: intrinsics must be numbers ({e})") from None
-
-
-def cam_to_gl(base_T_cam: np.ndarray) -> np.ndarray:
-    """OpenCV-axes camera pose → nerfstudio ``transform_matrix``."""
-    return base_T_cam @ CV_TO_GL
-
-
-def gl_to_cam(transform_matrix: np.ndarray) -> np.ndarray:
-    """nerfstudio ``transform_matrix`` → OpenCV-axes ``base_T_cam``."""
-    return transform_matrix @ CV_TO_GL
 
 
 def load_dataset(root: str | Path) -> Dataset:

@@ -5,9 +5,6 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-# OpenCV camera (x right, y down, z forward) → OpenGL camera (x right, y up, z backward)
-CV_TO_GL = np.diag([1.0, -1.0, -1.0, 1.0])
-
 
 def make_T(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     """4×4 from a 3×3 rotation and a translation."""

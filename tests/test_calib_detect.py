@@ -8,7 +8,7 @@ import pytest
 from fitngp.calibration.board import board_pose_on_table, render_board_view
 from fitngp.calibration.config import BoardConfig
 from fitngp.calibration.detect import analyse_view, detect_board, solve_view_pose
-from fitngp.drivers.base import Intrinsics
+from fitngp.camera import Intrinsics
 from fitngp.errors import InputError
 from fitngp.geometry import invert, look_at, pose_error
 

@@ -14,7 +14,7 @@ from fitngp.calibration.handeye import calibrate_hand_eye
 from fitngp.calibration.intrinsics import calibrate_intrinsics, factory_intrinsics, intrinsics_error
 from fitngp.calibration.planning import plan_calibration_poses
 from fitngp.calibration.validate import camera_pose_errors, format_report
-from fitngp.drivers.base import Intrinsics
+from fitngp.camera import Intrinsics
 from fitngp.geometry import invert, make_T, pose_error
 
 CFG = BoardConfig()

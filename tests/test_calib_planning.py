@@ -16,7 +16,7 @@ from fitngp.calibration.planning import (
     reject_near_duplicates,
     sees_board,
 )
-from fitngp.drivers.base import Intrinsics
+from fitngp.camera import Intrinsics
 from fitngp.geometry import invert, make_T, rotation_angle_deg
 
 INTR = Intrinsics(554.26, 554.26, 319.5, 239.5, 640, 480)

@@ -9,7 +9,7 @@ import yaml
 from scipy.spatial.transform import Rotation
 
 from fitngp.calibration.store import load_hand_eye, load_intrinsics, save_hand_eye, save_intrinsics
-from fitngp.drivers.base import Intrinsics
+from fitngp.camera import Intrinsics
 from fitngp.errors import InputError
 from fitngp.geometry import make_T
 

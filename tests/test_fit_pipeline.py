@@ -11,8 +11,8 @@ import torch
 import trimesh
 from scipy.spatial.transform import Rotation
 
+from fitngp.camera import Intrinsics
 from fitngp.dataset import DatasetWriter
-from fitngp.drivers.base import Intrinsics
 from fitngp.fitting.catalogue import load_catalogue
 from fitngp.fitting.config import FitConfig
 from fitngp.fitting.ideal import IdealDensity

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from fitngp.drivers.base import Intrinsics
+from fitngp.camera import Intrinsics
 from fitngp.geometry import look_at
 from fitngp.sim.config import RenderConfig
 from fitngp.sim.parts import part_mesh

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from fitngp.calibration.config import BoardConfig
-from fitngp.drivers.base import Intrinsics
+from fitngp.camera import Intrinsics
 from fitngp.errors import InputError
 from fitngp.geometry import make_T
 

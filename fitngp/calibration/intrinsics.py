@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from fitngp.calibration.detect import CalibrationError, ViewResult, solve_view_pose
-from fitngp.drivers.base import Intrinsics
+from fitngp.camera import Intrinsics
 from fitngp.geometry import make_T
 
 

@@ -21,7 +21,7 @@ from scipy.spatial.transform import Rotation
 from fitngp.calibration.board import board_size_m
 from fitngp.calibration.config import BoardConfig
 from fitngp.calibration.detect import CalibrationError
-from fitngp.drivers.base import Intrinsics
+from fitngp.camera import Intrinsics
 from fitngp.geometry import invert, look_at, make_T, rotation_angle_deg
 
 

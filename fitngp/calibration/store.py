@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from fitngp.drivers.base import Intrinsics
+from fitngp.camera import Intrinsics
 from fitngp.errors import InputError
 from fitngp.geometry import make_T, to_xyz_quat
 from fitngp.io import atomic_write_text

@@ -27,7 +27,7 @@ from fitngp.calibration.handeye import HandEyeResult, calibrate_hand_eye, refine
 from fitngp.calibration.intrinsics import IntrinsicsResult, calibrate_intrinsics, factory_intrinsics, intrinsics_error
 from fitngp.calibration.planning import PlannedPose, plan_calibration_poses
 from fitngp.calibration.validate import PoseErrorStats, camera_pose_errors, format_report
-from fitngp.drivers.base import Intrinsics
+from fitngp.camera import Intrinsics
 from fitngp.errors import InputError, JobFailed
 from fitngp.geometry import pose_error
 

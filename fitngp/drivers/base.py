@@ -16,6 +16,8 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from fitngp.camera import Intrinsics
+
 # ---------------------------------------------------------------------------------------------
 # faults
 
@@ -146,29 +148,6 @@ class MotionLimits:
     velocity: np.ndarray
     acceleration: np.ndarray
     jerk: np.ndarray
-
-
-@dataclass(frozen=True)
-class Intrinsics:
-    """A pinhole camera with OpenCV distortion ``[k1, k2, p1, p2, k3]`` at ``width``×``height``."""
-
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-    width: int
-    height: int
-    dist: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)
-
-    @property
-    def K(self) -> np.ndarray:
-        return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1]], dtype=float)
-
-    def scaled(self, width: int, height: int) -> Intrinsics:
-        """The same camera resized to ``width``×``height`` (pixel-centre convention)."""
-        sx, sy = width / self.width, height / self.height
-        return Intrinsics(self.fx * sx, self.fy * sy, (self.cx + 0.5) * sx - 0.5, (self.cy + 0.5) * sy - 0.5,
-                          width, height, self.dist)
 
 
 @dataclass(frozen=True)

@@ -35,7 +35,8 @@ from typing import Any
 
 import numpy as np
 
-from fitngp.drivers.base import CameraDisconnected, CameraFault, CameraTimeout, Frame, Intrinsics
+from fitngp.camera import Intrinsics
+from fitngp.drivers.base import CameraDisconnected, CameraFault, CameraTimeout, Frame
 from fitngp.drivers.config import CameraConfig
 
 log = logging.getLogger(__name__)

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fitngp.drivers.base import Intrinsics
+from fitngp.camera import Intrinsics
 from fitngp.geometry import invert
 
 MAGENTA = (255, 0, 255)

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from scipy import ndimage
 
-from fitngp.drivers.base import Intrinsics
+from fitngp.camera import Intrinsics
 from fitngp.fitting.bake import bake_density
 from fitngp.fitting.density import DensityField
 from fitngp.fitting.fitness import occupancy

@@ -9,7 +9,8 @@ from typing import Any
 
 import numpy as np
 
-from fitngp.drivers.base import CameraDisconnected, CameraTimeout, Frame, Intrinsics
+from fitngp.camera import Intrinsics
+from fitngp.drivers.base import CameraDisconnected, CameraTimeout, Frame
 
 
 class SimCamera:

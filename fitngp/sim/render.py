@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fitngp.drivers.base import Intrinsics
+from fitngp.camera import Intrinsics
 from fitngp.sim.config import RenderConfig
 from fitngp.sim.scene import Scene
 from fitngp.sim.textures import MipTexture, paper_albedo

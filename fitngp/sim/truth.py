@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from fitngp.drivers.base import Intrinsics
+from fitngp.camera import Intrinsics
 from fitngp.geometry import look_at
 from fitngp.io import atomic_write_bytes, atomic_write_json
 from fitngp.sim.config import RenderConfig

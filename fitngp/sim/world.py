@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from fitngp.drivers.base import Intrinsics
+from fitngp.camera import Intrinsics
 from fitngp.drivers.config import ArmConfig, CameraConfig
 from fitngp.drivers.kinematics import Kinematics
 from fitngp.geometry import from_xyz_quat, make_T

@@ -14,7 +14,8 @@ import time
 import numpy as np
 import pytest
 
-from fitngp.drivers.base import Camera, CameraDisconnected, Intrinsics
+from fitngp.camera import Intrinsics
+from fitngp.drivers.base import Camera, CameraDisconnected
 from fitngp.drivers.config import CameraConfig
 
 OAK = os.environ.get("FITNGP_OAK", "")

@@ -7,8 +7,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from fitngp.camera import Intrinsics
 from fitngp.dataset import Dataset, DatasetError
-from fitngp.drivers.base import Intrinsics
 
 
 def pixel_dirs(K: Intrinsics, u: np.ndarray, v: np.ndarray) -> np.ndarray:

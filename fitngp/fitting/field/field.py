@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from fitngp.drivers.base import Intrinsics
+from fitngp.camera import Intrinsics
 from fitngp.errors import InputError
 from fitngp.fitting.field.data import camera_dirs
 from fitngp.fitting.field.model import FieldModel, RayBundle

@@ -10,8 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
+from fitngp.camera import Intrinsics
 from fitngp.dataset import DatasetWriter
-from fitngp.drivers.base import Intrinsics
 from fitngp.geometry import look_at, make_T
 from fitngp.io import atomic_write_bytes, atomic_write_json
 

@@ -16,7 +16,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from fitngp.dataset import Dataset, DatasetError, cam_to_gl
+from fitngp.camera import cam_to_gl
+from fitngp.dataset import Dataset, DatasetError
 from fitngp.fitting.config import FieldConfig
 from fitngp.fitting.field.data import RayTable, box_rays, camera_dirs, downscale_image, intrinsics_at, scan_centre
 from fitngp.fitting.field.field import Field, read_checkpoint, resolve_device
