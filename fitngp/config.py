@@ -12,7 +12,7 @@ An unknown key, a wrong type, a missing file or a value out of range raises ONE
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from dataclasses import field as _field
 from pathlib import Path
 from typing import Any
@@ -21,8 +21,10 @@ from fitngp.calibration.config import BoardConfig, CalibrationConfig
 from fitngp.cell.config import CellConfig, ScanConfig
 from fitngp.drivers.config import ArmConfig, CameraConfig, GripperConfig
 from fitngp.fitting.config import FieldConfig, FitConfig, ObjectsConfig
-from fitngp.options import ConfigError, YamlDoc, build, load_yaml
+from fitngp.options import ConfigError, YamlDoc, build, load_yaml, merge, with_overrides
 from fitngp.sim.config import SimConfig
+
+__all__ = ["Config", "DEFAULT_CONFIG", "SECTION_TYPES", "load_config", "with_overrides"]
 
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_CONFIG = PROJECT_ROOT / "config" / "sim.yaml"
@@ -53,21 +55,11 @@ class Config:
         return PROJECT_ROOT / p
 
 
-_SECTION_TYPES = {
+SECTION_TYPES = {
     "cell": CellConfig, "arm": ArmConfig, "camera": CameraConfig, "gripper": GripperConfig,
     "scan": ScanConfig, "field": FieldConfig, "fit": FitConfig, "objects": ObjectsConfig,
     "sim": SimConfig, "board": BoardConfig, "calibration": CalibrationConfig,
 }
-
-
-def _merge(base: dict, over: dict) -> dict:
-    out = dict(base)
-    for k, v in over.items():
-        if isinstance(v, dict) and isinstance(out.get(k), dict):
-            out[k] = _merge(out[k], v)
-        else:
-            out[k] = v
-    return out
 
 
 def _load_layers(path: Path, seen: tuple[Path, ...] = ()) -> list[YamlDoc]:
@@ -94,33 +86,17 @@ def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None
     sections: dict[str, Any] = {}
     for doc in layers:
         for key, value in doc.data.items():
-            if key not in _SECTION_TYPES:
+            if key not in SECTION_TYPES:
                 raise ConfigError(doc.file, doc.line((key,)), key,
-                                  f"unknown section; allowed sections: {', '.join(_SECTION_TYPES)}, extends")
+                                  f"unknown section; allowed sections: {', '.join(SECTION_TYPES)}, extends")
             if value is None:
                 value = {}
             if not isinstance(value, dict):
                 raise ConfigError(doc.file, doc.line((key,)), key, "a section must be a mapping of keys")
             # validate each layer on its own so errors point at the right file and line
-            build(_SECTION_TYPES[key], _merge(sections.get(key, {}), value), doc, (key,))
-            sections[key] = _merge(sections.get(key, {}), value)
+            build(SECTION_TYPES[key], merge(sections.get(key, {}), value), doc, (key,))
+            sections[key] = merge(sections.get(key, {}), value)
     for key, value in (overrides or {}).items():
-        sections[key] = _merge(sections.get(key, {}), value)
-    built = {k: build(t, sections.get(k), None, (k,)) for k, t in _SECTION_TYPES.items()}
+        sections[key] = merge(sections.get(key, {}), value)
+    built = {k: build(t, sections.get(k), None, (k,)) for k, t in SECTION_TYPES.items()}
     return Config(**built, source=str(path))
-
-
-def with_overrides(config: Config, **sections: dict[str, Any]) -> Config:
-    """A copy of ``config`` with some keys of some sections replaced (validated)."""
-    changes = {}
-    for name, values in sections.items():
-        current = getattr(config, name)
-        merged = _merge(_asdict_shallow(current), values)
-        changes[name] = build(_SECTION_TYPES[name], merged, None, (name,))
-    return replace(config, **changes)
-
-
-def _asdict_shallow(obj: Any) -> dict:
-    from dataclasses import asdict
-
-    return asdict(obj)

@@ -20,7 +20,7 @@ from typing import Any, Literal, Union, get_args, get_origin
 
 import yaml
 
-__all__ = ["ConfigError", "option", "build", "describe", "load_yaml", "YamlDoc"]
+__all__ = ["ConfigError", "option", "build", "describe", "load_yaml", "YamlDoc", "merge", "with_overrides"]
 
 
 class ConfigError(ValueError):
@@ -284,3 +284,26 @@ def describe(cls: type, indent: int = 0) -> str:
             f.default_factory() if f.default_factory is not MISSING else "(required)")
         out.append(f"{pad}{f.name}: {default!r}  # {doc}")
     return "\n".join(out)
+
+
+def merge(base: dict, over: dict) -> dict:
+    """``base`` with ``over`` laid on it key by key (nested mappings merged, anything else replaced)."""
+    out = dict(base)
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = merge(out[k], v)
+        else:
+            out[k] = v
+    return out
+
+
+def with_overrides(config: Any, **sections: dict[str, Any]) -> Any:
+    """A copy of a frozen dataclass of option sections (such as :class:`fitngp.config.Config`)
+    with some keys of some sections replaced, each section built and validated again."""
+    import dataclasses
+
+    changes = {}
+    for name, values in sections.items():
+        current = getattr(config, name)
+        changes[name] = build(type(current), merge(dataclasses.asdict(current), values), None, (name,))
+    return dataclasses.replace(config, **changes)

@@ -244,7 +244,7 @@ def test_full_job_writes_the_run_folder(make_cell):
     assert cell.results and cell.results[0]["name"] == "nut_1"
     assert cell.last_image is not None and cell.last_image.is_file()
     # the config written reloads to the same config
-    assert RunFolder.open(run).load_config().scan == cell.config.scan
+    assert load_config(RunFolder.open(run).config_path).scan == cell.config.scan
     meta = json.loads((run / "run.json").read_text())
     assert {s: meta["stages"][s]["status"] for s in ("scan", "field", "propose", "fit")} == dict.fromkeys(
         ("scan", "field", "propose", "fit"), "done")
@@ -420,7 +420,7 @@ def test_stop_publishes_and_every_event_reaches_the_channel(make_cell):
 
 
 def test_core_never_imports_textual():
-    code = ("import sys, fitngp.cell.cell, fitngp.cell.headless, fitngp.cell.commands, fitngp.cell.pipeline; "
+    code = ("import sys, fitngp.cell.cell, fitngp.cell.headless, fitngp.cell.calibrate, fitngp.cell.pipeline; "
             "bad = [m for m in sys.modules if m.split('.')[0] == 'textual' or m.startswith('fitngp.tui')]; "
             "assert not bad, bad")
     subprocess.run([sys.executable, "-c", code], check=True)
@@ -463,14 +463,6 @@ def test_headless_prints_results_and_ctrl_c_leaves_a_resumable_run(make_cell, re
     fresh = make_cell()
     assert run_headless(fresh, resume_dir=run_dir, console=Console(file=io.StringIO())) == 0
     assert poses_of(run_dir) == poses_of(reference)
-
-
-def test_run_without_headless_needs_the_ui(monkeypatch, capsys):
-    from fitngp.cli import main
-
-    monkeypatch.setitem(sys.modules, "fitngp.tui.app", None)  # as if the UI were not built
-    assert main(["run", "--sim"]) == 2
-    assert "UI is not built" in capsys.readouterr().err
 
 
 def test_calibration_is_a_job_of_its_own(make_cell):

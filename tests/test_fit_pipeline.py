@@ -116,7 +116,7 @@ def test_overlay_covers_the_objects(table):
 
 def test_cli_fit_writes_results_and_prints_errors(table, tmp_path, monkeypatch, capsys):
     cat, objs, cam, _, labels, ideal = table
-    from fitngp.fitting import fit_commands
+    from fitngp.cli import fit as fit_command
 
     ds = tmp_path / "scan"
     w = DatasetWriter(ds, K)
@@ -130,7 +130,7 @@ def test_cli_fit_writes_results_and_prints_errors(table, tmp_path, monkeypatch, 
     cfg = tmp_path / "cell.yaml"
     cfg.write_text("extends: " + str(ROOT / "config" / "sim.yaml") + "\nfit:\n  search_half_xy_m: 0.06\n"
                    "  search_height_m: 0.03\n  overlay_views: 2\n")
-    monkeypatch.setattr(fit_commands, "_field", lambda args, cfg, dataset, out: ideal)
+    monkeypatch.setattr(fit_command, "_field", lambda args, cfg, dataset, out: ideal)
     from fitngp.cli import main
 
     out = tmp_path / "out"

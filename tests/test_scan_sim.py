@@ -83,7 +83,7 @@ def test_views_option_and_driver_choices():
 
     from fitngp.cell.drivers import SimGripper
     from fitngp.cell.scan.viewpoints import select_viewpoints
-    from fitngp.cell.sim_commands import scan_overrides
+    from fitngp.cli.sim import scan_overrides
     from fitngp.errors import InputError
 
     cfg = Config()

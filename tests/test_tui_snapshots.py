@@ -15,11 +15,12 @@ from pathlib import Path
 import pytest
 from test_tui_fakecell import fake_cell, fake_result, write_png
 
+from fitngp.cell.calibrate import StepResult
 from fitngp.cell.machine import Fault, Stage, Start
 from fitngp.cell.progress import LogLine, Progress
 from fitngp.cell.runs import RunFolder
 from fitngp.tui.app import make_app
-from fitngp.tui.wizard import CalibrationWizard, StepResult
+from fitngp.tui.wizard import CalibrationWizard
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
 

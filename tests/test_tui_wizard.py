@@ -8,8 +8,9 @@ import time
 import pytest
 from test_tui_fakecell import fake_cell, write_png
 
+from fitngp.cell.calibrate import StepResult
 from fitngp.tui.app import make_app
-from fitngp.tui.wizard import STEPS, CalibrationWizard, StepResult
+from fitngp.tui.wizard import STEPS, CalibrationWizard
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
 
@@ -138,18 +139,6 @@ def test_wizard_needs_a_connected_cell_and_a_stop_is_cleared_with_a(tmp_path):
             assert wiz.check_action("run_step", ()) is None and wiz.check_action("clear_stop", ()) is True
             await pilot.press("a")
             assert cell.state.value == "ready" and wiz.check_action("run_step", ()) is True
-    asyncio.run(main())
-
-
-def test_wizard_without_a_flow_explains(tmp_path):
-    cell = fake_cell(tmp_path / "runs")
-
-    async def main():
-        app = make_app(cell.config, cell, image_renderer="halfcell", calibration_flow=lambda c: None)
-        async with app.run_test(size=(120, 40)) as pilot:
-            await pilot.press("k")
-            assert "not built" in app.screen.errors["board"]
-            assert app.screen.check_action("run_step", ()) is None
     asyncio.run(main())
 
 

@@ -68,7 +68,7 @@ SMOKE = Protocol(("default",), (8, 16), (60.0, 180.0), seeds=1, budget_s=4.0, wi
 
 
 def _base_config(config: Any, proto: Protocol) -> Any:
-    from fitngp.config import with_overrides
+    from fitngp.options import with_overrides
 
     return with_overrides(config, camera={"width": proto.width, "height": proto.height},
                           field={"budget_s": proto.budget_s})
@@ -184,7 +184,7 @@ def run_case(config: Any, proto: Protocol, scene: str, scan_root: Path, work: Pa
     """One case: (a subset of) a scan → field → proposals → fit, scored against the truth."""
     from fitngp.cell.machine import Stage
     from fitngp.cell.runs import RunFolder
-    from fitngp.config import with_overrides
+    from fitngp.options import with_overrides
 
     cfg = _base_config(config, proto)
     if field_overrides:

@@ -20,7 +20,7 @@ def run_speed(config: Any, out: Path, quick: bool = False) -> Path:
     from fitngp.bench.paper import _device
     from fitngp.cell.cell import Cell
     from fitngp.cell.machine import Stage, State
-    from fitngp.config import with_overrides
+    from fitngp.options import with_overrides
 
     out = Path(out)
     w, h, budget = (320, 240, 30.0) if quick else (640, 480, 180.0)

@@ -8,7 +8,7 @@ scan. On the simulated cell the board is a textured patch on an empty table and 
 the errors against the simulated truth, including how much the calibrated hand-eye improves the
 camera poses of a scan over the nominal one.
 
-    fitngp calibrate --headless --sim [--out DIR]
+    fitngp calibrate --headless --sim [--out DIR]      (the command: fitngp.cli.calibrate)
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ from fitngp.calibration.intrinsics import IntrinsicsResult, calibrate_intrinsics
 from fitngp.calibration.planning import PlannedPose, plan_calibration_poses
 from fitngp.calibration.validate import PoseErrorStats, camera_pose_errors, format_report
 from fitngp.camera import Intrinsics
-from fitngp.errors import InputError, JobFailed
+from fitngp.errors import InputError
 from fitngp.geometry import pose_error
 
 Progress = Callable[[int, int, str], None]
@@ -99,7 +99,7 @@ def plan_motion(config, start_q: np.ndarray, intr: Intrinsics, tcp_T_cam: np.nda
     B = board_pose(config) if base_T_board is None else base_T_board
     limits = motion_limits(config.arm)
     ik = IKSolver(config.arm.model, limits.lower, limits.upper,
-                  max_joint_step=getattr(config.scan, "ik_max_joint_step_rad", 1.2))
+                  max_joint_step=config.scan.ik_max_joint_step_rad)
     workspace = Workspace.from_cell(config.cell)
     home = np.asarray(config.arm.home, float)
     refused: list[str] = []
@@ -483,7 +483,7 @@ class CalibrationFlow:
             raise CalibrationError("nothing solved yet: run the solve step first")
         if not self.report:
             self.validate()
-        serial = getattr(self.config.camera, "device_id", "") or ("sim" if self.sim_world is not None else "")
+        serial = self.config.camera.device_id or ("sim" if self.sim_world is not None else "")
         files = save_outputs(self.out, self.config, self.solution, self.report, self.captures, serial)
         files.update({f"board_{p.suffix[1:]}": p for p in write_printable(self.config.board, self.out / "board")})
         self.files = files
@@ -604,68 +604,5 @@ def run_calibration(ctx) -> CalibrationOutcome:
     def progress(k: int, n: int, message: str) -> None:
         ctx.progress(k, n, message)
 
-    run_dir = getattr(ctx.run, "root", None) or getattr(ctx.run, "path", None) or Path(str(ctx.run))
-    return calibrate_cell(ctx.config, ctx.arm, ctx.camera, Path(run_dir) / "calibration", sim_world=ctx.sim_world,
+    return calibrate_cell(ctx.config, ctx.arm, ctx.camera, ctx.run.root / "calibration", sim_world=ctx.sim_world,
                           progress=progress, log=ctx.log, should_stop=ctx.should_stop)
-
-
-# ---------------------------------------------------------------------------------------------
-# the command line
-
-
-def _drivers(config):
-    """(arm, camera, sim_world or None) for the config: the cell's driver factory, or, where that
-    is not built, the simulated arm and camera on a fresh simulated world."""
-    try:
-        from fitngp.cell.drivers import build_drivers
-    except ImportError:
-        build_drivers = None
-    if build_drivers is not None:
-        arm, camera, _gripper = build_drivers(config)
-        return arm, camera, getattr(arm, "world", None)
-    if config.arm.driver != "sim" or config.camera.driver != "sim":
-        raise JobFailed("the cell's driver factory (fitngp.cell.drivers) is not built; use --sim")
-    from fitngp.sim.arm import SimArm
-    from fitngp.sim.camera import SimCamera
-    from fitngp.sim.world import SimWorld
-
-    world = SimWorld(config.sim, config.arm, config.camera)
-    return SimArm(world), SimCamera(world), world
-
-
-def cmd_calibrate(args) -> int:
-    """``fitngp calibrate [--headless] [--sim] [--out DIR]``."""
-    from fitngp.config import load_config, with_overrides
-
-    config = load_config(args.config)
-    if args.sim:
-        config = with_overrides(config, arm={"driver": "sim"}, camera={"driver": "sim"})
-    if not args.headless:
-        # the operator UI on the cell; its calibration wizard drives wizard_flow(cell)
-        from fitngp.cell.cell import Cell
-        from fitngp.tui.app import run_app
-
-        cell = Cell.from_config(config, sim=bool(args.sim))
-        return int(run_app(config, cell, calibration_flow=wizard_flow, start="calibrate") or 0)
-    out = Path(args.out) if args.out else config.resolve(config.calibration.out)
-    arm, camera, world = _drivers(config)
-
-    def progress(k: int, n: int, message: str) -> None:
-        print(f"[{k:2d}/{n}] {message}", flush=True)
-
-    arm.connect()
-    try:
-        camera.connect()
-        try:
-            outcome = calibrate_cell(config, arm, camera, out, sim_world=world, progress=progress,
-                                     log=lambda s: print(s, flush=True))
-        finally:
-            camera.close()
-    finally:
-        arm.close()
-    print(outcome.report)
-    print("")
-    for name, path in outcome.files.items():
-        print(f"wrote {name}: {path}")
-    print("timings: " + ", ".join(f"{k} {v:.1f}" for k, v in outcome.timings.items()))
-    return 0

@@ -89,7 +89,7 @@ class Cell:
     @classmethod
     def from_config(cls, config: Any, sim: bool = False, scene: str | None = None, **kw: Any) -> Cell:
         """The cell on the configured drivers (``sim=True``: the simulated arm and camera)."""
-        from fitngp.config import with_overrides
+        from fitngp.options import with_overrides
 
         if sim:
             config = with_overrides(config, arm={"driver": "sim"}, camera={"driver": "sim"})

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from fitngp.errors import InputError, JobFailed
+from fitngp.errors import InputError
 
 
 class SimGripper:
@@ -49,7 +49,7 @@ def build_drivers(config: Any, world: Any = None) -> tuple[Any, Any, Any]:
     """(arm, camera, gripper or None) for ``config``, unconnected.
 
     ``arm.driver`` and ``camera.driver`` must both be 'sim' (one shared world) or both real.
-    Raises InputError for a mixed cell, JobFailed when the real driver factory is missing.
+    Raises InputError for a mixed cell.
     """
     arm_sim = config.arm.driver == "sim"
     cam_sim = config.camera.driver == "sim"
@@ -73,15 +73,7 @@ def build_drivers(config: Any, world: Any = None) -> tuple[Any, Any, Any]:
 
 
 def _real(config: Any) -> tuple[Any, Any, Any]:
-    try:
-        from fitngp.drivers import factory
-    except ImportError as e:
-        raise JobFailed(f"the real driver factory (fitngp.drivers.factory) is not available ({e}); "
-                        "run the simulated cell with --sim") from e
-    if hasattr(factory, "build_drivers"):
-        return tuple(factory.build_drivers(config))  # type: ignore[return-value]
-    arm = factory.build_arm(config.arm)
-    camera = factory.build_camera(config.camera)
-    gripper = factory.build_gripper(config.gripper) if config.gripper.driver not in ("none", "sim") else (
-        SimGripper() if config.gripper.driver == "sim" else None)
-    return arm, camera, gripper
+    from fitngp.drivers.factory import make_arm, make_camera, make_gripper
+
+    gripper = SimGripper() if config.gripper.driver == "sim" else make_gripper(config.gripper)
+    return make_arm(config.arm), make_camera(config.camera), gripper

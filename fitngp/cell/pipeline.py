@@ -18,10 +18,7 @@ import json
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
-
-import numpy as np
 
 from fitngp.cell.machine import Stage
 from fitngp.cell.progress import Channel
@@ -59,36 +56,6 @@ StageFn = Callable[[StageContext], bool]
 # helpers shared by the real stages
 
 
-def _call_progress_adapter(ctx: StageContext) -> Callable[..., None]:
-    """A progress callback accepting the shapes the parts use: a Progress-like object, a dict,
-    or ``(k, n, **metrics)``; forwards to the channel under the stage's name."""
-
-    def cb(*args: Any, **kw: Any) -> None:
-        if len(args) == 1 and not kw and not isinstance(args[0], (int, float)):
-            obj = args[0]
-            d = dict(obj) if isinstance(obj, dict) else {k: getattr(obj, k) for k in dir(obj)
-                                                          if not k.startswith("_") and not callable(getattr(obj, k))}
-            k = int(d.pop("k", d.pop("step", d.pop("done", 0))) or 0)
-            n = int(d.pop("n", d.pop("total", 0)) or 0)
-            message = str(d.pop("message", "") or "")
-            image = d.pop("image", None)
-            d.pop("stage", None)
-            d.pop("eta_s", None)
-            d.pop("time", None)
-            d.pop("fraction", None)
-            metrics = d.pop("metrics", None) or {}
-            metrics.update({k2: v for k2, v in d.items() if isinstance(v, (int, float, str)) and v is not None})
-            ctx.progress(k, n, message, None if image is None else str(image), **metrics)
-            return
-        k = int(args[0]) if len(args) > 0 else int(kw.pop("k", 0))
-        n = int(args[1]) if len(args) > 1 else int(kw.pop("n", 0))
-        message = str(args[2]) if len(args) > 2 else str(kw.pop("message", ""))
-        image = kw.pop("image", None)
-        ctx.progress(k, n, message, None if image is None else str(image), **kw)
-
-    return cb
-
-
 def _sim_world(ctx: StageContext) -> Any:
     if ctx.sim_world is not None:
         return ctx.sim_world
@@ -123,7 +90,7 @@ def scan_stage(ctx: StageContext) -> bool:
     from fitngp.dataset import DatasetWriter
 
     cfg = ctx.config
-    if ctx.gripper is not None and getattr(cfg.gripper, "open_before_scan", False):
+    if ctx.gripper is not None and cfg.gripper.open_before_scan:
         ctx.gripper.open()
     scan_dir = ctx.run.scan_dir
     have: set[int] = set()
@@ -203,85 +170,54 @@ def field_stage(ctx: StageContext) -> bool:
 
 def propose_stage(ctx: StageContext) -> bool:
     """Find where the objects are from the field's density: occupied clusters above the table
-    plane in the fit's search box (no learned detector), as ``fitngp fit`` does. Writes
-    proposals.json."""
-    import torch
-
+    plane in the fit's search box (no learned detector), as ``fitngp fit`` does
+    (:func:`fitngp.fitting.workflow.propose`). Writes proposals.json."""
     from fitngp.fitting.field import load_field
-    from fitngp.fitting.fit_commands import search_box
-    from fitngp.fitting.fitness import beta_length
-    from fitngp.fitting.proposals import estimate_table_z, propose_from_density
+    from fitngp.fitting.workflow import propose, why_nothing_found
 
     cfg = ctx.config
-    fc = cfg.fit
     fld = load_field(ctx.run.field_dir, device=cfg.field.device)
-    known = getattr(fld, "table_z", None)  # a trained field knows its table plane
-    table_z = float(known) if known is not None else float(cfg.cell.table_z)
-    if fc.table_from_density and known is None:
-        c = np.asarray(cfg.scan.centre, float)
-        est = estimate_table_z(fld, [c[0] - 0.05, c[1] - 0.05, table_z - 0.02],
-                               [c[0] + 0.05, c[1] + 0.05, table_z + 0.02], 0.0005, beta_length(fc))
-        table_z = est if est is not None else table_z
-    lo, hi = search_box(fld, cfg, table_z)
     ctx.progress(0, 1, "baking the density")
-    with torch.no_grad():
-        proposals, small = propose_from_density(fld, lo, hi, table_z, voxel=fc.proposal_voxel_m,
-                                                beta_len=beta_length(fc), occupied=fc.proposal_occupancy,
-                                                clearance=fc.table_clearance_m, min_volume_mm3=fc.min_cluster_mm3)
-    atomic_write_json(ctx.run.proposals_path, {
-        "table_z": table_z, "search_box": [lo.tolist(), hi.tolist()],
-        "proposals": [p.to_json() for p in proposals], "specks": [p.to_json() for p in small]})
-    ctx.progress(1, 1, f"{len(proposals)} clusters")
-    ctx.log(f"{len(proposals)} object proposals above the table at z = {1000 * table_z:.1f} mm"
-            + (f" ({len(small)} specks ignored)" if small else ""))
+    found = propose(fld, cfg.fit, cfg.scan.centre, cfg.cell.table_z)
+    atomic_write_json(ctx.run.proposals_path, found.to_json())
+    ctx.progress(1, 1, f"{len(found.proposals)} clusters")
+    ctx.log(f"{len(found.proposals)} object proposals above the table at z = {1000 * found.table_z:.1f} mm"
+            + (f" ({len(found.specks)} specks ignored)" if found.specks else ""))
+    if not found.proposals:
+        ctx.log(why_nothing_found(fld, cfg.fit, found), "warning")
     return True
 
 
 def fit_stage(ctx: StageContext) -> bool:
-    """Fit the catalogue's models at the proposals; write poses.json (with the error of every
-    object against the truth in sim), fit_report.json, the overlays and the report."""
-    import torch
-
+    """Fit the catalogue's models at the proposals (:func:`fitngp.fitting.workflow.fit`); write
+    poses.json (with the error of every object against the truth in sim), fit_report.json, the
+    overlays and the report."""
     from fitngp.cell.report import write_report
+    from fitngp.dataset import load_dataset
     from fitngp.fitting.catalogue import load_catalogue
     from fitngp.fitting.field import load_field
-    from fitngp.fitting.optimise import fit_objects
-    from fitngp.fitting.proposals import Proposal
-    from fitngp.fitting.results import write_poses_json
+    from fitngp.fitting.results import load_truth, write_poses_json
+    from fitngp.fitting.spin_views import PosedViews
+    from fitngp.fitting.workflow import fit, proposals_from_json, score
 
     cfg = ctx.config
     fc = cfg.fit
     fld = load_field(ctx.run.field_dir, device=cfg.field.device)
     doc = json.loads(ctx.run.proposals_path.read_text(encoding="utf-8"))
-    proposals = [Proposal(centre=np.asarray(p["centre_m"], float), extent=np.asarray(p["extent_m"], float),
-                          volume_mm3=float(p.get("volume_mm3", 0.0)), source=p.get("source", "density"),
-                          label=int(p.get("label", 0)))
-                 for p in doc["proposals"]]
+    proposals = proposals_from_json(doc["proposals"])
     catalogue = load_catalogue(cfg.resolve(cfg.objects.catalogue), fc.surface_points, fc.seed)
     models = {m.name: m for m in catalogue.models}
     t0 = time.time()
-    report: dict[str, Any] = {}
 
-    def progress(phase: str = "", frac: float = 0.0, *args: Any, **kw: Any) -> None:
-        try:
-            f = min(max(float(frac), 0.0), 1.0)
-        except (TypeError, ValueError):
-            f = 0.0
-        ctx.progress(int(round(1000 * f)), 1000, str(phase), proposals=len(proposals))
+    def progress(phase: str, frac: float) -> None:
+        ctx.progress(int(round(1000 * min(max(float(frac), 0.0), 1.0))), 1000, str(phase), proposals=len(proposals))
 
-    views = dataset = None
-    if fc.spin_views:
-        from fitngp.dataset import load_dataset
-        from fitngp.fitting.spin_views import PosedViews
-
-        dataset = load_dataset(ctx.run.scan_dir)
-        views = PosedViews.from_dataset(dataset, getattr(fld, "refined_poses", None))
-    with torch.no_grad():
-        results = fit_objects(fld, catalogue, proposals, fc, progress=progress, table_z=doc.get("table_z"),
-                              report=report, views=views)
+    dataset = load_dataset(ctx.run.scan_dir)
+    views = PosedViews.from_dataset(dataset, getattr(fld, "refined_poses", None)) if fc.spin_views else None
+    results, report = fit(fld, catalogue, proposals, fc, doc.get("table_z"), views=views, progress=progress)
     truth_path = ctx.run.scan_dir / "truth.json"
     if truth_path.is_file():
-        score_against_truth(results, truth_path, report, models)
+        score(results, load_truth(truth_path)[0], report, models)
     write_poses_json(ctx.run.poses_path, results)
     ctx.log(f"fitted {len(results)} objects at {len(proposals)} proposals in {time.time() - t0:.1f} s")
     for r in results:
@@ -294,95 +230,18 @@ def fit_stage(ctx: StageContext) -> bool:
         ctx.log(f"  unexplained cluster at {[round(1000 * v, 1) for v in u['centre_m']]} mm "
                 f"(best {u['best_model']} fitness {u['best_fitness']})", "warning")
     if results and fc.overlay_views > 0:
+        from fitngp.fitting.overlay import write_overlays
+        from fitngp.fitting.workflow import overlay_views
+
         try:
-            report["overlays"] = [str(p) for p in _overlays(ctx, results, models, catalogue, dataset)]
+            report["overlays"] = [str(p) for p in write_overlays(ctx.run.overlays_dir, dataset, results, models,
+                                                                 overlay_views(dataset, fc.overlay_views))]
         except Exception as e:  # overlays are for people: never fail the job over them
             ctx.log(f"overlays not written: {type(e).__name__}: {e}", "warning")
     atomic_write_json(ctx.run.root / "fit_report.json", report)
     write_report(ctx.run, cfg)
     ctx.channel.progress("report", 1, 1, "report.md written")
     return True
-
-
-def _overlays(ctx: StageContext, results: list, models: dict, catalogue: Any, dataset: Any = None) -> list[Path]:
-    """The fit's silhouette overlays over a few captured views (the most top-down one first);
-    ``dataset``: the scan, when the fit stage already loaded it."""
-    from fitngp.dataset import load_dataset
-
-    if dataset is None:
-        dataset = load_dataset(ctx.run.scan_dir)
-    try:
-        from fitngp.fitting.overlay import write_overlays
-    except ImportError:  # the fit's overlays are not built: surface samples, drawn here
-        from fitngp.cell.report import write_overlays as points_overlays
-
-        return points_overlays(ctx.run, catalogue, results)
-    n = len(dataset)
-    ref = int(np.argmax([f.base_T_cam[2, 3] for f in dataset.frames]))
-    views = sorted({ref, *[int(round(k)) for k in np.linspace(0, n - 1, max(ctx.config.fit.overlay_views - 1, 1))]})
-    return write_overlays(ctx.run.overlays_dir, dataset, results, models, views)
-
-
-def score_against_truth(results: list, truth_path: Path, report: dict, models: dict) -> None:
-    """Errors of every result matched to a true object (``r.error``: translation mm, symmetry-aware
-    rotation deg), and the summary in ``report["truth"]`` — the fit's own scoring (``fitngp fit
-    --truth``), plus the names of the objects missed and the results matching nothing."""
-    from fitngp.fitting.results import load_truth
-
-    truth, _doc = load_truth(truth_path)
-    try:
-        from fitngp.fitting.fit_commands import _score
-    except ImportError:
-        _score = None
-    if _score is not None:
-        _score(results, truth, report, models)
-    else:
-        report["truth"] = attach_errors(results, truth_path, None)
-    per = report["truth"].get("per_object", [])
-    report["truth"].setdefault("matched", sum(1 for p in per if p.get("found")))
-    report["truth"]["missed"] = [p["truth"] for p in per if not p.get("found")]
-    matched = {p.get("found") for p in per if p.get("found")}
-    report["truth"]["phantom_names"] = [r.name for r in results if r.name not in matched]
-
-
-def attach_errors(results: list, truth_path: Path, catalogue: Any) -> dict[str, Any]:
-    """Set ``r.error`` (translation mm, symmetry-aware rotation deg) on every result matched to a
-    truth object (same model, nearest centre); returns a summary with the missed objects."""
-    from fitngp.fitting.metrics import match_to_truth, rotation_error_deg, translation_error_mm
-    from fitngp.fitting.results import load_truth
-
-    truth, _doc = load_truth(truth_path)
-    pairs = match_to_truth([(r.model, r.base_T_obj) for r in results], [(t.model, t.base_T_obj) for t in truth])
-    missed = []
-    for ti, ri in pairs:
-        t = truth[ti]
-        if ri is None:
-            missed.append(t.name)
-            continue
-        r = results[ri]
-        r.error = {"translation_mm": round(translation_error_mm(r.base_T_obj, t.base_T_obj), 4),
-                   "rotation_deg": round(rotation_error_deg(r.base_T_obj, t.base_T_obj, t.symmetry), 4),
-                   "truth": t.name}
-    matched = {ri for _, ri in pairs if ri is not None}
-    phantoms = [results[i].name for i in range(len(results)) if i not in matched]
-    errs = [r.error for r in results if r.error]
-    return {"objects": len(truth), "found": len(errs), "missed": missed, "phantom_names": phantoms,
-            "max_translation_mm": max((e["translation_mm"] for e in errs), default=None),
-            "max_rotation_deg": max((e["rotation_deg"] for e in errs), default=None)}
-
-
-def _plain(o: Any) -> Any:
-    if isinstance(o, dict):
-        return o
-    for name in ("to_dict", "as_dict", "to_json"):
-        fn = getattr(o, name, None)
-        if callable(fn):
-            return fn()
-    import dataclasses
-
-    if dataclasses.is_dataclass(o):
-        return dataclasses.asdict(o)
-    return o
 
 
 DEFAULT_STAGES: dict[Stage, StageFn] = {
@@ -395,13 +254,10 @@ DEFAULT_STAGES: dict[Stage, StageFn] = {
 
 
 def calibrate_stage(ctx: StageContext) -> bool:
-    from fitngp.cell import calibrate
+    """Calibrate the camera and the hand-eye (:func:`fitngp.cell.calibrate.run_calibration`)."""
+    from fitngp.cell.calibrate import run_calibration
 
-    fn = getattr(calibrate, "run_calibration", None) or getattr(calibrate, "calibrate", None)
-    if fn is None:
-        raise RuntimeError("the calibration flow is not built (fitngp.cell.calibrate)")
-    out = fn(ctx)
-    return True if out is None else bool(getattr(out, "complete", out))
+    return bool(run_calibration(ctx).complete)
 
 
 DEFAULT_STAGES[Stage.CALIBRATE] = calibrate_stage
@@ -416,6 +272,3 @@ class Pipeline:
     def __getitem__(self, stage: Stage) -> StageFn:
         return self.stages[stage]
 
-
-def run_dir_for(path: str | Path) -> RunFolder:
-    return RunFolder.open(path)

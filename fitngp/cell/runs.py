@@ -85,8 +85,8 @@ class RunFolder:
                 root = runs_dir / f"{stamp}-{i}"
         run = cls(root)
         run.write_config(config)
-        run.meta.update({"created": time.time(), "cell": getattr(getattr(config, "cell", None), "name", ""),
-                         "config_source": getattr(config, "source", ""), "stages": {}})
+        run.meta.update({"created": time.time(), "cell": config.cell.name,
+                         "config_source": config.source, "stages": {}})
         run.save()
         return run
 
@@ -104,11 +104,6 @@ class RunFolder:
         text = "# the config this run used (fitngp run --resume reloads it)\n"
         text += yaml.safe_dump(config_to_dict(config), sort_keys=False)
         atomic_write_text(self.config_path, text)
-
-    def load_config(self, overrides: dict[str, Any] | None = None) -> Any:
-        from fitngp.config import load_config
-
-        return load_config(self.config_path, overrides)
 
     # --- paths ------------------------------------------------------------------------------
 

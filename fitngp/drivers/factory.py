@@ -51,9 +51,3 @@ def make_gripper(cfg: GripperConfig) -> Any:
         return None
     raise InputError(f"gripper.driver {cfg.driver!r} is not a real driver: the simulated gripper is built by the "
                      "cell (fitngp.cell.drivers); real drivers: 'robotiq'")
-
-
-# the names fitngp.cell.drivers looks for
-build_arm = make_arm
-build_camera = make_camera
-build_gripper = make_gripper

@@ -295,10 +295,8 @@ def _bands_for(density_field, cfg: FitConfig) -> FitConfig:
     """
     from dataclasses import replace
 
-    try:
-        from fitngp.fitting.field import Field
-    except ImportError:  # pragma: no cover - the field package is optional
-        return cfg
+    from fitngp.fitting.field import Field
+
     if isinstance(density_field, Field) and len(cfg.trained_field_bands) == 2:
         return replace(cfg, delta_in=float(cfg.trained_field_bands[0]), delta_n=float(cfg.trained_field_bands[1]))
     return cfg

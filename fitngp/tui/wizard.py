@@ -12,8 +12,6 @@ STOP (space, escape) works here as everywhere.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, Protocol
 
 from rich.text import Text
@@ -25,6 +23,7 @@ from textual.message import Message
 from textual.screen import Screen
 from textual.widgets import DataTable, Footer, Static
 
+from fitngp.cell.calibrate import StepResult, wizard_flow
 from fitngp.tui.images import ImagePane
 from fitngp.tui.widgets import STOP_BINDING, ExplainsDisabledKeys
 
@@ -46,19 +45,6 @@ STEP_HELP = {
 }
 
 
-@dataclass
-class StepResult:
-    """What a step shows: ``ok`` (may the wizard go on), a summary, an optional table and image."""
-
-    ok: bool
-    summary: str
-    columns: tuple[str, ...] = ()
-    rows: list[tuple[Any, ...]] = field(default_factory=list)
-    image: str | Path | None = None
-    final: bool = True
-    """False for interim updates from a running step (a live detection, one more view)."""
-
-
 class WizardFlow(Protocol):
     """The calibration steps, as the wizard drives them. Blocking; called in a worker thread."""
 
@@ -69,14 +55,9 @@ class WizardFlow(Protocol):
         """Leave the calibration: stop what runs, keep the old calibration files."""
 
 
-def default_flow(cell: Any) -> WizardFlow | None:
-    """The cell's calibration flow (``fitngp.cell.calibrate``), or None where it is not built."""
-    try:
-        from fitngp.cell import calibrate
-    except ImportError:
-        return None
-    make = getattr(calibrate, "wizard_flow", None)
-    return make(cell) if callable(make) else None
+def default_flow(cell: Any) -> WizardFlow:
+    """The cell's calibration flow (:func:`fitngp.cell.calibrate.wizard_flow`)."""
+    return wizard_flow(cell)
 
 
 class StepUpdate(Message):
@@ -115,7 +96,7 @@ class CalibrationWizard(ExplainsDisabledKeys, Screen):
         self.running: str | None = None
 
     @property
-    def flow(self) -> WizardFlow | None:
+    def flow(self) -> WizardFlow:
         if self._flow is None:
             factory = getattr(self.app, "calibration_flow", None) or default_flow
             self._flow = factory(self.app.cell)
@@ -139,8 +120,6 @@ class CalibrationWizard(ExplainsDisabledKeys, Screen):
         yield Footer(compact=True)
 
     def on_mount(self) -> None:
-        if self.flow is None:
-            self.errors["board"] = "the calibration flow is not built yet (fitngp.cell.calibrate.wizard_flow)"
         self.refresh_view()
 
     # -- display ---------------------------------------------------------------------------------
@@ -248,8 +227,6 @@ class CalibrationWizard(ExplainsDisabledKeys, Screen):
             earlier = [title for n, title in STEPS[: self.index] if self.status[n] != "ok"]
             if earlier:
                 return f"run the earlier steps first: {', '.join(earlier)}"
-            if self.flow is None:
-                return "the calibration flow is not available"
             return self.app.cell.refusal("calibrate")
         if action == "abandon" and self.running is not None:
             return "a step is running: STOP it first (space), then x leaves the wizard"
@@ -323,11 +300,10 @@ class CalibrationWizard(ExplainsDisabledKeys, Screen):
     def action_abandon(self) -> None:
         if self.check_action("abandon", ()) is not True:
             return
-        if self.flow is not None:
-            try:
-                self.flow.abandon()
-            except Exception as e:  # noqa: BLE001
-                self.app.note(f"abandoning the calibration: {e}", "warning")
+        try:
+            self.flow.abandon()
+        except Exception as e:  # noqa: BLE001
+            self.app.note(f"abandoning the calibration: {e}", "warning")
         if self.status["save"] != "ok":
             self.app.note("calibration abandoned; the previous calibration files are unchanged", "warning")
         self.app.pop_screen()

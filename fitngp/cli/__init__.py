@@ -1,7 +1,9 @@
-"""The ``fitngp`` command line.
+"""The ``fitngp`` command line: the one layer that parses arguments, loads the composed config
+(:mod:`fitngp.config`) and calls into the cell, the fit, the simulator, the UI and the benchmarks.
 
-Only the standard library is imported here: each subcommand's module is imported when that
-subcommand runs, so ``fitngp --help`` answers at once (no torch, OpenCV or vendor SDK).
+Every subcommand's handler lives in a module of this package (``fitngp.cli.run:cmd_run``, ...).
+Only the standard library is imported here: a handler's module is imported when its subcommand
+runs, so ``fitngp --help`` answers at once (no torch, OpenCV or vendor SDK).
 Exit codes: 0 done, 1 the job failed (the message says why), 2 bad usage or bad input.
 """
 
@@ -13,13 +15,13 @@ import sys
 
 # subcommand → "module:function"; the function takes the parsed args and returns an exit code
 HANDLERS = {
-    "run": "fitngp.cell.commands:cmd_run",
-    "calibrate": "fitngp.cell.calibrate:cmd_calibrate",
-    "sim": "fitngp.cell.sim_commands:cmd_sim",
-    "field": "fitngp.fitting.field.commands:cmd_field",
-    "fit": "fitngp.fitting.fit_commands:cmd_fit",
-    "bench": "fitngp.bench.commands:cmd_bench",
-    "config": "fitngp.commands:cmd_config",
+    "run": "fitngp.cli.run:cmd_run",
+    "calibrate": "fitngp.cli.calibrate:cmd_calibrate",
+    "sim": "fitngp.cli.sim:cmd_sim",
+    "field": "fitngp.cli.field:cmd_field",
+    "fit": "fitngp.cli.fit:cmd_fit",
+    "bench": "fitngp.cli.bench:cmd_bench",
+    "config": "fitngp.cli.config:cmd_config",
 }
 
 
@@ -128,15 +130,7 @@ def main(argv: list[str] | None = None) -> int:
         args = parser.parse_args(["run", *(argv if argv is not None else sys.argv[1:])])
     target = HANDLERS[command]
     module_name, func_name = target.split(":")
-    try:
-        module = importlib.import_module(module_name)
-        handler = getattr(module, func_name)
-    except (ModuleNotFoundError, AttributeError) as e:
-        missing = getattr(e, "name", "") or ""
-        if isinstance(e, AttributeError) or missing == module_name or module_name.startswith(missing + "."):
-            print(f"fitngp {command}: not built yet", file=sys.stderr)
-            return 2
-        raise
+    handler = getattr(importlib.import_module(module_name), func_name)
     return _run(handler, args)
 
 
@@ -167,6 +161,3 @@ def _run(handler, args) -> int:
             return 1
         raise
 
-
-if __name__ == "__main__":
-    sys.exit(main())

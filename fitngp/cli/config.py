@@ -4,12 +4,12 @@ from __future__ import annotations
 
 
 def cmd_config(args) -> int:
-    from fitngp.config import _SECTION_TYPES, load_config
+    from fitngp.config import SECTION_TYPES, load_config
     from fitngp.options import describe
 
     cfg = load_config(args.config)
     if args.show:
-        for name, cls in _SECTION_TYPES.items():
+        for name, cls in SECTION_TYPES.items():
             print(f"{name}:  # {cls.__doc__.strip().splitlines()[0]}")
             print(describe(cls, 2))
     else:

@@ -1,4 +1,4 @@
-"""``fitngp bench paper|field|fit|speed [--quick]``."""
+"""``fitngp bench paper|field|fit|speed [--quick]``: the benchmarks of :mod:`fitngp.bench` and `bench/`."""
 
 from __future__ import annotations
 
@@ -19,7 +19,7 @@ def cmd_bench(args) -> int:
     if args.suite == "paper":
         from fitngp.bench.paper import FULL, QUICK, SMOKE, run_paper
 
-        proto = SMOKE if getattr(args, "smoke", False) else QUICK if args.quick else FULL
+        proto = SMOKE if args.smoke else QUICK if args.quick else FULL
         if args.scenes:
             proto = _replace(proto, scenes=tuple(args.scenes.split(",")))
         if args.seeds:
@@ -28,11 +28,11 @@ def cmd_bench(args) -> int:
             proto = _replace(proto, budget_s=float(args.budget))
         if args.no_curves:
             proto = _replace(proto, views_curve=(), coverage_curve=())
-        jobs = int(getattr(args, "jobs", 1))
+        jobs = int(args.jobs)
         if jobs < 1:
             raise InputError(f"--jobs {jobs}: the number of cases run at once must be at least 1")
-        md = run_paper(config, out, proto, refit=bool(getattr(args, "refit", False)), jobs=jobs,
-                       report_only=bool(getattr(args, "report", False)))
+        md = run_paper(config, out, proto, refit=bool(args.refit), jobs=jobs,
+                       report_only=bool(args.report))
         print(md.read_text())
         print(f"written: {md} (+ .json, plots)")
         return 0

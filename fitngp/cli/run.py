@@ -5,7 +5,6 @@
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 
@@ -13,20 +12,20 @@ def _load(args):
     from fitngp.cell.runs import RunFolder
     from fitngp.config import load_config, with_overrides
 
-    resume = Path(args.resume) if getattr(args, "resume", None) else None
+    resume = Path(args.resume) if args.resume else None
     if resume is not None:
         run = RunFolder.open(resume)
         # the run's own config, unless the user names another one
-        config = load_config(args.config) if args.config else run.load_config()
-        if config.arm.driver == "sim" or getattr(args, "sim", False):
+        config = load_config(args.config or run.config_path)
+        if config.arm.driver == "sim" or args.sim:
             # an injected sim fault is the rehearsal the operator just went through: do not replay it
             config = with_overrides(config, sim={"faults": {"protective_stop_at_view": -1, "disconnect_at_view": -1,
                                                             "stall_at_view": -1, "camera_timeout_at_view": -1}})
     else:
         config = load_config(args.config)
-    if getattr(args, "budget", None):
+    if args.budget:
         config = with_overrides(config, field={"budget_s": float(args.budget)})
-    if getattr(args, "out", None):
+    if args.out:
         config = with_overrides(config, cell={"runs_dir": str(args.out)})
     return config, resume
 
@@ -36,14 +35,10 @@ def cmd_run(args) -> int:
 
     config, resume = _load(args)
     runs_dir = Path(config.cell.runs_dir) if resume is None else resume.parent
-    if not getattr(args, "headless", False):
-        try:
-            from fitngp.tui.app import run_app
-        except ImportError:
-            print("the operator UI is not built yet; use `fitngp run --headless` (add --sim for the simulated cell)",
-                  file=sys.stderr)
-            return 2
-        cell = Cell.from_config(config, sim=bool(args.sim), scene=args.scene, runs_dir=runs_dir)
+    cell = Cell.from_config(config, sim=bool(args.sim), scene=args.scene, runs_dir=runs_dir)
+    if not args.headless:
+        from fitngp.tui.app import run_app
+
         try:
             return int(run_app(config, cell) or 0)
         finally:
@@ -51,5 +46,4 @@ def cmd_run(args) -> int:
 
     from fitngp.cell.headless import run_headless
 
-    cell = Cell.from_config(config, sim=bool(args.sim), scene=args.scene, runs_dir=runs_dir)
     return run_headless(cell, resume_dir=resume)

@@ -21,7 +21,7 @@ import numpy as np
 
 
 def cmd_sim(args) -> int:
-    sub = getattr(args, "sim_command", None)
+    sub = args.sim_command
     if sub == "render":
         return _render(args)
     if sub == "scenes":

@@ -1,4 +1,4 @@
-"""``fitngp field train|render|export-mesh``."""
+"""``fitngp field train|render|export-mesh``: the radiance field of :mod:`fitngp.fitting.field`."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ def _config(args):
 
 
 def cmd_field(args) -> int:
-    sub = getattr(args, "field_command", None)
+    sub = args.field_command
     if sub == "train":
         return _train(args)
     if sub == "render":

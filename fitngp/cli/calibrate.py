@@ -1,0 +1,48 @@
+"""``fitngp calibrate [--headless] [--sim] [--out DIR]``: camera intrinsics and the eye-in-hand
+calibration, headless (every step, then the report) or in the operator UI's wizard."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def cmd_calibrate(args) -> int:
+    from fitngp.cell.calibrate import calibrate_cell, wizard_flow
+    from fitngp.config import load_config, with_overrides
+
+    config = load_config(args.config)
+    if args.sim:
+        config = with_overrides(config, arm={"driver": "sim"}, camera={"driver": "sim"})
+    if not args.headless:
+        # the operator UI on the cell; its calibration wizard drives wizard_flow(cell)
+        from fitngp.cell.cell import Cell
+        from fitngp.tui.app import run_app
+
+        cell = Cell.from_config(config, sim=bool(args.sim))
+        return int(run_app(config, cell, calibration_flow=wizard_flow, start="calibrate") or 0)
+
+    from fitngp.cell.drivers import build_drivers
+
+    out = Path(args.out) if args.out else config.resolve(config.calibration.out)
+    arm, camera, _gripper = build_drivers(config)
+    world = getattr(arm, "world", None)  # the simulated arm's world (its truth joins the report)
+
+    def progress(k: int, n: int, message: str) -> None:
+        print(f"[{k:2d}/{n}] {message}", flush=True)
+
+    arm.connect()
+    try:
+        camera.connect()
+        try:
+            outcome = calibrate_cell(config, arm, camera, out, sim_world=world, progress=progress,
+                                     log=lambda s: print(s, flush=True))
+        finally:
+            camera.close()
+    finally:
+        arm.close()
+    print(outcome.report)
+    print("")
+    for name, path in outcome.files.items():
+        print(f"wrote {name}: {path}")
+    print("timings: " + ", ".join(f"{k} {v:.1f}" for k, v in outcome.timings.items()))
+    return 0

@@ -1,0 +1,187 @@
+"""The fit's workflow on a trained field: propose → fit → score, the one sequence that both
+``fitngp fit`` (:mod:`fitngp.cli.fit`) and the cell's propose and fit stages
+(:mod:`fitngp.cell.pipeline`) call.
+
+Plain values in, plain values out: the fit's own :class:`~fitngp.fitting.config.FitConfig`, the
+scan centre (where the camera looked, base frame, m) and the table height the cell believes; no
+cell, driver or UI types.
+
+    found = propose(field, fit_config, scan_centre, table_z)
+    results, report = fit(field, catalogue, found.proposals, fit_config, found.table_z, views=views)
+    score(results, truth, report, models)      # in simulation, against the ground truth
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from fitngp.fitting.config import FitConfig
+from fitngp.fitting.fitness import beta_length
+from fitngp.fitting.proposals import Proposal, estimate_table_z, propose_from_density
+
+
+def table_height(field: Any, cfg: FitConfig, scan_centre: Sequence[float], table_z: float) -> float:
+    """The table plane, m: the field's own (a trained field knows it), else the density's top
+    slice near the scan centre (``cfg.table_from_density``), else ``table_z`` as configured."""
+    known = getattr(field, "table_z", None)
+    if known is not None:
+        return float(known)
+    table_z = float(table_z)
+    if cfg.table_from_density:
+        c = np.asarray(scan_centre, float)
+        est = estimate_table_z(field, [c[0] - 0.05, c[1] - 0.05, table_z - 0.02],
+                               [c[0] + 0.05, c[1] + 0.05, table_z + 0.02], 0.0005, beta_length(cfg))
+        if est is not None:
+            return est
+    return table_z
+
+
+def search_box(field: Any, cfg: FitConfig, scan_centre: Sequence[float],
+               table_z: float) -> tuple[np.ndarray, np.ndarray]:
+    """Where to look for objects: around the scan centre, from the table up, inside the field's box."""
+    c = np.asarray(scan_centre, float)
+    lo = np.array([c[0] - cfg.search_half_xy_m, c[1] - cfg.search_half_xy_m, table_z])
+    hi = np.array([c[0] + cfg.search_half_xy_m, c[1] + cfg.search_half_xy_m, table_z + cfg.search_height_m])
+    box = getattr(field, "box", None)
+    if box is not None:
+        lo = np.maximum(lo, np.asarray(box[0], float))
+        hi = np.minimum(hi, np.asarray(box[1], float))
+    return lo, hi
+
+
+@dataclass
+class Proposals:
+    """What :func:`propose` found: the table plane, the search box and the clusters above it
+    (``specks``: those too small to be an object)."""
+
+    table_z: float
+    lo: np.ndarray
+    hi: np.ndarray
+    proposals: list[Proposal]
+    specks: list[Proposal]
+
+    def to_json(self) -> dict[str, Any]:
+        return {"table_z": self.table_z, "search_box": [self.lo.tolist(), self.hi.tolist()],
+                "proposals": [p.to_json() for p in self.proposals], "specks": [p.to_json() for p in self.specks]}
+
+
+def proposals_from_json(entries: list[dict[str, Any]]) -> list[Proposal]:
+    """The proposals of :meth:`Proposals.to_json` (``proposals.json`` in a run folder) again."""
+    return [Proposal(centre=np.asarray(p["centre_m"], float), extent=np.asarray(p["extent_m"], float),
+                     volume_mm3=float(p.get("volume_mm3", 0.0)), source=p.get("source", "density"),
+                     label=int(p.get("label", 0)))
+            for p in entries]
+
+
+def propose(field: Any, cfg: FitConfig, scan_centre: Sequence[float], table_z: float) -> Proposals:
+    """Occupied clusters of the field's density above the table plane, in the search box (no
+    learned detector). ``table_z``: the configured table height (see :func:`table_height`)."""
+    import torch
+
+    z = table_height(field, cfg, scan_centre, table_z)
+    lo, hi = search_box(field, cfg, scan_centre, z)
+    with torch.no_grad():
+        props, small = propose_from_density(field, lo, hi, z, voxel=cfg.proposal_voxel_m,
+                                            beta_len=beta_length(cfg), occupied=cfg.proposal_occupancy,
+                                            clearance=cfg.table_clearance_m, min_volume_mm3=cfg.min_cluster_mm3)
+    return Proposals(z, lo, hi, props, small)
+
+
+def why_nothing_found(field: Any, cfg: FitConfig, found: Proposals) -> str:
+    """Why :func:`propose` found no cluster: the density above the table against what matter needs."""
+    import torch
+
+    from fitngp.fitting.bake import bake_density
+
+    sigma, _ = bake_density(field, found.lo + [0, 0, cfg.table_clearance_m], found.hi, 0.002)
+    need = -np.log(1 - cfg.proposal_occupancy) / beta_length(cfg)
+    top = float(torch.quantile(sigma.flatten()[:: max(1, sigma.numel() // 1_000_000)], 0.999))
+    return (f"no object found: the field's density above the table peaks at σ ≈ {top:.0f}/m (99.9th "
+            f"percentile), matter needs σ > {need:.0f}/m (occupancy {cfg.proposal_occupancy} at "
+            f"β_len {beta_length(cfg) * 1000:.1f} mm); the field is probably under-trained "
+            f"(see its report.json: steps, PSNR) — train longer (--budget) or lower fit.proposal_occupancy")
+
+
+def fit(field: Any, catalogue: Any, proposals: list[Proposal], cfg: FitConfig, table_z: float | None,
+        views: Any = None, progress: Callable[[str, float], None] | None = None) -> tuple[list, dict[str, Any]]:
+    """Every catalogue model at every proposal in one batch: ``(results, report)`` (see
+    :func:`fitngp.fitting.optimise.fit_objects`). ``views``: the captured views
+    (:class:`~fitngp.fitting.spin_views.PosedViews`) that read each spin, or None."""
+    import torch
+
+    from fitngp.fitting.optimise import fit_objects
+
+    report: dict[str, Any] = {}
+    with torch.no_grad():
+        results = fit_objects(field, catalogue, proposals, cfg, progress=progress, table_z=table_z,
+                              report=report, views=views)
+    return results, report
+
+
+def overlay_views(dataset: Any, count: int) -> list[int]:
+    """The ``count`` views the overlays are drawn on: the most top-down one and others spread evenly
+    over the scan (fewer when the scan has fewer views)."""
+    n = len(dataset)
+    picks = {reference_view(dataset)}
+    spread = min(max(count - 1, 1), n)
+    while len(picks) < min(count, n) and spread <= n:
+        picks = {reference_view(dataset), *[int(round(k)) for k in np.linspace(0, n - 1, spread)]}
+        spread += 1
+    return sorted(picks)
+
+
+def reference_view(dataset: Any) -> int:
+    """The most top-down view of the scan (the highest camera)."""
+    return int(np.argmax([f.base_T_cam[2, 3] for f in dataset.frames]))
+
+
+def score(results: list, truth: list, report: dict[str, Any], models: dict[str, Any]) -> None:
+    """Errors of every result matched to a true object (``r.error``: translation mm,
+    symmetry-aware rotation deg) and the summary in ``report["truth"]``: found, wrong model,
+    phantoms, medians and worst, the paper's pair errors, and the names missed and unmatched."""
+    from fitngp.fitting.metrics import add_s_mm, match_to_truth, mssd_mm, relative_errors
+
+    pairs = match_to_truth([(r.model, r.base_T_obj) for r in results], [(t.model, t.base_T_obj) for t in truth])
+    te, re, Te, Tt, syms = [], [], [], [], []
+    per = []
+    for ti, ei in pairs:
+        t = truth[ti]
+        if ei is None:
+            per.append({"truth": t.name, "model": t.model, "found": None})
+            continue
+        r = results[ei]
+        a = float(np.linalg.norm(r.base_T_obj[:3, 3] - t.base_T_obj[:3, 3]) * 1000)
+        b = t.symmetry.rotation_error_deg(r.base_T_obj[:3, :3], t.base_T_obj[:3, :3])
+        r.error = {"translation_mm": round(a, 4), "rotation_deg": round(b, 4)}
+        extra = {"add_s_mm": round(add_s_mm(models[r.model], r.base_T_obj, t.base_T_obj), 4),
+                 "mssd_mm": round(mssd_mm(models[r.model], r.base_T_obj, t.base_T_obj), 4)}
+        te.append(a)
+        re.append(b)
+        Te.append(r.base_T_obj)
+        Tt.append(t.base_T_obj)
+        syms.append(t.symmetry)
+        per.append({"truth": t.name, "model": t.model, "found": r.name, **r.error, **extra})
+    matched = {ei for _, ei in pairs if ei is not None}
+    # a result at a truth object's place with the wrong model
+    wrong = sum(1 for k, r in enumerate(results) if k not in matched
+                and any(np.linalg.norm(r.base_T_obj[:3, 3] - t.base_T_obj[:3, 3]) < 0.01 for t in truth))
+    pm, pd = relative_errors(Te, Tt, syms)
+    found_names = {p["found"] for p in per if p.get("found")}
+    report["truth"] = {
+        "objects": len(truth), "found": len(te), "wrong_model": wrong,
+        "phantoms": len(results) - len(matched) - wrong,
+        "median_translation_mm": float(np.median(te)) if te else float("nan"),
+        "median_rotation_deg": float(np.median(re)) if re else float("nan"),
+        "max_translation_mm": float(np.max(te)) if te else float("nan"),
+        "max_rotation_deg": float(np.max(re)) if re else float("nan"),
+        "pairs_median_mm": float(np.median(pm)) if len(pm) else float("nan"),
+        "pairs_median_deg": float(np.median(pd)) if len(pd) else float("nan"),
+        "per_object": per,
+        "matched": len(found_names),
+        "missed": [p["truth"] for p in per if not p.get("found")],
+        "phantom_names": [r.name for r in results if r.name not in found_names],
+    }

@@ -1,0 +1,52 @@
+"""The fit's workflow (fitngp.fitting.workflow): the pieces both `fitngp fit` and the cell's stages call."""
+
+from types import SimpleNamespace
+
+import numpy as np
+
+from fitngp.fitting.config import FitConfig
+from fitngp.fitting.workflow import overlay_views, proposals_from_json, reference_view, search_box
+
+
+def _dataset(heights):
+    frames = []
+    for z in heights:
+        T = np.eye(4)
+        T[2, 3] = z
+        frames.append(SimpleNamespace(base_T_cam=T))
+    return _Frames(frames)
+
+
+class _Frames:
+    def __init__(self, frames):
+        self.frames = frames
+
+    def __len__(self):
+        return len(self.frames)
+
+
+def test_overlays_always_include_the_reference_view():
+    ds = _dataset([0.1] * 40 + [0.5] + [0.1] * 37)  # the most top-down view is 40
+    assert reference_view(ds) == 40
+    assert overlay_views(ds, 3) == [0, 40, 77]
+    assert overlay_views(ds, 1) == [40]
+    small = _dataset([0.16, 0.14, 0.14])
+    assert overlay_views(small, 2) == [0, 2]  # two views, not the reference twice
+    assert overlay_views(small, 9) == [0, 1, 2]
+
+
+def test_search_box_is_around_the_scan_centre_and_inside_the_field():
+    cfg = FitConfig()
+    lo, hi = search_box(SimpleNamespace(box=None), cfg, (0.5, 0.1, 0.0), 0.02)
+    assert np.allclose((lo[:2] + hi[:2]) / 2, [0.5, 0.1]) and lo[2] == 0.02
+    assert np.isclose(hi[2] - lo[2], cfg.search_height_m)
+    clipped, _ = search_box(SimpleNamespace(box=([0.49, -1, -1], [1, 1, 1])), cfg, (0.5, 0.1, 0.0), 0.02)
+    assert clipped[0] == 0.49
+
+
+def test_proposals_round_trip_through_json():
+    from fitngp.fitting.proposals import Proposal
+
+    p = Proposal(centre=np.array([0.4, 0.0, 0.01]), extent=np.array([0.01, 0.02, 0.005]), volume_mm3=12.0, label=3)
+    (q,) = proposals_from_json([p.to_json()])
+    assert np.allclose(q.centre, p.centre) and np.allclose(q.extent, p.extent) and q.label == 3
