@@ -1,10 +1,12 @@
-# fitngp: `make demo` sets everything up and runs the simulated job; `make test` sets up and tests.
+# fitngp: `make demo` sets everything up and runs the simulated job; `make test` sets up and runs the
+# fast checks (ruff, the import layering, dead code, the tests not marked slow); `make test-all` adds
+# the slow ones (field training, whole jobs).
 PYTHON ?= python3
 VENV   ?= .venv
 BIN     = $(VENV)/bin
 STAMP   = $(VENV)/.fitngp-installed
 
-.PHONY: setup demo test lint bench clean
+.PHONY: setup demo test test-all test-slow lint deadcode clean
 
 # The venv sees the system's packages, so a torch the user already has (e.g. a CUDA build) is
 # kept; only when no torch imports do we install the CPU build 2.13.0 (pip finds it on disk here).
@@ -21,12 +23,29 @@ demo: $(STAMP)
 	$(BIN)/fitngp calibrate --headless --sim --out runs/calibration
 	$(BIN)/fitngp run --headless --sim --config config/demo.yaml
 
-test: $(STAMP)
-	$(BIN)/ruff check fitngp tests
+test: lint
+	$(BIN)/python -m pytest -q -m "not slow"
+
+# the tests marked slow: they train fields or run whole jobs (minutes on 2 cores)
+test-slow: $(STAMP)
+	$(BIN)/python -m pytest -q -m slow
+
+test-all: lint
 	$(BIN)/python -m pytest -q
 
+# ruff, the layering contracts of docs/architecture.md (pyproject's [tool.importlinter]) and dead code
 lint: $(STAMP)
-	$(BIN)/ruff check fitngp tests
+	$(BIN)/python -m ruff check fitngp tests
+	$(BIN)/lint-imports
+	$(MAKE) --no-print-directory deadcode
+
+# vulture reads fitngp/, tests/ and bench/ (a use anywhere counts) and reports what fitngp/ never uses;
+# vulture_whitelist.py names what frameworks, formats and protocols use
+deadcode: $(STAMP)
+	@out=$$($(BIN)/vulture fitngp tests bench vulture_whitelist.py --min-confidence 60 \
+	        --ignore-names "on_*,action_*" --exclude tests/__snapshots__ | grep '^fitngp/'); \
+	if [ -n "$$out" ]; then echo "$$out"; echo "dead code: delete it, or name its user in vulture_whitelist.py"; exit 1; fi; \
+	echo "vulture: no dead code in fitngp/"
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

@@ -46,11 +46,6 @@ def from_rotvec_pose(p: np.ndarray | tuple) -> np.ndarray:
     return make_T(Rotation.from_rotvec(p[3:6]).as_matrix(), p[:3])
 
 
-def to_rotvec_pose(T: np.ndarray) -> np.ndarray:
-    """4×4 → UR pose [x y z rx ry rz]."""
-    return np.concatenate([T[:3, 3], Rotation.from_matrix(T[:3, :3]).as_rotvec()])
-
-
 def look_at(eye: np.ndarray, target: np.ndarray, up_hint: np.ndarray | tuple = (0.0, 0.0, 1.0)) -> np.ndarray:
     """``base_T_cam`` (OpenCV axes) of a camera at ``eye`` looking at ``target``.
 

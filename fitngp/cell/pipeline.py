@@ -99,10 +99,10 @@ def scan_stage(ctx: StageContext) -> bool:
     q_now = ctx.arm.joint_positions()
     plan = plan_scan(cfg, q_now, skip_views=have)
     if not have:
-        ctx.log(plan.summary() if hasattr(plan, "summary") else f"scan of {len(plan.moves)} views planned")
+        ctx.log(plan.summary())
     else:
         ctx.log(f"scan re-planned from the arm's joints: {len(plan.moves)} views left, {len(have)} on disk")
-    for s in getattr(plan, "skipped", []) or []:
+    for s in plan.skipped:
         ctx.log(f"view {s.index} skipped: {s.reason}", "warning")
     on_frame = _truth_recorder(ctx)
 

@@ -199,10 +199,3 @@ class RunFolder:
 
     def __repr__(self) -> str:
         return f"RunFolder({str(self.root)!r})"
-
-
-def latest_run(runs_dir: str | Path) -> Path | None:
-    """The newest run folder under ``runs_dir`` (None if there is none)."""
-    runs = sorted((p for p in Path(runs_dir).glob("*") if (p / RUN_FILE).is_file()),
-                  key=lambda p: p.stat().st_mtime)
-    return runs[-1] if runs else None

@@ -194,12 +194,6 @@ def trilinear(grids: OccupancyGrids, points: torch.Tensor, grid_index: torch.Ten
     return val.view(shape), g.view(*shape, 3)
 
 
-def trilinear_autograd(grids: OccupancyGrids, points: torch.Tensor, grid_index: torch.Tensor) -> torch.Tensor:
-    """The plain lookup (value only, differentiable by autograd): the baseline the probe measured."""
-    val, _ = trilinear(grids, points, grid_index, grad=False)
-    return val
-
-
 def fitness_direct(field: DensityField, model: ObjectModel, base_T_obj: np.ndarray, cfg: FitConfig,
                    chunk: int = 500_000) -> np.ndarray:
     """Fitness of poses (B, 4, 4) by querying the density field itself (no bake): the reference."""

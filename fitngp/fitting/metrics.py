@@ -13,8 +13,6 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
@@ -22,14 +20,6 @@ from scipy.spatial import cKDTree
 from fitngp.fitting.models import ObjectModel
 from fitngp.fitting.symmetry import Symmetry
 from fitngp.geometry import invert
-
-
-def translation_error_mm(T_est: np.ndarray, T_true: np.ndarray) -> float:
-    return float(np.linalg.norm(np.asarray(T_est)[:3, 3] - np.asarray(T_true)[:3, 3]) * 1000.0)
-
-
-def rotation_error_deg(T_est: np.ndarray, T_true: np.ndarray, symmetry: Symmetry) -> float:
-    return symmetry.rotation_error_deg(np.asarray(T_est)[:3, :3], np.asarray(T_true)[:3, :3])
 
 
 def add_s_mm(model: ObjectModel, T_est: np.ndarray, T_true: np.ndarray) -> float:
@@ -67,18 +57,6 @@ def pair_error(T_est_i: np.ndarray, T_est_j: np.ndarray, T_true_i: np.ndarray, T
         if terr + rerr < best[0] + best[1]:
             best = (terr, rerr)
     return best
-
-
-@dataclass
-class Match:
-    """A truth object and the result matched to it (None: missed)."""
-
-    truth_index: int
-    result_index: int | None
-    translation_mm: float = float("nan")
-    rotation_deg: float = float("nan")
-    add_s_mm: float = float("nan")
-    mssd_mm: float = float("nan")
 
 
 def match_to_truth(est: list[tuple[str, np.ndarray]], truth: list[tuple[str, np.ndarray]],

@@ -65,10 +65,6 @@ class FitResult:
     def position(self) -> np.ndarray:
         return self.base_T_obj[:3, 3].copy()
 
-    @property
-    def quaternion_xyzw(self) -> np.ndarray:
-        return to_xyz_quat(self.canonical_T)[3:]
-
     def to_json(self) -> dict:
         T = self.canonical_T
         d = {"name": self.name, "model": self.model, "base_T_obj": T.tolist(),

@@ -566,9 +566,3 @@ class Renderer:
             vis = [v.reshape(len(g), S2).mean(axis=1) for v in vv]
         metal = self.materials[g]
         return self._shade(P, ns, view, self.colours[g], metal, vis, self.cfg.specular)
-
-
-def render_view(scene: Scene, base_T_cam: np.ndarray, K: Intrinsics, cfg: RenderConfig | None = None,
-                rng: np.random.Generator | None = None) -> RenderOutput:
-    """One-shot :meth:`Renderer.render` (build a :class:`Renderer` to render many views)."""
-    return Renderer(scene, cfg).render(base_T_cam, K, rng)

@@ -7,7 +7,6 @@ local box the local model answers (composite).
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -267,7 +266,3 @@ def write_ply(path: str | Path, verts: np.ndarray, faces: np.ndarray) -> None:
     fbuf["n"] = 3
     fbuf["i"] = faces
     atomic_write_bytes(path, header + verts.tobytes() + fbuf.tobytes())
-
-
-def summary_json(path: Path) -> dict[str, Any]:
-    return json.loads(path.read_text()) if path.is_file() else {}

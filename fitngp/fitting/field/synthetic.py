@@ -156,8 +156,3 @@ def write_scene(out_dir: str | Path, n_views: int = 16, width: int = 80, height:
                      "base_T_obj": make_T(np.eye(3), (BOX_MIN + BOX_MAX) / 2).tolist()}],
         "sim": {"analytic": True}})
     return out_dir
-
-
-def inside_objects(p: np.ndarray) -> np.ndarray:
-    """True where points lie inside the sphere or the box."""
-    return (np.linalg.norm(p - SPHERE_C, axis=-1) < SPHERE_R) | np.all((p > BOX_MIN) & (p < BOX_MAX), -1)
