@@ -28,31 +28,10 @@ import numpy as np
 import torch
 
 from fitngp.fitting.config import FitConfig
+from fitngp.fitting.field.poses import rotvec_to_matrix
 from fitngp.fitting.fitness import OccupancyGrids, SampleSet, trilinear
 
 Progress = Callable[[str, float], None]
-
-
-def hat(w: torch.Tensor) -> torch.Tensor:
-    """(…, 3) → (…, 3, 3) skew-symmetric matrices."""
-    z = torch.zeros_like(w[..., 0])
-    return torch.stack([torch.stack([z, -w[..., 2], w[..., 1]], -1),
-                        torch.stack([w[..., 2], z, -w[..., 0]], -1),
-                        torch.stack([-w[..., 1], w[..., 0], z], -1)], -2)
-
-
-def so3_exp(w: torch.Tensor) -> torch.Tensor:
-    """Rodrigues: rotation vectors (…, 3) → rotations (…, 3, 3), exact near zero."""
-    theta2 = (w * w).sum(-1, keepdim=True)[..., None]
-    small = theta2 < 1e-8
-    # the unused branch must stay finite too, or autograd turns 0 · inf into NaN at w = 0
-    t2 = torch.where(small, torch.ones_like(theta2), theta2)
-    theta = t2.sqrt()
-    a = torch.where(small, 1 - theta2 / 6, torch.sin(theta) / theta)
-    b = torch.where(small, 0.5 - theta2 / 24, (1 - torch.cos(theta)) / t2)
-    K = hat(w)
-    eye = torch.eye(3, dtype=w.dtype, device=w.device).expand(K.shape)
-    return eye + a * K + b * (K @ K)
 
 
 @dataclass
@@ -196,7 +175,7 @@ def optimise_fast(grids: OccupancyGrids, samples: SampleSet, batch: Batch, cfg: 
             c1, c2 = 1 - b1 ** it, 1 - b2 ** it
             step_w = scale * cfg.lr_rotation * (m_w / c1) / ((v_w / c2).sqrt() + eps)
             step_t = scale * cfg.lr_translation * (m_t / c1) / ((v_t / c2).sqrt() + eps)
-            R = so3_exp(step_w) @ R
+            R = rotvec_to_matrix(step_w) @ R
             t = t + step_t
             if progress is not None and it % 20 == 0:
                 progress("fit", it / cfg.iterations)
@@ -241,7 +220,7 @@ def optimise_plain(grids: OccupancyGrids, samples: SampleSet, batch: Batch, cfg:
     Q = samples.points[batch.model, :n].reshape(-1, n * B, 3)
     for it in range(cfg.iterations):
         opt.zero_grad(set_to_none=True)
-        R = so3_exp(omega) @ R0
+        R = rotvec_to_matrix(omega) @ R0
         Y = torch.bmm(Q, R.transpose(1, 2)) + t[:, None, :]
         val, _ = trilinear(grids, Y, batch.grid, grad=False)
         if grids.floor_z is not None:
@@ -255,7 +234,7 @@ def optimise_plain(grids: OccupancyGrids, samples: SampleSet, batch: Batch, cfg:
         if progress is not None and (it + 1) % 20 == 0:
             progress("fit", (it + 1) / cfg.iterations)
     with torch.no_grad():
-        R = so3_exp(omega) @ R0
+        R = rotvec_to_matrix(omega) @ R0
         U, _, Vh = torch.linalg.svd(R)
         R = U @ Vh
         f, _, _ = _evaluate(grids, samples, R, t, batch.model, batch.grid, n, cfg.chunk_points, grad=False)
