@@ -22,12 +22,12 @@ from fitngp.cell.config import CellConfig, ScanConfig
 from fitngp.drivers.config import ArmConfig, CameraConfig, GripperConfig
 from fitngp.fitting.config import FieldConfig, FitConfig, ObjectsConfig
 from fitngp.options import ConfigError, YamlDoc, build, load_yaml, merge, with_overrides
+from fitngp.resources import config_dir, shipped
 from fitngp.sim.config import SimConfig
 
 __all__ = ["Config", "DEFAULT_CONFIG", "SECTION_TYPES", "load_config", "with_overrides"]
 
-PROJECT_ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_CONFIG = PROJECT_ROOT / "config" / "sim.yaml"
+DEFAULT_CONFIG = config_dir() / "sim.yaml"
 
 
 @dataclass(frozen=True)
@@ -48,11 +48,9 @@ class Config:
     source: str = ""
 
     def resolve(self, path: str | Path) -> Path:
-        """A path from the config: absolute, or relative to the project root (as shipped)."""
-        p = Path(path)
-        if p.is_absolute() or p.exists():
-            return p
-        return PROJECT_ROOT / p
+        """A path from the config: absolute or existing as given, ``config/...`` in the shipped
+        configs (the checkout's or the installed package's), else relative to the checkout."""
+        return shipped(path)
 
 
 SECTION_TYPES = {
@@ -80,8 +78,11 @@ def _load_layers(path: Path, seen: tuple[Path, ...] = ()) -> list[YamlDoc]:
 
 
 def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> Config:
-    """Load, validate and compose a config file (default ``config/sim.yaml``)."""
+    """Load, validate and compose a config file (default ``config/sim.yaml``). A shipped preset
+    is found by its ``config/...`` name from any folder."""
     path = Path(path) if path is not None else DEFAULT_CONFIG
+    if not path.exists() and path.parts and path.parts[0] == "config":
+        path = shipped(path)
     layers = _load_layers(path)
     sections: dict[str, Any] = {}
     for doc in layers:

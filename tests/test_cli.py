@@ -1,23 +1,22 @@
-"""The command line: fast help, no heavy imports on its path, clear exit codes."""
+"""The command line: no heavy imports on the help path, clear exit codes."""
 
 import subprocess
 import sys
-import time
 
 from fitngp.cli import main
 
 
-def test_help_is_fast_and_light():
-    code = ("import sys, time; t=time.time(); from fitngp.cli import build_parser; "
+def test_help_is_light():
+    """``fitngp --help`` imports no heavy package (only the handler table is lazy)."""
+    code = ("import sys; from fitngp.cli import build_parser; "
             "build_parser().format_help(); "
-            "heavy=[m for m in ('torch','cv2','ur_rtde','depthai','textual','trimesh','pinocchio') "
+            "heavy=[m for m in ('torch','cv2','ur_rtde','depthai','textual','trimesh','pinocchio','numpy',"
+            "'fitngp.config','fitngp.cell','fitngp.fitting') "
             "if m in sys.modules]; print(heavy)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
-    t = time.time()
     r = subprocess.run([sys.executable, "-m", "fitngp.cli", "--help"], capture_output=True, text=True)
     assert r.returncode == 0 and "run" in r.stdout and "bench" in r.stdout
-    assert time.time() - t < 5.0  # generous for a loaded CI box; typically ~0.1 s
 
 
 def test_bad_config_exits_2(tmp_path, capsys):

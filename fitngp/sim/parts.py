@@ -26,6 +26,7 @@ import numpy as np
 import trimesh
 
 from fitngp.errors import InputError
+from fitngp.resources import config_dir
 
 # ISO dimensions, mm
 M8_AF = 13.0            # across flats of nut and bolt head
@@ -57,7 +58,7 @@ PART_NAMES: tuple[str, ...] = tuple(SYMMETRY)
 #: The default material of each part: zinc-plated steel glints, the box is cardboard.
 MATERIAL: dict[str, str] = {name: "metal" for name in PART_NAMES} | {"box": "matte"}
 
-MESH_DIR = Path(__file__).resolve().parents[2] / "config" / "meshes"
+MESH_DIR = config_dir() / "meshes"
 
 
 def _circle(r: float, n: int = SEGMENTS):
