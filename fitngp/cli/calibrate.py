@@ -5,23 +5,22 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from fitngp.cell.calibrate import calibrate_cell, wizard_flow
+from fitngp.cell.cell import Cell
+from fitngp.cell.drivers import build_drivers
+from fitngp.config import load_config, with_overrides
+
 
 def cmd_calibrate(args) -> int:
-    from fitngp.cell.calibrate import calibrate_cell, wizard_flow
-    from fitngp.config import load_config, with_overrides
-
     config = load_config(args.config)
     if args.sim:
         config = with_overrides(config, arm={"driver": "sim"}, camera={"driver": "sim"})
     if not args.headless:
         # the operator UI on the cell; its calibration wizard drives wizard_flow(cell)
-        from fitngp.cell.cell import Cell
         from fitngp.tui.app import run_app
 
         cell = Cell.from_config(config, sim=bool(args.sim))
         return int(run_app(config, cell, calibration_flow=wizard_flow, start="calibrate") or 0)
-
-    from fitngp.cell.drivers import build_drivers
 
     out = Path(args.out) if args.out else config.resolve(config.calibration.out)
     arm, camera, _gripper = build_drivers(config)

@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
+from fitngp.config import SECTION_TYPES, load_config
+from fitngp.options import describe
+
 
 def cmd_config(args) -> int:
-    from fitngp.config import SECTION_TYPES, load_config
-    from fitngp.options import describe
-
     cfg = load_config(args.config)
     if args.show:
         for name, cls in SECTION_TYPES.items():

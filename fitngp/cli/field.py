@@ -2,13 +2,21 @@
 
 from __future__ import annotations
 
+import signal
 import sys
+from dataclasses import replace
 from pathlib import Path
+
+import numpy as np
+
+from fitngp.config import load_config
+from fitngp.dataset import load_dataset
+from fitngp.errors import InputError
+from fitngp.fitting.field import load_field, train_field
+from fitngp.io import write_image
 
 
 def _config(args):
-    from fitngp.config import load_config
-
     return load_config(args.config)
 
 
@@ -25,13 +33,6 @@ def cmd_field(args) -> int:
 
 
 def _train(args) -> int:
-    import signal
-    from dataclasses import replace
-
-    from fitngp.dataset import load_dataset
-    from fitngp.errors import InputError
-    from fitngp.fitting.field import train_field
-
     cfg = _config(args)
     fcfg = cfg.field
     if args.budget is not None:
@@ -88,18 +89,10 @@ def _train(args) -> int:
 
 
 def _render(args) -> int:
-    import numpy as np
-
-    from fitngp.dataset import load_dataset
-    from fitngp.fitting.field import load_field
-    from fitngp.io import write_image
-
     cfg = _config(args)
     field = load_field(args.field_dir, cfg.field.device)
     ds_path = args.dataset or field.meta.get("dataset")
     if not ds_path:
-        from fitngp.errors import InputError
-
         raise InputError("--dataset: the field does not name its training set; pass the dataset to render")
     ds = load_dataset(ds_path)
     out = Path(args.out)
@@ -123,9 +116,6 @@ def _render(args) -> int:
 
 
 def _export_mesh(args) -> int:
-    from fitngp.errors import InputError
-    from fitngp.fitting.field import load_field
-
     cfg = _config(args)
     if args.voxel <= 0:
         raise InputError("--voxel: must be > 0 m")

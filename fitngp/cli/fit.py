@@ -17,10 +17,20 @@ from pathlib import Path
 
 import numpy as np
 
+from fitngp.config import load_config
+from fitngp.dataset import load_dataset
+from fitngp.errors import InputError
+from fitngp.fitting.catalogue import load_catalogue
+from fitngp.fitting.field import load_field, train_field
+from fitngp.fitting.overlay import write_overlays
+from fitngp.fitting.results import load_truth, write_bop_csv, write_poses_json
+from fitngp.fitting.spin_views import PosedViews
+from fitngp.fitting.workflow import fit, overlay_views, propose, reference_view, score, why_nothing_found
+from fitngp.io import atomic_write_json
+
 
 def _field(args, cfg, dataset, out: Path):
     """The density field: loaded from --field, or trained into OUT/field."""
-    from fitngp.fitting.field import load_field, train_field
 
     if args.field:
         print(f"field: loading {args.field}", file=sys.stderr)
@@ -33,16 +43,6 @@ def _field(args, cfg, dataset, out: Path):
 
 
 def cmd_fit(args) -> int:
-    from fitngp.config import load_config
-    from fitngp.dataset import load_dataset
-    from fitngp.errors import InputError
-    from fitngp.fitting.catalogue import load_catalogue
-    from fitngp.fitting.overlay import write_overlays
-    from fitngp.fitting.results import load_truth, write_bop_csv, write_poses_json
-    from fitngp.fitting.spin_views import PosedViews
-    from fitngp.fitting.workflow import fit, overlay_views, propose, reference_view, score, why_nothing_found
-    from fitngp.io import atomic_write_json
-
     cfg = load_config(args.config)
     fc = cfg.fit
     out = Path(args.out)

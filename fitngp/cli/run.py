@@ -7,11 +7,13 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from fitngp.cell.cell import Cell
+from fitngp.cell.headless import run_headless
+from fitngp.cell.runs import RunFolder
+from fitngp.config import load_config, with_overrides
+
 
 def _load(args):
-    from fitngp.cell.runs import RunFolder
-    from fitngp.config import load_config, with_overrides
-
     resume = Path(args.resume) if args.resume else None
     if resume is not None:
         run = RunFolder.open(resume)
@@ -31,8 +33,6 @@ def _load(args):
 
 
 def cmd_run(args) -> int:
-    from fitngp.cell.cell import Cell
-
     config, resume = _load(args)
     runs_dir = Path(config.cell.runs_dir) if resume is None else resume.parent
     cell = Cell.from_config(config, sim=bool(args.sim), scene=args.scene, runs_dir=runs_dir)
@@ -43,7 +43,5 @@ def cmd_run(args) -> int:
             return int(run_app(config, cell) or 0)
         finally:
             cell.close()
-
-    from fitngp.cell.headless import run_headless
 
     return run_headless(cell, resume_dir=resume)

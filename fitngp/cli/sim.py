@@ -19,20 +19,24 @@ from typing import Any
 
 import numpy as np
 
+from fitngp.cell.drivers import build_drivers
+from fitngp.cell.scan import plan_scan, run_scan
+from fitngp.config import load_config, with_overrides
+from fitngp.errors import InputError
+from fitngp.sim.parts import write_meshes
+from fitngp.sim.scene import scene_names
+from fitngp.sim.truth import TruthWriter
+
 
 def cmd_sim(args) -> int:
     sub = args.sim_command
     if sub == "render":
         return _render(args)
     if sub == "scenes":
-        from fitngp.sim.scene import scene_names
-
         for name in scene_names():
             print(name)
         return 0
     if sub == "parts":
-        from fitngp.sim.parts import write_meshes
-
         for p in write_meshes(Path(args.out)):
             print(p)
         return 0
@@ -45,7 +49,6 @@ def scan_overrides(scan, views: int | None) -> dict[str, Any]:
     worth of views (scaled per ring) when N exceeds it."""
     if views is None:
         return {}
-    from fitngp.errors import InputError
 
     if views < 1:
         raise InputError(f"--views: {views} is not a number of views; pass N >= 1")
@@ -76,11 +79,6 @@ class _RecordingRenderer:
 
 
 def _render(args) -> int:
-    from fitngp.cell.drivers import build_drivers
-    from fitngp.cell.scan import plan_scan, run_scan
-    from fitngp.config import load_config, with_overrides
-    from fitngp.sim.truth import TruthWriter
-
     config = load_config(args.config)
     changes: dict[str, dict[str, Any]] = {"arm": {"driver": "sim"}, "camera": {"driver": "sim"}}
     if args.scene:
