@@ -4,9 +4,12 @@ are written, and a rerun resumes from the stored cases instead of recomputing th
 import json
 import math
 
+import pytest
+
 from fitngp.cli import main
 
 
+@pytest.mark.slow
 def test_bench_paper_smoke_writes_every_table_and_plot_and_resumes(tmp_path, capsys):
     out = tmp_path / "bench"
     assert main(["bench", "paper", "--smoke", "--out", str(out)]) == 0
@@ -50,6 +53,7 @@ def test_bench_paper_smoke_writes_every_table_and_plot_and_resumes(tmp_path, cap
     assert capsys.readouterr().out.count("already done (resumed)") == 6
 
 
+@pytest.mark.slow
 def test_bench_paper_runs_cases_in_parallel_workers_and_reports_a_partial_run(tmp_path, capsys):
     out = tmp_path / "bench"
     assert main(["bench", "paper", "--smoke", "--jobs", "2", "--out", str(out)]) == 0

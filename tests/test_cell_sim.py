@@ -154,6 +154,7 @@ def headless_run(tmp_path_factory) -> Path:
     return run
 
 
+@pytest.mark.slow
 def test_headless_sim_run_writes_the_whole_run_folder(headless_run):
     run = headless_run
     for name in ("config.yaml", "run.json", "log.jsonl", "scan/transforms.json", "scan/truth.json",
@@ -173,6 +174,7 @@ def test_headless_sim_run_writes_the_whole_run_folder(headless_run):
     assert all(meta["stages"][s]["status"] == "done" for s in ("scan", "field", "propose", "fit"))
 
 
+@pytest.mark.slow
 def test_stop_during_real_training_then_resume_from_the_checkpoint(tmp_path, headless_run):
     from fitngp.cell.pipeline import DEFAULT_STAGES, field_stage
 

@@ -45,6 +45,7 @@ def trained(scene, tmp_path_factory):
     return field, report, out, events
 
 
+@pytest.mark.slow
 def test_smoke_loss_falls_surface_dense_free_space_empty(trained):
     field, report, out, events = trained
     assert report["steps"] == 160 and report["stopped_by"] == "max_steps"
@@ -69,6 +70,7 @@ def test_smoke_loss_falls_surface_dense_free_space_empty(trained):
     assert report["occupied_fraction"] < 0.75  # empty space was pruned (the rest: unseen, inside, fog)
 
 
+@pytest.mark.slow
 def test_field_is_a_density_field_and_checks_input(trained):
     field = trained[0]
     assert isinstance(field, DensityField)
@@ -82,6 +84,7 @@ def test_field_is_a_density_field_and_checks_input(trained):
         field.density(torch.zeros(4, 2))
 
 
+@pytest.mark.slow
 def test_outputs_on_disk_and_reload(trained, scene):
     field, report, out, _ = trained
     for name in ("field.pt", "field.json", "transforms_refined.json", "pose_corrections.json", "report.json"):
@@ -98,6 +101,7 @@ def test_outputs_on_disk_and_reload(trained, scene):
     assert report["camera_error_after"]["translation_mm_median"] < 1e-3  # float32 round trip
 
 
+@pytest.mark.slow
 def test_render_bake_and_mesh(trained, scene, tmp_path):
     field = trained[0]
     ds = load_dataset(scene)
@@ -116,6 +120,7 @@ def test_render_bake_and_mesh(trained, scene, tmp_path):
     assert info["faces"] > 10 and (tmp_path / "m.ply").read_bytes().startswith(b"ply\n")
 
 
+@pytest.mark.slow
 def test_local_field_composite(trained, scene):
     field, report, out, _ = trained
     ds = load_dataset(scene)
@@ -133,6 +138,7 @@ def test_local_field_composite(trained, scene):
     assert float(comp.density(outside)) == pytest.approx(float(field.density(outside)), rel=1e-5)
 
 
+@pytest.mark.slow
 def test_stop_then_resume(scene, tmp_path):
     ds = load_dataset(scene)
     calls = {"n": 0}
@@ -148,6 +154,7 @@ def test_stop_then_resume(scene, tmp_path):
     assert any(e["event"] == "resumed" for e in rep2["pose_refinement"]["events"])
 
 
+@pytest.mark.slow
 def test_diverging_pose_refinement_is_rolled_back(tmp_path):
     ds_dir = write_scene(tmp_path / "ds", n_views=14, width=64, height=48, pose_error_mm=1.0, pose_error_deg=0.1)
     ds = load_dataset(ds_dir)

@@ -23,6 +23,7 @@ from fitngp.fitting.symmetry import parse_symmetry
 
 torch.set_num_threads(1)  # see test_fit_core.py
 ROOT = Path(__file__).resolve().parents[1]
+pytestmark = pytest.mark.slow  # a whole scene: rendered, baked, fitted (a minute and more on 2 cores)
 
 
 @pytest.fixture(scope="module")

@@ -152,6 +152,7 @@ def test_fault_mid_scan_banner_then_resume_completes_the_scan(tmp_path):
         cell.close()
 
 
+@pytest.mark.slow
 def test_full_real_job_reaches_results(tmp_path):
     config = tiny_config(tmp_path)
     cell = Cell.from_config(config, sim=True)
