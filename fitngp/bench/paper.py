@@ -432,13 +432,10 @@ def _stamped(fn: Callable[..., dict], commit: str) -> dict:
 def _worker_init(threads: int) -> None:
     import os
 
-    os.environ["OMP_NUM_THREADS"] = str(threads)
-    try:
-        import torch
+    os.environ["OMP_NUM_THREADS"] = str(threads)  # before torch starts its thread pool
+    import torch
 
-        torch.set_num_threads(threads)
-    except ImportError:  # reported by the field itself
-        pass
+    torch.set_num_threads(threads)
 
 
 def _timed(fn: Callable[[], dict]) -> dict:
