@@ -29,3 +29,15 @@ def test_bad_config_exits_2(tmp_path, capsys):
 
 def test_config_ok(capsys):
     assert main(["config"]) == 0
+
+
+def test_every_subcommand_has_its_handler():
+    import importlib
+
+    from fitngp.cli import HANDLERS, build_parser
+
+    commands = set(build_parser()._subparsers._group_actions[0].choices)
+    assert commands == set(HANDLERS)
+    for target in HANDLERS.values():
+        module, func = target.split(":")
+        assert module.startswith("fitngp.cli.") and callable(getattr(importlib.import_module(module), func))
