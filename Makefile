@@ -42,10 +42,8 @@ lint: $(STAMP)
 # vulture reads fitngp/, tests/ and bench/ (a use anywhere counts) and reports what fitngp/ never uses;
 # vulture_whitelist.py names what frameworks, formats and protocols use
 deadcode: $(STAMP)
-	@out=$$($(BIN)/vulture fitngp tests bench vulture_whitelist.py --min-confidence 60 \
-	        --ignore-names "on_*,action_*" --exclude tests/__snapshots__ | grep '^fitngp/'); \
-	if [ -n "$$out" ]; then echo "$$out"; echo "dead code: delete it, or name its user in vulture_whitelist.py"; exit 1; fi; \
-	echo "vulture: no dead code in fitngp/"
-
-clean:
-	rm -rf $(VENV) runs .pytest_cache
+	@out=$$(mktemp); $(BIN)/vulture fitngp tests bench vulture_whitelist.py --min-confidence 60 \
+	    --ignore-names "on_*,action_*" --exclude tests/__snapshots__ > $$out; rc=$$?; \
+	if [ $$rc -ne 0 ] && [ $$rc -ne 3 ]; then cat $$out; rm -f $$out; echo "vulture failed ($$rc)"; exit $$rc; fi; \
+	if grep '^fitngp/' $$out; then rm -f $$out; echo "dead code: delete it, or name its user in vulture_whitelist.py"; exit 1; fi; \
+	rm -f $$out; echo "vulture: no dead code in fitngp/"
