@@ -4,7 +4,6 @@ file). Each is used by a framework, a file format, a wire protocol or a reader o
 # ruff: noqa
 # mypy: ignore-errors
 from fitngp.calibration.validate import PoseErrorStats
-from fitngp.drivers.base import Gripper
 
 # the CLI's handler table names them as "module:function" strings (fitngp/cli/__init__.py)
 cmd_bench, cmd_calibrate, cmd_config, cmd_field, cmd_fit, cmd_run, cmd_sim
@@ -23,9 +22,6 @@ can_focus  # textual widgets
 DEFAULT_CSS, CSS_PATH, TITLE, ENABLE_COMMAND_PALETTE  # textual App / Widget class attributes
 get_default_screen  # textual App hook
 forward  # torch.nn.Module.forward, called through __call__
-
-# the Gripper protocol: the contract the Robotiq driver and the simulated gripper implement
-Gripper
 
 # register and command codes of the Robotiq Modbus map and the RTDE wire protocol, kept complete
 GSTA_ACTIVATING, GSTA_RESET, GOBJ_AT_POSITION, going, current_ma

@@ -49,7 +49,7 @@ from fitngp.cell.machine import (
 from fitngp.cell.pipeline import Pipeline, StageContext
 from fitngp.cell.progress import Channel, LogLine, Progress
 from fitngp.cell.runs import JOB_STAGES, RunFolder
-from fitngp.drivers.base import ArmStatus, DriverFault
+from fitngp.drivers.base import Arm, ArmStatus, Camera, DriverFault, Gripper
 
 log = logging.getLogger(__name__)
 
@@ -59,8 +59,9 @@ _WAITING = (State.PAUSED, State.FAULT, State.STOPPED)
 class Cell:
     """The robot cell. See the module docstring for the threading model and the fault policy."""
 
-    def __init__(self, config: Any, *, arm: Any, camera: Any, gripper: Any = None, channel: Channel | None = None,
-                 runs_dir: Path | None = None, pipeline: Pipeline | None = None, sim_world: Any = None):
+    def __init__(self, config: Any, *, arm: Arm, camera: Camera, gripper: Gripper | None = None,
+                 channel: Channel | None = None, runs_dir: Path | None = None, pipeline: Pipeline | None = None,
+                 sim_world: Any = None):
         self.config = config
         self.arm = arm
         self.camera = camera

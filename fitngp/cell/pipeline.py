@@ -23,6 +23,7 @@ from typing import Any
 from fitngp.cell.machine import Stage
 from fitngp.cell.progress import Channel
 from fitngp.cell.runs import RunFolder
+from fitngp.drivers.base import Arm, Camera, Gripper
 from fitngp.io import atomic_write_json
 
 
@@ -32,9 +33,9 @@ class StageContext:
 
     config: Any
     run: RunFolder
-    arm: Any
-    camera: Any
-    gripper: Any
+    arm: Arm
+    camera: Camera
+    gripper: Gripper | None
     channel: Channel
     stage: Stage
     should_stop: Callable[[], bool] = lambda: False
