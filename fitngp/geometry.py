@@ -5,9 +5,6 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-# OpenCV camera (x right, y down, z forward) → OpenGL camera (x right, y up, z backward)
-CV_TO_GL = np.diag([1.0, -1.0, -1.0, 1.0])
-
 
 def make_T(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     """4×4 from a 3×3 rotation and a translation."""
@@ -47,11 +44,6 @@ def from_rotvec_pose(p: np.ndarray | tuple) -> np.ndarray:
     """UR pose [x y z rx ry rz] (axis-angle) → 4×4."""
     p = np.asarray(p, dtype=float)
     return make_T(Rotation.from_rotvec(p[3:6]).as_matrix(), p[:3])
-
-
-def to_rotvec_pose(T: np.ndarray) -> np.ndarray:
-    """4×4 → UR pose [x y z rx ry rz]."""
-    return np.concatenate([T[:3, 3], Rotation.from_matrix(T[:3, :3]).as_rotvec()])
 
 
 def look_at(eye: np.ndarray, target: np.ndarray, up_hint: np.ndarray | tuple = (0.0, 0.0, 1.0)) -> np.ndarray:

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fitngp.drivers.base import Intrinsics
+from fitngp.camera import Intrinsics
 from fitngp.sim.config import RenderConfig
 from fitngp.sim.scene import Scene
 from fitngp.sim.textures import MipTexture, paper_albedo
@@ -566,9 +566,3 @@ class Renderer:
             vis = [v.reshape(len(g), S2).mean(axis=1) for v in vv]
         metal = self.materials[g]
         return self._shade(P, ns, view, self.colours[g], metal, vis, self.cfg.specular)
-
-
-def render_view(scene: Scene, base_T_cam: np.ndarray, K: Intrinsics, cfg: RenderConfig | None = None,
-                rng: np.random.Generator | None = None) -> RenderOutput:
-    """One-shot :meth:`Renderer.render` (build a :class:`Renderer` to render many views)."""
-    return Renderer(scene, cfg).render(base_T_cam, K, rng)
