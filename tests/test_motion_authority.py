@@ -51,7 +51,8 @@ def test_k_during_a_scan_is_refused_with_the_reason_and_the_arm_only_scans(tmp_p
             assert "Calibrate: the cell is scanning: calibration moves the arm" in log_text(app)
             # the reason reaches the operator as a notification too
             assert any("calibration moves the arm" in n.message for n in app._notifications)
-            await wait_for(pilot, lambda: cell.state is State.DONE, what="the job's end")
+            await wait_for(pilot, lambda: cell.state is State.DONE and not isinstance(app.screen, OperatorScreen),
+                           what="the job's end and its results screen")
     asyncio.run(main())
     assert flow.calls == []  # no wizard step ran
     assert cell.arm.steps == VIEWS * MOVE_STEPS  # every control period the arm moved belongs to the scan

@@ -46,6 +46,7 @@ class ImagePane(Vertical):
         self._renderer = renderer
         self._empty = empty
         self.path: Path | None = None
+        self._pending: tuple[str | Path | None] | None = None
 
     def compose(self) -> ComposeResult:
         yield Static(self._title, classes="image-title")
@@ -55,9 +56,22 @@ class ImagePane(Vertical):
         yield image
         yield Static("", classes="image-caption")
 
+    def on_mount(self) -> None:
+        if self._pending is not None:
+            self.show(self._pending[0])
+
     def show(self, path: str | Path | None) -> None:
-        """Show the image at ``path`` (None: the placeholder). A file that cannot be read shows why."""
-        image = self.query_one(".image")
+        """Show the image at ``path`` (None: the placeholder). A file that cannot be read shows why.
+        Before the pane's own parts exist (a screen's ``on_mount`` can come first) the path waits
+        for them."""
+        from textual.css.query import NoMatches
+
+        try:
+            image = self.query_one(".image")
+        except NoMatches:
+            self._pending = (path,)
+            return
+        self._pending = None
         empty = self.query_one(".image-empty", Static)
         caption = self.query_one(".image-caption", Static)
         if path is None:

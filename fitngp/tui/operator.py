@@ -61,6 +61,9 @@ class OperatorScreen(ExplainsDisabledKeys, Screen):
         self._shown_state: State | None = None
         self._early: list[object] = []  # cell messages that arrived before the widgets existed
 
+    def on_unmount(self) -> None:
+        self._ready = False  # a job's last message can arrive while the app is closing: nothing to show it on
+
     def on_mount(self) -> None:
         self._ready = True
         for item in self._early:
