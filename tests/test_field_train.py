@@ -24,7 +24,7 @@ def tiny_config(**kw) -> FieldConfig:
     base = dict(device="cpu", threads=1, budget_s=600.0, max_steps=160, half_extent_xy=0.06, height=0.04,
                 voxel_schedule=(0.004, 0.002), schedule_at=(0.0, 0.4), downscale=1, batch_rays=768,
                 table_texel=0.002,
-                eval_every_s=1e9, eval_downscale=1, warmup_steps=40, occupancy_every=16, local_fields=False,
+                eval_every_s=1e9, eval_every_steps=0, eval_downscale=1, warmup_steps=40, occupancy_every=16, local_fields=False,
                 holdout_every=6)
     base.update(kw)
     return replace(FieldConfig(), **base)
@@ -152,7 +152,7 @@ def test_diverging_pose_refinement_is_rolled_back(tmp_path):
     ds_dir = write_scene(tmp_path / "ds", n_views=14, width=64, height=48, pose_error_mm=1.0, pose_error_deg=0.1)
     ds = load_dataset(ds_dir)
     cfg = tiny_config(max_steps=100, lr_pose_translation=0.5, lr_pose_rotation=2.0, pose_start=0.3,
-                      per_frame_lr_scale=1.0, eval_every_s=0.5, max_pose_translation=0.01, max_pose_rotation_deg=2.0)
+                      per_frame_lr_scale=1.0, eval_every_steps=10, max_pose_translation=0.01, max_pose_rotation_deg=2.0)
     field, rep = train_field(ds, cfg, tmp_path / "out")
     pr = rep["pose_refinement"]
     assert pr["rollbacks"] >= 1, pr

@@ -524,6 +524,8 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
     snapshot = None
     snapshot_has_pose_steps = False
     last_eval = time.perf_counter()
+    last_eval_step = tr.step
+    grace_until = 0  # after a resolution change the held-out PSNR dips while the finer grid learns
     loss_ema = None
     stopped_by = "max_steps"
     psnr = state["best_psnr"]
@@ -548,6 +550,7 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
                 snapshot = {"model": copy.deepcopy(model.grid_state()), "level": tr.level,
                             "poses": snapshot["poses"] if snapshot_has_pose_steps else _get_poses(poses)}
             state["best_psnr"] = None
+            grace_until = tr.step + cfg.voxel_grace_steps
             state["events"].append({"step": tr.step, "event": "voxel", "voxel_m": model.voxel})
         if tr.refine and align_next < len(cfg.pose_align_at) and frac >= cfg.pose_align_at[align_next]:
             res = align_poses(tr, cfg.pose_align_iterations, cfg.pose_align_rays, cfg.pose_align_lr_translation,
@@ -572,14 +575,20 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
         if progress is not None and tr.step % 10 == 0:
             progress(FieldProgress("global", tr.step, cfg.max_steps, loss, psnr, elapsed(), tr.samples_per_ray,
                                    tr.occupied))
-        if spike or time.perf_counter() - last_eval >= cfg.eval_every_s:
+        due = (tr.step - last_eval_step >= cfg.eval_every_steps if cfg.eval_every_steps > 0
+               else time.perf_counter() - last_eval >= cfg.eval_every_s)
+        if spike or due:
             last_eval = time.perf_counter()
+            last_eval_step = tr.step
             psnr = hold.psnr(model, poses, train_frames) if hold.frames else _psnr(float(np.mean(tr.losses[-50:])))
             state["psnr_history"].append([round(elapsed(), 2), tr.step, psnr])
+            settling = tr.step < grace_until and not spike  # no baseline, no rollback: the new grid learns
             best = state["best_psnr"]
             saturated = tr.refine and poses.saturation(cfg.max_pose_translation,
                                                        cfg.max_pose_rotation_deg * DEG) > 0.5
-            if (snapshot is not None and snapshot_has_pose_steps
+            if settling:
+                pass
+            elif (snapshot is not None and snapshot_has_pose_steps
                     and (saturated or spike or (best is not None and psnr < best - cfg.rollback_psnr_drop))):
                 # guardrail: pose refinement made the held-out views worse → restore and slow down
                 model.load_grid_state(snapshot["model"])
