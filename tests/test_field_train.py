@@ -23,8 +23,8 @@ from fitngp.fitting.field.synthetic import BOX_MAX, BOX_MIN, SPHERE_C, SPHERE_R,
 def tiny_config(**kw) -> FieldConfig:
     base = dict(device="cpu", threads=1, budget_s=600.0, max_steps=160, half_extent_xy=0.06, height=0.04,
                 voxel_schedule=(0.004, 0.002), schedule_at=(0.0, 0.4), downscale=1, batch_rays=768,
-                table_texel=0.002,
-                eval_every_s=1e9, eval_every_steps=0, eval_downscale=1, warmup_steps=40, occupancy_every=16, local_fields=False,
+                table_texel=0.002, eval_every_s=1e9, eval_every_steps=0, eval_downscale=1, warmup_steps=40,
+                occupancy_every=16, local_fields=False,
                 holdout_every=6)
     base.update(kw)
     return replace(FieldConfig(), **base)
