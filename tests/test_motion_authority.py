@@ -9,7 +9,7 @@ import threading
 import time
 
 import pytest
-from test_tui_fakecell import fake_cell
+from test_tui_fakecell import fake_cell, table_rows
 from test_tui_wizard import FakeFlow
 
 from fitngp.cell.machine import Stage, State, TransitionError
@@ -51,8 +51,8 @@ def test_k_during_a_scan_is_refused_with_the_reason_and_the_arm_only_scans(tmp_p
             assert "Calibrate: the cell is scanning: calibration moves the arm" in log_text(app)
             # the reason reaches the operator as a notification too
             assert any("calibration moves the arm" in n.message for n in app._notifications)
-            await wait_for(pilot, lambda: cell.state is State.DONE and not isinstance(app.screen, OperatorScreen),
-                           what="the job's end and its results screen")
+            await wait_for(pilot, lambda: cell.state is State.DONE and table_rows(app) == len(cell.results),
+                           what="the job's end and its results table")
     asyncio.run(main())
     assert flow.calls == []  # no wizard step ran
     assert cell.arm.steps == VIEWS * MOVE_STEPS  # every control period the arm moved belongs to the scan

@@ -76,6 +76,10 @@ class FieldConfig:
     pose_align_rays: int = option(96, "rays per frame per iteration of a pose alignment round", ge=8)
     pose_align_lr_translation: float = option(2e-4, "starting learning rate of a round's translations, m", gt=0)
     pose_align_lr_rotation: float = option(1e-3, "starting learning rate of a round's rotations, rad", gt=0)
+    appearance: bool = option(False, "learn each image's exposure and white balance (a gain and an offset per "
+                                     "channel), so the density need not explain them")
+    lr_appearance: float = option(1e-3, "Adam learning rate of the per-image exposure and white balance", gt=0)
+    lambda_appearance: float = option(1e-3, "weight of the prior that keeps exposure corrections near zero", ge=0)
     holdout_align_iterations: int = option(
         20, "with per-frame refinement, Adam iterations that align each held-out view's pose before its PSNR is "
             "measured (its own error is random: neighbours cannot predict it)", ge=0)

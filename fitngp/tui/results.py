@@ -120,7 +120,12 @@ class ResultsScreen(Screen):
         yield Footer(compact=True)
 
     def on_mount(self) -> None:
-        self.refresh_results()
+        from textual.css.query import NoMatches
+
+        try:
+            self.refresh_results()
+        except NoMatches:  # the app closed while this screen was being mounted: nothing to show
+            pass
 
     def refresh_results(self) -> None:
         cell = self.app.cell

@@ -57,6 +57,14 @@ class PoseCorrections(nn.Module):
         self.phi = nn.Parameter(torch.zeros(n, 3, device=device))
         self.rho_shared = nn.Parameter(torch.zeros(1, 3, device=device))
         self.phi_shared = nn.Parameter(torch.zeros(1, 3, device=device))
+        # each image's own exposure and white balance: colour = rendered · exp(gain) + bias per
+        # channel (learned only where field.appearance is on; zero is the identity)
+        self.gain = nn.Parameter(torch.zeros(n, 3, device=device))
+        self.bias = nn.Parameter(torch.zeros(n, 3, device=device))
+
+    def appearance(self, rgb: torch.Tensor, frame: torch.Tensor) -> torch.Tensor:
+        """``rgb`` (B, 3) rendered for rays of ``frame`` (B,) as that image's camera saw it."""
+        return rgb * torch.exp(self.gain[frame]) + self.bias[frame]
 
     def combined(self) -> tuple[torch.Tensor, torch.Tensor]:
         """(N, 3, 3) rotation and (N, 3) translation of ``C_shared · C_i`` (camera frame)."""

@@ -95,7 +95,7 @@ class _Trainer:
 
     def __init__(self, model: FieldModel, rays: RayTable, poses: PoseCorrections, cfg: FieldConfig,
                  voxels: tuple[float, ...], schedule_at: tuple[float, ...], refine: bool, seed: int,
-                 generator_device: torch.device):
+                 generator_device: torch.device, learn_appearance: bool = True):
         self.model = model
         self.rays = rays
         self.poses = poses
@@ -109,6 +109,8 @@ class _Trainer:
         self.pose_lr_scale = 1.0
         self.pose_opt = self._pose_opt()
         self._pose_grads = 0  # steps whose pose gradients wait for the next pose update
+        self.app_opt = (_adam([{"params": [poses.gain, poses.bias], "lr": cfg.lr_appearance}])
+                        if cfg.appearance and learn_appearance else None)
         self.step = 0
         self.level = 0
         self.losses: list[float] = []
@@ -167,8 +169,12 @@ class _Trainer:
             o = t[fr]
             out = m.render(RayBundle(o, d), jitter=True, generator=self.gen, need_losses=True)
             target = self.rays.rgb[idx].float() / 255.0
-            mse = ((out["rgb"] - target) ** 2).mean()
+            rgb = self.poses.appearance(out["rgb"], fr) if c.appearance else out["rgb"]
+            mse = ((rgb - target) ** 2).mean()
             loss = mse
+            if self.app_opt is not None:
+                # a prior at zero: the colour grid and a common gain of all images are one ambiguity
+                loss = loss + c.lambda_appearance * (self.poses.gain[fr] ** 2 + self.poses.bias[fr] ** 2).mean()
             if c.lambda_distortion > 0:
                 loss = loss + c.lambda_distortion * out["distortion"].mean()
             if c.lambda_sparsity > 0:
@@ -190,9 +196,13 @@ class _Trainer:
             self.opt.zero_grad(set_to_none=True)
             if not pose_on:
                 self.pose_opt.zero_grad(set_to_none=True)
+            if self.app_opt is not None:
+                self.app_opt.zero_grad(set_to_none=True)
             loss.backward()
             if not frozen:  # in the pose-only window the field holds still and cannot absorb the error
                 self.opt.step()
+                if self.app_opt is not None:
+                    self.app_opt.step()
             # the pose gradients add up over pose_accumulate steps before one pose update: a step's
             # batch holds only ~batch_rays / frames rays of each frame, and Adam, which normalises
             # each parameter's step, turns such noisy per-frame gradients into a random walk
@@ -214,14 +224,18 @@ class _Trainer:
 def fit_frame_poses(model: FieldModel, poses: PoseCorrections, frame: torch.Tensor, dirs_cam: torch.Tensor,
                     rgb: torch.Tensor, weight: torch.Tensor, iterations: int, n_rays: int, lr_translation: float,
                     lr_rotation: float, generator: torch.Generator, shared: bool = True,
-                    limits: tuple[float, float] | None = None) -> tuple[float, float]:
+                    limits: tuple[float, float] | None = None, appearance: bool = False) -> tuple[float, float]:
     """Fit the per-frame corrections of ``poses`` (and, with ``shared``, the shared one) to the
     rays ``frame`` / ``dirs_cam`` / ``rgb`` (float in [0, 1]) with the field held still: each
     iteration draws ``n_rays`` rays with probability ``weight`` (Adam, learning rates decaying to
     a tenth). Returns the photometric error of a fixed check set of rays before and after."""
     m = model
     params = [poses.rho, poses.phi] + ([poses.rho_shared, poses.phi_shared] if shared else [])
-    opt = _adam([{"params": params[0::2], "lr": lr_translation}, {"params": params[1::2], "lr": lr_rotation}])
+    groups = [{"params": params[0::2], "lr": lr_translation}, {"params": params[1::2], "lr": lr_rotation}]
+    if appearance:  # a held-out image's exposure is its own, as its pose error is
+        groups.append({"params": [poses.gain, poses.bias], "lr": 1e-2})
+        params = params + [poses.gain, poses.bias]
+    opt = _adam(groups)
     grids = [p for p in m.parameters() if p.requires_grad]
     for p in grids:
         p.requires_grad_(False)  # only the poses learn: no gradient work for the grids
@@ -231,7 +245,8 @@ def fit_frame_poses(model: FieldModel, poses: PoseCorrections, frame: torch.Tens
         fr = frame[idx]
         d = (R[fr] @ dirs_cam[idx][:, :, None])[:, :, 0]
         out = m.render(RayBundle(t[fr], d), colour=True)
-        return ((out["rgb"] - rgb[idx]) ** 2).mean()
+        pred = poses.appearance(out["rgb"], fr) if appearance else out["rgb"]
+        return ((pred - rgb[idx]) ** 2).mean()
 
     check = torch.multinomial(weight, min(n_rays, 1 << 15), replacement=True, generator=generator)
     try:
@@ -279,7 +294,8 @@ def align_poses(tr: _Trainer, iterations: int, rays_per_frame: int, lr_translati
     before_state = _get_poses(poses)
     before, after = fit_frame_poses(tr.model, poses, rays.frame, rays.dirs_cam, rays.rgb.float() / 255.0, w,
                                     iterations, n, lr_translation, lr_rotation, tr.gen,
-                                    limits=(c.max_pose_translation, c.max_pose_rotation_deg * DEG))
+                                    limits=(c.max_pose_translation, c.max_pose_rotation_deg * DEG),
+                                    appearance=c.appearance)
     kept = after < before
     if not kept:
         _set_poses(poses, before_state)
@@ -287,7 +303,8 @@ def align_poses(tr: _Trainer, iterations: int, rays_per_frame: int, lr_translati
 
 
 def _get_poses(p: PoseCorrections) -> dict[str, torch.Tensor]:
-    return {k: getattr(p, k).detach().cpu().clone() for k in ("rho", "phi", "rho_shared", "phi_shared")}
+    return {k: getattr(p, k).detach().cpu().clone() for k in ("rho", "phi", "rho_shared", "phi_shared", "gain",
+                                                                "bias")}
 
 
 def _set_poses(p: PoseCorrections, st: dict[str, torch.Tensor]) -> None:
@@ -360,6 +377,7 @@ class _HoldOut:
     def __init__(self, dataset: Dataset, frames: list[int], factor: int, device: torch.device, seed: int = 0):
         self.frames = frames
         self.align = (0, 64, 2e-4, 1e-3)  # iterations, rays per frame, learning rates (set by train_field)
+        self.appearance = False  # fit each held-out image's exposure too (field.appearance)
         fr_l, d_l, c_l, t_l = [], [], [], []
         for k, i in enumerate(frames):
             f = dataset.frames[i]
@@ -396,17 +414,19 @@ class _HoldOut:
         tmp.rho_shared.data.copy_(poses.rho_shared)
         tmp.phi_shared.data.copy_(poses.phi_shared)
         iters, per_frame, lr_t, lr_r = self.align
+        if self.appearance and iters == 0:
+            iters, lr_t, lr_r = 20, 1e-12, 1e-12  # the exposure alone: the poses stay as predicted
         if iters > 0:
             # test-time alignment: a held-out frame's own error is random, so a correction
             # predicted from its neighbours cannot find it; without this the held-out PSNR falls
             # as the trained frames' poses improve, and the guardrail takes that for divergence
             if self.own is not None:
-                tmp.rho.data.copy_(self.own["rho"])
-                tmp.phi.data.copy_(self.own["phi"])
+                for k, v in self.own.items():
+                    getattr(tmp, k).data.copy_(v)
             g = torch.Generator(device=model.device).manual_seed(len(self.frames))
             fit_frame_poses(model, tmp, self.frame, self.dirs, self.rgb, self.weight, iters,
-                            per_frame * len(self.frames), lr_t, lr_r, g, shared=False)
-            self.own = {"rho": tmp.rho.detach().clone(), "phi": tmp.phi.detach().clone()}
+                            per_frame * len(self.frames), lr_t, lr_r, g, shared=False, appearance=self.appearance)
+            self.own = {k: getattr(tmp, k).detach().clone() for k in ("rho", "phi", "gain", "bias")}
         R, t = tmp.rotation_translation()
         sel = torch.arange(self.frame.shape[0], device=model.device) if full else self.subset
         se, n = 0.0, 0
@@ -416,7 +436,8 @@ class _HoldOut:
             d = (R[fr] @ self.dirs[idx][:, :, None])[:, :, 0]
             r = model.render(RayBundle(t[fr], d))
             ok = r["on_table"]
-            se += float(((r["rgb"][ok] - self.rgb[idx][ok]) ** 2).sum())
+            rgb = tmp.appearance(r["rgb"], fr) if self.appearance else r["rgb"]
+            se += float(((rgb[ok] - self.rgb[idx][ok]) ** 2).sum())
             n += int(ok.sum()) * 3
         return _psnr(se / max(n, 1))
 
@@ -480,6 +501,7 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
     hold = _HoldOut(dataset, hold_frames, cfg.eval_downscale, dev)
     if cfg.refine_poses and cfg.per_frame_lr_scale > 0 or cfg.pose_align_at:
         hold.align = (cfg.holdout_align_iterations, 64, cfg.pose_align_lr_translation, cfg.pose_align_lr_rotation)
+    hold.appearance = cfg.appearance
     truth = _load_truth(dataset.root)
     truth_cams = _truth_cameras(dataset, truth)
 
@@ -660,6 +682,8 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
                 lm, rep = train_local_field(dataset, lo, hi, cfg, poses=refined, init_from=model,
                                             budget_s=max(1.0, min(per, cfg.budget_s - elapsed())),
                                             max_steps=cfg.local_steps,
+                                            appearance=(poses.gain.detach(), poses.bias.detach())
+                                            if cfg.appearance else None,
                                             frames=train_frames, images=images, progress=progress,
                                             phase=f"local {bi + 1}/{len(boxes)}", t0=elapsed(),
                                             should_stop=should_stop)
@@ -784,7 +808,8 @@ def train_local_field(dataset: Dataset, box_min, box_max, config: FieldConfig, p
                       init_from: FieldModel | None = None, budget_s: float = 20.0, max_steps: int | None = None,
                       frames: list[int] | None = None, images: dict | None = None,
                       progress: ProgressFn | None = None, phase: str = "local", t0: float = 0.0,
-                      should_stop: Callable[[], bool] | None = None) -> tuple[FieldModel, dict[str, Any]]:
+                      should_stop: Callable[[], bool] | None = None,
+                      appearance: tuple[torch.Tensor, torch.Tensor] | None = None) -> tuple[FieldModel, dict[str, Any]]:
     """A fine field (``config.local_voxel``) in ``[box_min, box_max]`` trained only on the
     full-resolution rays that end on the table inside the box, with the (refined) ``poses``
     fixed. ``init_from``: a coarser model to start from (resampled), so the local field starts
@@ -806,6 +831,9 @@ def train_local_field(dataset: Dataset, box_min, box_max, config: FieldConfig, p
     if init_from is not None and cfg.local_other_rays < 1.0:
         rays = _focus_rays(rays, model, poses, cfg.local_other_rays, cfg.seed + 2)
     corr = PoseCorrections(poses, device=dev)
+    if appearance is not None:  # the images' exposures as the global field learned them
+        corr.gain.data.copy_(appearance[0].to(dev))
+        corr.bias.data.copy_(appearance[1].to(dev))
     lcfg = _local_cfg(cfg)
     tr = _Trainer(model, rays, corr, lcfg, (2 * v1, v1), (0.0, 0.3), False, cfg.seed + 1, dev)
     if init_from is not None:
