@@ -43,7 +43,12 @@ class SimCamera:
             if self.world.scene is None:
                 self.world.scene = load_scene(self.world.sim.scene)
             scene = self.world.scene
-        self._renderer = Renderer(scene, self.world.sim.render)
+        if self.world.sim.render.engine == "pbr":
+            from fitngp.sim.pbr import PbrRenderer
+
+            self._renderer = PbrRenderer(scene, self.world.sim.render)
+        else:
+            self._renderer = Renderer(scene, self.world.sim.render)
         self._connected = True
 
     def close(self) -> None:
@@ -80,7 +85,11 @@ class SimCamera:
             self._timeout_fired = True
             raise CameraTimeout(f"simulated capture timed out at view {view} (injected fault)")
         with self.world.lock:
-            base_T_cam = np.array(self.world.true_base_T_cam(), float)
+            base_T_cam = np.array(self.world.true_base_T_cam(capture=view), float)
+            from fitngp.sim.world import pose_error
+
+            err = pose_error(self.world.believed_base_T_cam(), base_T_cam)
+            self.world.truth.frame_errors.append({"capture": view, **err})
             t = float(self.world.time)
             # capture noise: seeded by the sim seed and the capture count (reproducible runs)
             rng = np.random.default_rng([self.world.sim.seed, 7919, view])

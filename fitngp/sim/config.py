@@ -20,6 +20,27 @@ class SimErrors:
 
 
 @dataclass(frozen=True)
+class ArmPoseErrors:
+    """A real arm's pose error beyond encoder offsets (off by default: the default cell and the M8
+    protocol keep their numbers; ``config/realistic/cell.yaml`` turns it on). COMMON to every view
+    of a scan: kinematic parameter errors (DH link lengths / offsets, twists) and gravity
+    deflection (the flange droops and tilts with its horizontal reach); RANDOM per view: residual
+    vibration at the capture (a decaying oscillation after the move, sampled at a random phase:
+    the capture's timing against the ringing) and a timing jitter along the last move."""
+
+    enabled: bool = option(False, "apply the arm's pose error to the TRUE camera poses")
+    link_length_std_mm: float = option(0.12, "std of the DH d and a errors, mm", ge=0, le=10)
+    twist_std_deg: float = option(0.05, "std of the DH twist (alpha) errors, deg", ge=0, le=2)
+    gravity_droop_mm_per_m: float = option(0.6, "flange droop per metre of horizontal reach, mm", ge=0, le=20)
+    gravity_tilt_deg_per_m: float = option(0.2, "flange tilt per metre of horizontal reach, deg", ge=0, le=5)
+    vibration_mm: float = option(0.35, "residual vibration amplitude at the capture, mm (1 sigma)", ge=0, le=20)
+    vibration_deg: float = option(0.18, "residual vibration's rotation amplitude at the capture, deg", ge=0, le=5)
+    timing_jitter_ms: float = option(2.0, "std of the capture's timing against the arm's state, ms", ge=0, le=100)
+    residual_speed_mm_s: float = option(1.0, "the arm's creep speed at the capture, mm/s", ge=0, le=100)
+    seed: int = option(11, "seed of the common errors (per-view ones use the capture count too)", ge=0)
+
+
+@dataclass(frozen=True)
 class SimFaults:
     """Faults to rehearse: each triggers once at the given scan view index (-1 = never)."""
 
@@ -39,6 +60,19 @@ class RenderConfig:
     specular: float = option(0.6, "specular strength of metal parts", ge=0, le=5)
     distortion: tuple[float, float, float, float, float] = option(
         (0.0, 0.0, 0.0, 0.0, 0.0), "TRUE lens distortion k1 k2 p1 p2 k3 (OpenCV)")
+    engine: str = option("raycast", "raycast (fast, the tests') or pbr (Mitsuba path tracer: pip install "
+                         "-e '.[pbr]')", choices=("raycast", "pbr"))
+    pbr_spp: int = option(16, "pbr: samples per pixel", ge=1, le=4096)
+    pbr_max_depth: int = option(3, "pbr: path length (3: direct light and one indirect bounce)", ge=2, le=64)
+    pbr_mat_filter_mm: float = option(0.6, "pbr: the mat print's pre-filter (≈ a pixel's footprint), mm", ge=0, le=10)
+    pbr_threads: int = option(0, "pbr: render threads (0 = all cores)", ge=0, le=256)
+    pbr_exposure: float = option(0.5, "pbr: linear radiance → sensor value", gt=0, le=100)
+    pbr_light_gain: float = option(1.0, "pbr: scale of the scene lights' radiance", ge=0, le=100)
+    pbr_env_gain: float = option(0.6, "pbr: scale of the room environment's radiance", ge=0, le=100)
+    pbr_exposure_ev: float = option(0.12, "pbr: std of the per-image exposure, stops", ge=0, le=2)
+    pbr_wb: float = option(0.02, "pbr: std of the per-image white-balance gains", ge=0, le=0.5)
+    pbr_shot: float = option(0.0004, "pbr: shot-noise variance per unit signal on [0,1]", ge=0, le=0.1)
+    pbr_read: float = option(0.006, "pbr: read-noise std on [0,1]", ge=0, le=0.2)
 
 
 @dataclass(frozen=True)
@@ -50,5 +84,7 @@ class SimConfig:
     step_time_s: float = option(0.002, "simulated control period of the arm, s", gt=0, le=0.1)
     realtime: bool = option(False, "sleep so simulated motion takes real time (UI demos)")
     errors: SimErrors = field(default_factory=SimErrors, metadata={"doc": "true-vs-nominal errors"})
+    arm_errors: ArmPoseErrors = field(default_factory=ArmPoseErrors,
+                                      metadata={"doc": "a real arm's pose error (kinematics, gravity, vibration)"})
     faults: SimFaults = field(default_factory=SimFaults, metadata={"doc": "injected faults"})
     render: RenderConfig = field(default_factory=RenderConfig, metadata={"doc": "renderer"})

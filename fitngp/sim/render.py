@@ -189,7 +189,7 @@ class Renderer:
         self.table_h = 0.0  # table z relative to the origin
         self.shadow_boxes = self._shadow_boxes()
         self._ray_cache: dict = {}
-        self.materials = np.array([o.material == "metal" for o in scene.objects], bool)
+        self.materials = np.array([o.material in ("metal", "steel", "aluminium") for o in scene.objects], bool)
         self.colours = np.array([o.colour for o in scene.objects], float).reshape(-1, 3)
 
     # ---------------------------------------------------------------------------------------

@@ -135,8 +135,31 @@ class Paper:
 
 
 @dataclass
+class World:
+    """What a real cell has beyond the mat (drawn by the physically based renderer only; the ray
+    caster keeps its endless table): the mat (the graph paper sheet, ``mat_thickness`` thick) lies on
+    a bench top ``bench`` = [xmin, ymin, xmax, ymax] (base frame, m) of ``bench_height`` over the
+    floor, the robot's base at the origin, a wall facing the robot at ``wall_x`` (None: no wall)
+    and box-shaped fixtures ``(centre xy, size xyz, colour)`` standing on the bench."""
+
+    bench: tuple[float, float, float, float] = (-0.35, -0.6, 1.05, 0.6)
+    bench_height: float = 0.8
+    mat_thickness: float = 0.002
+    robot_base: bool = True
+    wall_x: float | None = 1.05
+    wall_colour: tuple[float, float, float] = (0.55, 0.56, 0.52)
+    fixtures: list = field(default_factory=lambda: [((0.78, 0.38), (0.16, 0.10, 0.12), (0.12, 0.16, 0.35)),
+                                                    ((0.70, -0.40), (0.22, 0.12, 0.06), (0.30, 0.30, 0.32))])
+
+
+@dataclass
 class Scene:
-    """A table top with objects, lights and optional textured patches (see the module doc)."""
+    """A table top with objects, lights and optional textured patches (see the module doc).
+
+    ``distractors``: things on the mat that are not in any catalogue (a cable, a tape roll, a
+    tool): rendered and listed in the truth apart from ``objects``. ``world``: the bench, the
+    robot's base and the wall around the mat (:class:`World`; None: the ray caster's endless table).
+    """
 
     name: str
     objects: list[SceneObject]
@@ -146,6 +169,8 @@ class Scene:
     paper: Paper = field(default_factory=Paper)
     patches: list[TexturedPatch] = field(default_factory=list)
     seed: int | None = None
+    distractors: list[SceneObject] = field(default_factory=list)
+    world: World | None = None
 
     def __post_init__(self) -> None:
         if not self.lights:
@@ -164,12 +189,15 @@ class Scene:
     def with_patch(self, patch: TexturedPatch) -> Scene:
         """A copy of the scene with ``patch`` added (e.g. a calibration board)."""
         return Scene(self.name, list(self.objects), self.table_z, self.centre, list(self.lights), self.paper,
-                     [*self.patches, patch], self.seed)
+                     [*self.patches, patch], self.seed, list(self.distractors), self.world)
 
     def as_truth(self) -> dict[str, Any]:
         """The scene part of truth.json (docs/dev/CONTRACTS.md)."""
-        return {"scene": self.name, "objects": [o.as_truth() for o in self.objects], "table_z": self.table_z,
-                "centre": list(self.centre), "seed": self.seed}
+        d = {"scene": self.name, "objects": [o.as_truth() for o in self.objects], "table_z": self.table_z,
+             "centre": list(self.centre), "seed": self.seed}
+        if self.distractors:
+            d["distractors"] = [o.as_truth() for o in self.distractors]
+        return d
 
 
 def default_lights(centre: tuple[float, float], table_z: float) -> list[Light]:
@@ -194,11 +222,17 @@ def _part_rest_poses(model: str) -> tuple[np.ndarray, np.ndarray]:
     return _stable(parts.part_mesh(model))
 
 
+_MESH_RESTS: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+
+
 def rest_rotations(model: str, mesh: trimesh.Trimesh) -> tuple[np.ndarray, np.ndarray]:
     """(K, 3, 3) rotations that put ``mesh`` on a stable face, and their likelihoods (sum 1, descending)."""
     if model in parts.PART_NAMES:
         return _part_rest_poses(model)
-    return _stable(mesh)
+    key = (model, len(mesh.vertices), float(np.round(np.asarray(mesh.vertices).sum(), 9)))
+    if key not in _MESH_RESTS:
+        _MESH_RESTS[key] = _stable(mesh)
+    return _MESH_RESTS[key]
 
 
 def resting_pose(mesh: trimesh.Trimesh, R_rest: np.ndarray, xy: tuple[float, float], yaw: float,
@@ -234,6 +268,8 @@ class _Request:
     yaw_deg: float | None = None
     rest: int | None = None
     where: str = ""
+    touch: str | None = None  # place it touching this (already placed) object
+    distractor: bool = False
 
 
 def _place(requests: list[_Request], centre: tuple[float, float], radius: float, table_z: float,
@@ -241,16 +277,29 @@ def _place(requests: list[_Request], centre: tuple[float, float], radius: float,
     placed: list[SceneObject] = []
     shapes = []
     counts: dict[str, int] = {}
-    # explicit positions first, then the largest random ones (they are the hardest to fit)
+    # explicit positions first, then the largest random ones (they are the hardest to fit), the
+    # ones that touch another last
     order = sorted(range(len(requests)),
-                   key=lambda i: (requests[i].xy is None, -float(np.max(requests[i].mesh.extents))))
+                   key=lambda i: (requests[i].touch is not None, requests[i].xy is None,
+                                  -float(np.max(requests[i].mesh.extents))))
     out: list[tuple[int, SceneObject]] = []
+    by_name: dict[str, int] = {}
     for i in order:
         r = requests[i]
         Rs, probs = rest_rotations(r.model, r.mesh)
         if r.rest is not None and not 0 <= r.rest < len(Rs):
             raise InputError(f"{r.where}.rest: {r.rest} is out of range; {r.model} has {len(Rs)} resting poses "
                              f"(0 = most likely)")
+        if r.touch is not None:
+            if r.touch not in by_name:
+                raise InputError(f"{r.where}.touch: {r.touch!r} is not the name of another object of the scene")
+            T, fp = _touching(r, Rs, probs, shapes[by_name[r.touch]], shapes, by_name[r.touch], table_z, rng,
+                              clearance)
+            shapes.append(fp)
+            if r.name:
+                by_name[r.name] = len(shapes) - 1
+            out.append((i, SceneObject(r.name or "", r.model, T, r.symmetry, r.mesh, r.material, r.colour)))
+            continue
         for _attempt in range(400):
             k = r.rest if r.rest is not None else int(rng.choice(len(Rs), p=probs))
             yaw = np.radians(r.yaw_deg) if r.yaw_deg is not None else rng.uniform(0, 2 * np.pi)
@@ -270,6 +319,8 @@ def _place(requests: list[_Request], centre: tuple[float, float], radius: float,
             raise InputError(f"{where}: could not place {len(requests)} objects without overlap within "
                              f"radius {radius} m; increase 'radius' or place fewer objects")
         shapes.append(fp)
+        if r.name:
+            by_name[r.name] = len(shapes) - 1
         n = counts.get(r.model, 0) + 1
         counts[r.model] = n
         out.append((i, SceneObject(r.name or "", r.model, T, r.symmetry, r.mesh, r.material, r.colour)))
@@ -286,6 +337,39 @@ def _place(requests: list[_Request], centre: tuple[float, float], radius: float,
         names.add(o.name)
         placed.append(o)
     return placed
+
+
+def _touching(r: _Request, Rs: np.ndarray, probs: np.ndarray, target, shapes: list, target_index: int,
+              table_z: float, rng: np.random.Generator, clearance: float):
+    """A resting pose of ``r`` whose footprint touches ``target``'s (gap under 0.2 mm) and keeps
+    ``clearance`` from every other footprint."""
+    c = np.asarray(target.centroid.coords[0])
+    for _attempt in range(200):
+        k = r.rest if r.rest is not None else int(rng.choice(len(Rs), p=probs))
+        yaw = np.radians(r.yaw_deg) if r.yaw_deg is not None else rng.uniform(0, 2 * np.pi)
+        ang = rng.uniform(0, 2 * np.pi)
+        u = np.array([np.cos(ang), np.sin(ang)])
+
+        def at(d: float, k: int = k, u: np.ndarray = u, yaw: float = yaw):
+            T = resting_pose(r.mesh, Rs[k], tuple(c + d * u), yaw, table_z)
+            return T, _footprint(r.mesh, T)
+
+        lo, hi = 0.0, 0.5
+        if at(hi)[1].distance(target) <= 0:
+            continue
+        for _ in range(40):  # the smallest distance that does not overlap: touching
+            mid = (lo + hi) / 2
+            if at(mid)[1].distance(target) > 0:
+                hi = mid
+            else:
+                lo = mid
+        T, fp = at(hi)
+        if fp.distance(target) > 2e-4:
+            continue
+        if all(fp.distance(s) >= clearance for j, s in enumerate(shapes) if j != target_index):
+            return T, fp
+    raise InputError(f"{r.where}.touch: could not place {r.model} touching {r.touch!r} without overlapping "
+                     "another object")
 
 
 def _part_request(model: str, rng: np.random.Generator | None = None, **kw: Any) -> _Request:
@@ -316,8 +400,13 @@ def random_scene(counts: dict[str, int], seed: int = 0, centre: tuple[float, flo
 # scene files
 
 _TOP_KEYS = {"name", "table_z", "centre", "radius", "seed", "clearance_mm", "random", "objects", "lights",
-             "paper_size"}
-_OBJ_KEYS = {"model", "name", "xy", "yaw_deg", "rest", "material", "colour", "mesh", "units", "symmetry"}
+             "paper_size", "distractors", "world"}
+_OBJ_KEYS = {"model", "name", "xy", "yaw_deg", "rest", "material", "colour", "mesh", "units", "symmetry", "frame",
+             "touch"}
+_WORLD_KEYS = {"bench", "bench_height", "mat_thickness", "robot_base", "wall_x"}
+#: materials: the ray caster draws the metallic ones as metal, the rest as matte; the physically
+#: based renderer has a BSDF for each (fitngp.sim.pbr)
+MATERIALS = ("metal", "steel", "aluminium", "matte", "plastic")
 _LIGHT_KEYS = {"position", "intensity", "radius", "shadows"}
 
 
@@ -377,10 +466,14 @@ def load_scene_file(path: str | Path) -> Scene:
     objs = d.get("objects", []) or []
     if not isinstance(objs, list):
         raise ctx.fail(("objects",), "expected a list of objects")
-    for i, o in enumerate(objs):
-        p = ("objects", i)
+    dis = d.get("distractors", []) or []
+    if not isinstance(dis, list):
+        raise ctx.fail(("distractors",), "expected a list of distractors (objects in no catalogue)")
+    items = [("objects", i, o) for i, o in enumerate(objs)] + [("distractors", i, o) for i, o in enumerate(dis)]
+    for section, i, o in items:
+        p = (section, i)
         o = ctx.mapping(o, _OBJ_KEYS, p)
-        where = f"{path}: objects[{i}]"
+        where = f"{path}: {section}[{i}]"
         model = o.get("model")
         if not isinstance(model, str) or not model:
             raise ctx.fail((*p, "model"), "each object needs a 'model' (a part name, or a name with 'mesh')")
@@ -395,8 +488,13 @@ def load_scene_file(path: str | Path) -> Scene:
                 mesh = parts.load_mesh(mesh_path, units)
             except InputError as e:
                 raise ctx.fail((*p, "mesh"), str(e)) from None
-            mesh.apply_translation(-mesh.bounds.mean(axis=0))  # canonical origin: bbox centre
-            if "symmetry" not in o:
+            frame = o.get("frame", "centred")
+            if frame not in ("centred", "file"):
+                raise ctx.fail((*p, "frame"), f"{frame!r}: use centred (the truth's origin at the mesh's "
+                                              "bounding-box centre) or file (the mesh file's own frame)")
+            if frame == "centred":
+                mesh.apply_translation(-mesh.bounds.mean(axis=0))  # canonical origin: bbox centre
+            if "symmetry" not in o and section == "objects":
                 raise ctx.fail((*p, "symmetry"), "a mesh needs its 'symmetry' (none, cyclic:N, ...)")
             req = _Request(model, mesh, "none", "matte", (0.6, 0.6, 0.6))
         elif model in parts.PART_NAMES:
@@ -410,8 +508,8 @@ def load_scene_file(path: str | Path) -> Scene:
             except InputError as e:
                 raise ctx.fail((*p, "symmetry"), str(e).split(": ", 2)[-1]) from None
         if "material" in o:
-            if o["material"] not in ("metal", "matte"):
-                raise ctx.fail((*p, "material"), f"{o['material']!r}: use metal or matte")
+            if o["material"] not in MATERIALS:
+                raise ctx.fail((*p, "material"), f"{o['material']!r}: use one of {', '.join(MATERIALS)}")
             req.material = o["material"]
         if "colour" in o:
             req.colour = tuple(ctx.number(c, (*p, "colour"), 0, 1) for c in ctx.vector(o["colour"], 3, (*p, "colour")))
@@ -426,7 +524,10 @@ def load_scene_file(path: str | Path) -> Scene:
             if isinstance(r, bool) or not isinstance(r, int) or r < 0:
                 raise ctx.fail((*p, "rest"), f"expected a resting-pose index 0, 1, …, got {r!r}")
             req.rest = r
+        if "touch" in o:
+            req.touch = str(o["touch"])
         req.where = where
+        req.distractor = section == "distractors"
         reqs.append(req)
     rnd = d.get("random", {}) or {}
     if not isinstance(rnd, dict):
@@ -456,8 +557,27 @@ def load_scene_file(path: str | Path) -> Scene:
         line = doc.line(("objects",)) or doc.line(("random",))
         msg = str(e)
         raise InputError(msg if msg.startswith(str(path)) else f"{path}:{line}: {msg}") from None
+    world = None
+    if d.get("world") is not None and d.get("world") is not False:
+        w = d["world"]
+        w = {} if w is True else ctx.mapping(w, _WORLD_KEYS, ("world",))
+        kw: dict[str, Any] = {}
+        if "bench" in w:
+            kw["bench"] = ctx.vector(w["bench"], 4, ("world", "bench"))
+        for k in ("bench_height", "mat_thickness"):
+            if k in w:
+                kw[k] = ctx.number(w[k], ("world", k), 0, 5)
+        if "wall_x" in w:
+            kw["wall_x"] = None if w["wall_x"] is None else ctx.number(w["wall_x"], ("world", "wall_x"), -5, 5)
+        if "robot_base" in w:
+            kw["robot_base"] = bool(w["robot_base"])
+        world = World(**kw)
+    flags = [r.distractor for r in reqs]
+    objects = [o for o, f in zip(placed, flags) if not f]
+    distractors = [o for o, f in zip(placed, flags) if f]
     name = str(d.get("name", path.stem))
-    return Scene(name, placed, table_z, centre, lights, Paper(centre, paper_size, seed), seed=seed)
+    return Scene(name, objects, table_z, centre, lights, Paper(centre, paper_size, seed), seed=seed,
+                 distractors=distractors, world=world)
 
 
 def scene_names() -> list[str]:

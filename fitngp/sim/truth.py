@@ -130,7 +130,6 @@ def render_dataset(scene: Scene, true_poses: Sequence[np.ndarray], out_dir: str 
     ``workers`` > 1 renders in that many processes (each builds its own Embree scene); the files
     are written here, in view order. Returns the dataset folder."""
     from fitngp.dataset import DatasetWriter
-    from fitngp.sim.render import Renderer
 
     true_poses = [np.asarray(T, float) for T in true_poses]
     believed = true_poses if believed_poses is None else [np.asarray(T, float) for T in believed_poses]
@@ -149,7 +148,7 @@ def render_dataset(scene: Scene, true_poses: Sequence[np.ndarray], out_dir: str 
             progress(i + 1, len(true_poses))
 
     if workers <= 1 or len(true_poses) < 2:
-        renderer = Renderer(scene, cfg)
+        renderer = make_renderer(scene, cfg)
         for i, T_true in enumerate(true_poses):
             write(i, renderer.render(T_true, intrinsics, np.random.default_rng([seed, i])))
         return out
@@ -168,13 +167,22 @@ def render_dataset(scene: Scene, true_poses: Sequence[np.ndarray], out_dir: str 
 _WORKER: dict[str, Any] = {}
 
 
+def make_renderer(scene: Scene, cfg: RenderConfig) -> Any:
+    """The renderer ``cfg.engine`` names: the ray caster, or the physically based path (Mitsuba)."""
+    if cfg.engine == "pbr":
+        from fitngp.sim.pbr import PbrRenderer
+
+        return PbrRenderer(scene, cfg)
+    from fitngp.sim.render import Renderer
+
+    return Renderer(scene, cfg)
+
+
 def _worker_init(scene: Scene, cfg: RenderConfig) -> None:
     import os
 
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    from fitngp.sim.render import Renderer
-
-    _WORKER["renderer"] = Renderer(scene, cfg)
+    _WORKER["renderer"] = make_renderer(scene, cfg)
 
 
 def _worker_render(T: np.ndarray, K: Intrinsics, seed: int, i: int) -> Any:

@@ -1,0 +1,72 @@
+"""The physically based render path (Mitsuba): camera convention against the ray caster, output."""
+
+import numpy as np
+import pytest
+
+from fitngp.sim.config import RenderConfig
+from fitngp.sim.render import Renderer
+from fitngp.sim.scene import World, random_scene
+from fitngp.sim.truth import hemisphere_look_at_poses
+from fitngp.sim.world import sim_intrinsics
+
+mi = pytest.importorskip("mitsuba")
+
+
+def _coverage_raycast(scene, T, K, factor=4):
+    """Per-object pixel coverage (n, H, W) from the ray caster's mask at ``factor``× resolution."""
+    big = Renderer(scene, RenderConfig(supersample=1, shadows=False)).render(T, K.scaled(K.width * factor,
+                                                                                            K.height * factor)).mask
+    n = len(scene.objects)
+    cov = np.stack([(big == i + 1).reshape(K.height, factor, K.width, factor).mean(axis=(1, 3)) for i in range(n)])
+    return cov
+
+
+def _centroid(c):
+    yy, xx = np.mgrid[0:c.shape[0], 0:c.shape[1]]
+    return np.array([(c * xx).sum(), (c * yy).sum()]) / c.sum()
+
+
+@pytest.mark.parametrize("dist", [(0.0, 0.0, 0.0, 0.0, 0.0), (-0.1, 0.04, 0.0008, -0.0006, 0.0)])
+def test_silhouettes_agree_with_the_ray_caster(dist):
+    from fitngp.sim.pbr import PbrRenderer
+
+    # parts well apart, so that each silhouette's centroid is its own
+    scene = random_scene({"m8x30_hex_bolt": 2, "m8_nut": 1}, seed=3, radius=0.05, clearance_mm=25)
+    K = sim_intrinsics(160, 120, dist=dist)
+    pr = PbrRenderer(scene, RenderConfig(engine="pbr", pbr_threads=2))
+    try:
+        for T in hemisphere_look_at_poses(scene.centre3, 0.25, 6, seed=2)[::3]:
+            cov_pbr = pr.silhouette_coverage(T, K, spp=64)
+            cov_rc = _coverage_raycast(scene, T, K)
+            import cv2
+
+            for c in cov_rc:
+                if c.sum() < 20:
+                    continue
+                near = cv2.dilate((c > 0).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+                mine = np.where(near, cov_pbr, 0.0)
+                d = np.linalg.norm(_centroid(mine) - _centroid(c))
+                assert d < 0.5, f"silhouette centroids {d:.2f} px apart"
+                # the boundary: the area agrees to within half a pixel along the outline
+                outline = max(1.0, float(np.count_nonzero(near & ~(cv2.erode((c > 0.5).astype(np.uint8),
+                                                                               np.ones((3, 3), np.uint8)) > 0))) / 2)
+                assert abs(mine.sum() - c.sum()) / outline < 0.5
+    finally:
+        pr.close()
+
+
+def test_pbr_render_output_and_sensor_variation():
+    from fitngp.sim.pbr import PbrRenderer
+
+    scene = random_scene({"m8_nut": 2, "m8_washer": 1}, seed=1, radius=0.04)
+    scene.world = World()
+    K = sim_intrinsics(96, 72)
+    pr = PbrRenderer(scene, RenderConfig(engine="pbr", pbr_spp=4, pbr_threads=2))
+    T = hemisphere_look_at_poses(scene.centre3, 0.3, 4, seed=0)[1]
+    a = pr.render(T, K, np.random.default_rng(0))
+    b = pr.render(T, K, np.random.default_rng(1))
+    pr.close()
+    assert a.rgb.shape == (72, 96, 3) and a.rgb.dtype == np.uint8
+    assert a.mask.max() >= 1 and np.isfinite(a.depth[a.mask > 0]).all()
+    assert 40 < a.rgb.mean() < 230
+    assert np.abs(a.rgb.astype(float) - b.rgb).mean() > 1.0  # per-image exposure, white balance, noise
