@@ -6,8 +6,14 @@ objects:
     mesh: ../meshes/m8_nut.ply   # any format trimesh reads; relative to this file
     units: mm                    # m, cm, mm, um, in
     symmetry: dihedral:6         # none, cyclic:N, dihedral:N, revolution, revolution_flip
+    axis: [0, 0, 1]              # the symmetry axis in the mesh file's frame (default its z)
     count: any                   # expected instances: a whole number, or "any"
 ```
+
+A mesh may be in any frame, as its CAD export left it: the model's canonical frame (symmetry
+axis z, origin at the part's centre) is computed from the mesh (``fitting.models.canonical_frame``)
+and ``entry.model.file_T_model`` maps it back; poses are reported in the file's frame too
+(``base_T_file`` in poses.json, :meth:`Catalogue.file_pose`).
 
 Every mistake (a missing mesh, a mesh with no faces, a size that says the units are wrong, an
 unknown symmetry, a bad count) raises ONE :class:`fitngp.errors.InputError` naming the file,
@@ -23,7 +29,7 @@ from fitngp.errors import InputError
 from fitngp.fitting.models import ModelError, ObjectModel, load_model
 from fitngp.options import ConfigError, load_yaml
 
-_KEYS = ("name", "mesh", "units", "symmetry", "count")
+_KEYS = ("name", "mesh", "units", "symmetry", "axis", "count")
 
 
 @dataclass
@@ -54,6 +60,10 @@ class Catalogue:
 
     def __len__(self) -> int:
         return len(self.entries)
+
+    def file_pose(self, name: str, base_T_obj):
+        """The pose of model ``name``'s mesh-file frame for a fitted (canonical) pose ``base_T_obj``."""
+        return self.entries[self.index(name)].model.to_file_frame(base_T_obj)
 
 
 def load_catalogue(path: str | Path, n_points: int = 1280, seed: int = 0) -> Catalogue:
@@ -104,9 +114,15 @@ def load_catalogue(path: str | Path, n_points: int = 1280, seed: int = 0) -> Cat
         else:
             raise fail((*lp, "count"), label, "count", f"expected a whole number >= 0 or \"any\", got {count!r}")
         mesh_path = (path.parent / item["mesh"]).resolve()
+        axis = item.get("axis")
+        if axis is not None:
+            if (not isinstance(axis, list) or len(axis) != 3
+                    or not all(isinstance(a, (int, float)) and not isinstance(a, bool) for a in axis)):
+                raise fail((*lp, "axis"), label, "axis", f"expected [x, y, z], a direction in the mesh file's frame, "
+                           f"got {axis!r}")
         try:
             model = load_model(mesh_path, name=name, symmetry=item.get("symmetry", "none"), units=str(units),
-                               n_points=n_points, seed=seed)
+                               n_points=n_points, seed=seed, axis=axis)
         except ModelError as e:
             key = e.field if e.field in item else ("mesh" if e.field == "mesh" else e.field)
             raise fail((*lp, key), label, e.field, str(e)) from None

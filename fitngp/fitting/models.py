@@ -1,10 +1,14 @@
 """Object models: surface samples with outward normals, from any mesh trimesh reads.
 
-A model lives in its own frame: the mesh's coordinates converted to metres, origin and axes as
-in the file (``base_T_obj`` maps these into the base frame). The shipped meshes are already in
-the canonical frame of docs/dev/CONTRACTS.md (symmetry axis = z, origin = centre of the
-axis-aligned bounding box); :func:`model_from_mesh` checks that the declared symmetry really
-maps the surface onto itself about that origin.
+A model lives in its canonical frame (docs/dev/CONTRACTS.md: symmetry axis = z, origin = the
+part's centre), which :func:`canonical_frame` computes from the mesh as its file gives it: a CAD
+export's origin may be anywhere and its symmetry axis any direction (the catalogue states the
+axis in the file's frame). ``ObjectModel.file_T_model`` maps the canonical frame into the file's
+(identity for the shipped meshes, which are canonical already), so a pose of the model
+(``base_T_obj``, canonical) is reported in the file's own frame as
+``base_T_obj @ inv(file_T_model)`` (:meth:`ObjectModel.to_file_frame`).
+:func:`model_from_mesh` checks that the declared symmetry really maps the surface onto itself
+about the canonical origin and axis.
 
 Normals: a mesh's face winding is only trusted when the mesh is watertight and consistently
 wound (then the sign comes from the enclosed volume). Otherwise every sample's normal is
@@ -53,6 +57,15 @@ class ObjectModel:
     source: str = ""
     normals_flipped: int = 0
     meta: dict = field(default_factory=dict)
+    file_T_model: np.ndarray = field(default_factory=lambda: np.eye(4))  # canonical frame in the file's
+
+    def to_file_frame(self, base_T_obj: np.ndarray) -> np.ndarray:
+        """The pose of the mesh FILE's frame for a pose ``base_T_obj`` of the (canonical) model."""
+        return np.asarray(base_T_obj, float) @ np.linalg.inv(self.file_T_model)
+
+    def from_file_frame(self, base_T_file: np.ndarray) -> np.ndarray:
+        """The (canonical) model's pose for a pose of the mesh file's frame."""
+        return np.asarray(base_T_file, float) @ self.file_T_model
 
     @property
     def volume_mm3(self) -> float:
@@ -121,12 +134,92 @@ def _symmetry_residual(points: np.ndarray, check: np.ndarray, G: np.ndarray) -> 
     return worst, base
 
 
+def _perpendicular(a: np.ndarray) -> np.ndarray:
+    """A unit vector normal to ``a``: the file's x (or y) made orthogonal to it."""
+    for e in (np.array([1.0, 0, 0]), np.array([0, 1.0, 0])):
+        x = e - a * float(e @ a)
+        if np.linalg.norm(x) > 0.3:
+            return x / np.linalg.norm(x)
+    raise AssertionError("unreachable")  # pragma: no cover
+
+
+def canonical_frame(mesh: trimesh.Trimesh, symmetry: Symmetry, axis: np.ndarray | None = None,
+                    seed: int = 0) -> np.ndarray:
+    """``file_T_model``: the canonical frame of a mesh (metres, in its file's frame).
+
+    z is the symmetry ``axis`` (a direction in the file's frame; the file's z when None). The
+    origin is on that axis — through the surface's area centroid, which a rotationally symmetric
+    part has on its axis — at the middle of the part's extent along it. A part without symmetry
+    keeps the file's axes and takes the centre of its bounding box. For dihedral:N the x axis is
+    the in-plane direction about which the half-turn maps the part onto itself (searched).
+    Already canonical meshes (the shipped ones) give the identity exactly.
+    """
+    v = np.asarray(mesh.vertices, float)
+    size = float(np.max(np.ptp(v, axis=0)))
+    R = np.eye(3)
+    if symmetry.kind != "none" or axis is not None:
+        a = np.array([0.0, 0.0, 1.0]) if axis is None else np.asarray(axis, float)
+        a = a / np.linalg.norm(a)
+        if np.allclose(a, [0, 0, 1], atol=1e-9):
+            R = np.eye(3)
+        else:
+            x = _perpendicular(a)
+            R = np.c_[x, np.cross(a, x), a]
+    local = v @ R  # coordinates along the frame's axes
+    if symmetry.kind == "none":
+        c_local = (local.min(axis=0) + local.max(axis=0)) / 2
+    else:
+        tri = mesh.triangles_center @ R
+        w = np.asarray(mesh.area_faces, float)
+        c_local = np.empty(3)
+        c_local[:2] = (tri[:, :2] * w[:, None]).sum(axis=0) / w.sum()
+        c_local[2] = (local[:, 2].min() + local[:, 2].max()) / 2
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = R @ c_local
+    if symmetry.kind == "dihedral":
+        T = _dihedral_x(mesh, T, symmetry, seed)
+    if np.allclose(T, np.eye(4), atol=1e-7 * max(size, 1e-9), rtol=0):
+        return np.eye(4)
+    return T
+
+
+def _dihedral_x(mesh: trimesh.Trimesh, T: np.ndarray, symmetry: Symmetry, seed: int) -> np.ndarray:
+    """Turn the frame about z so that the group's half-turn (about x) maps the part onto itself."""
+    pts, _, _ = sample_surface(mesh, 1500, seed=seed + 3, check_normals=False)
+    local = (np.asarray(pts, float) - T[:3, 3]) @ T[:3, :3]
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(local)
+    n = max(int(symmetry.name.split(":")[1]), 1) if ":" in symmetry.name else 1
+
+    def cost(phi: float) -> float:
+        c, s = np.cos(phi), np.sin(phi)
+        Rz = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+        flip = Rz @ np.diag([1.0, -1.0, -1.0]) @ Rz.T
+        return float(tree.query(local @ flip.T)[0].mean())
+
+    other, _, _ = sample_surface(mesh, 1500, seed=seed + 4, check_normals=False)
+    noise = float(tree.query((np.asarray(other, float) - T[:3, 3]) @ T[:3, :3])[0].mean())
+    if cost(0.0) <= 1.5 * noise:  # x already lies on a half-turn axis (the shipped nuts: a corner on x)
+        return T
+    phis = np.radians(np.arange(0.0, 180.0 / n, 0.25))
+    best = float(phis[int(np.argmin([cost(p) for p in phis]))])
+    c, s = np.cos(best), np.sin(best)
+    out = T.copy()
+    out[:3, :3] = T[:3, :3] @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+    return out
+
+
 def model_from_mesh(mesh: trimesh.Trimesh, name: str, symmetry: Symmetry | str = "none", *,
                     units_to_m: float = 1.0, n_points: int = 1280, seed: int = 0, source: str = "",
-                    check_symmetry: bool = True) -> ObjectModel:
+                    check_symmetry: bool = True, axis: np.ndarray | None = None) -> ObjectModel:
     """An :class:`ObjectModel` from a mesh in any units (``units_to_m`` converts to metres).
 
-    Raises :class:`ModelError` (with the offending field: mesh, units, symmetry) when the mesh
+    The mesh may be in any frame (``axis``: the symmetry axis in it, default its z): the model is
+    moved into its canonical frame (:func:`canonical_frame`; ``ObjectModel.file_T_model``).
+
+    Raises :class:`ModelError` (with the offending field: mesh, units, symmetry, axis) when the mesh
     has no faces or no area, when its size is implausible for a part on a table (under 0.5 mm
     or over 2 m: usually wrong units), or when the declared symmetry does not map it onto itself.
     """
@@ -148,6 +241,16 @@ def model_from_mesh(mesh: trimesh.Trimesh, name: str, symmetry: Symmetry | str =
     if size > 2.0 or size < 5e-4:
         raise ModelError("units", f"the model would be {size:.4g} m across in these units; "
                          f"the units are probably wrong (is the mesh in mm?)")
+    if axis is not None:
+        axis = np.asarray(axis, float)
+        if axis.shape != (3,) or not np.isfinite(axis).all() or np.linalg.norm(axis) < 1e-9:
+            raise ModelError("axis", f"expected a direction [x, y, z] in the mesh file's frame, got {axis.tolist()}")
+        if symmetry.kind == "none":
+            raise ModelError("axis", "a part with symmetry 'none' has no symmetry axis; remove 'axis' or "
+                             "give its symmetry")
+    file_T_model = canonical_frame(mesh, symmetry, axis, seed)
+    if not np.array_equal(file_T_model, np.eye(4)):
+        mesh.apply_transform(np.linalg.inv(file_T_model))
     pts, nrm, flipped = sample_surface(mesh, n_points, seed=seed)
     try:
         hull = mesh.convex_hull.vertices
@@ -163,15 +266,18 @@ def model_from_mesh(mesh: trimesh.Trimesh, name: str, symmetry: Symmetry | str =
         check_pts, _, _ = sample_surface(mesh, 4 * n_points, seed=seed + 1, check_normals=False)
         worst, base = _symmetry_residual(pts, check_pts, symmetry.generators())
         if worst > 3.0 * base + 1e-4 * diameter:
-            raise ModelError("symmetry", f"the mesh is not {symmetry.name}-symmetric about its origin and z "
-                             f"axis (surface moves {worst * 1000:.2f} mm on average under the group, "
-                             f"sampling noise {base * 1000:.2f} mm); check the symmetry and the mesh's frame")
+            about = "its centre and z axis" if axis is None else f"its centre and the axis {np.round(axis, 4).tolist()}"
+            raise ModelError("symmetry", f"the mesh is not {symmetry.name}-symmetric about {about} "
+                             f"(surface moves {worst * 1000:.2f} mm on average under the group, "
+                             f"sampling noise {base * 1000:.2f} mm); check the symmetry and the axis "
+                             f"(a direction in the mesh file's frame)")
     return ObjectModel(name=name, symmetry=symmetry, mesh=mesh, points=pts, normals=nrm, diameter=diameter,
-                       extents=ext, source=source, normals_flipped=flipped)
+                       extents=np.asarray(mesh.extents, float), source=source, normals_flipped=flipped,
+                       file_T_model=file_T_model)
 
 
 def load_model(path: str | Path, name: str | None = None, symmetry: Symmetry | str = "none", units: str = "mm",
-               n_points: int = 1280, seed: int = 0) -> ObjectModel:
+               n_points: int = 1280, seed: int = 0, axis: np.ndarray | None = None) -> ObjectModel:
     """Read a mesh file (any format trimesh reads) in ``units`` as an :class:`ObjectModel`."""
     path = Path(path)
     if units not in UNITS_TO_M:
@@ -185,4 +291,4 @@ def load_model(path: str | Path, name: str | None = None, symmetry: Symmetry | s
     if not isinstance(loaded, trimesh.Trimesh):
         raise ModelError("mesh", f"{path}: no triangle mesh in the file")
     return model_from_mesh(loaded, name or path.stem, symmetry, units_to_m=UNITS_TO_M[units],
-                           n_points=n_points, seed=seed, source=str(path))
+                           n_points=n_points, seed=seed, source=str(path), axis=axis)
