@@ -99,7 +99,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("bench", help="benchmarks: the paper's tables, speed")
     _add_config(p)
-    p.add_argument("suite", choices=("paper", "field", "fit", "speed"))
+    p.add_argument("suite", choices=("paper", "field", "fit", "speed", "realistic"))
     p.add_argument("--quick", action="store_true", help="a CI-sized smoke run")
     p.add_argument("--out", metavar="DIR", default="docs/bench", help="where results go")
     p.add_argument("--scenes", metavar="A,B", help="paper: scenes to run (default m8_1..m8_4)")

@@ -1,4 +1,4 @@
-"""``fitngp bench paper|field|fit|speed [--quick]``."""
+"""``fitngp bench paper|field|fit|speed|realistic [--quick]``."""
 
 from __future__ import annotations
 
@@ -14,6 +14,8 @@ SCRIPTS = Path(__file__).resolve().parents[2] / "bench"
 def cmd_bench(args) -> int:
     from fitngp.config import load_config
 
+    if args.suite == "realistic":
+        return _realistic(args)
     config = load_config(args.config)
     out = Path(args.out)
     if args.suite == "paper":
@@ -54,6 +56,31 @@ def cmd_bench(args) -> int:
         return int(e.code or 0)
     finally:
         sys.argv = old
+    return 0
+
+
+def _realistic(args) -> int:
+    """The realistic suite: ``--config`` defaults to config/realistic/cell.yaml, ``--out`` to
+    docs/bench/realistic (summaries; renders and runs go under ``cell.runs_dir``)."""
+    from fitngp.bench.realistic import FULL, QUICK, REALISTIC_CONFIG, SMOKE, run_realistic
+    from fitngp.config import load_config
+    from fitngp.sim.pbr import available
+
+    suite = SMOKE if getattr(args, "smoke", False) else QUICK if args.quick else FULL
+    if args.scenes:
+        suite = _replace(suite, scenes=tuple(args.scenes.split(",")))
+    if args.budget:
+        suite = _replace(suite, budget_s=float(args.budget))
+    config = load_config(args.config or REALISTIC_CONFIG)
+    if config.sim.render.engine == "pbr" and not available():
+        raise InputError("fitngp bench realistic renders with Mitsuba 3: pip install -e \".[pbr]\" "
+                         "(or pass a --config with sim.render.engine: raycast)")
+    out = Path(args.out)
+    if out == Path("docs/bench"):
+        out = out / "realistic"
+    md = run_realistic(config, out, suite)
+    print(md.read_text())
+    print(f"written: {md} (+ .json, plot)")
     return 0
 
 
