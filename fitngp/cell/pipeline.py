@@ -282,7 +282,7 @@ def fit_stage(ctx: StageContext) -> bool:
     truth_path = ctx.run.scan_dir / "truth.json"
     if truth_path.is_file():
         score_against_truth(results, truth_path, report, models)
-    write_poses_json(ctx.run.poses_path, results)
+    write_poses_json(ctx.run.poses_path, results, models)
     ctx.log(f"fitted {len(results)} objects at {len(proposals)} proposals in {time.time() - t0:.1f} s")
     for r in results:
         e = r.error or {}

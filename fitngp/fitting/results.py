@@ -185,8 +185,18 @@ def select(cands: list[Candidate], names: list[str], counts: list[int | None], m
     return results, unexplained
 
 
-def write_poses_json(path: str | Path, results: list[FitResult]) -> None:
-    atomic_write_json(path, {"frame": "base", "units": "m", "objects": [r.to_json() for r in results]})
+def write_poses_json(path: str | Path, results: list[FitResult], models: dict | None = None) -> None:
+    """poses.json; with ``models`` (name → ObjectModel), each pose of a model whose mesh file is not
+    in its canonical frame also gets ``base_T_file``: the pose of the mesh FILE's own frame."""
+    objs = []
+    for r in results:
+        d = r.to_json()
+        m = (models or {}).get(r.model)
+        F = getattr(m, "file_T_model", None)
+        if F is not None and not np.array_equal(F, np.eye(4)):
+            d["base_T_file"] = m.to_file_frame(np.asarray(d["base_T_obj"], float)).tolist()
+        objs.append(d)
+    atomic_write_json(path, {"frame": "base", "units": "m", "objects": objs})
 
 
 def write_bop_csv(path: str | Path, results: list[FitResult], base_T_cam: np.ndarray | None = None,
