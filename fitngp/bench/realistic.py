@@ -55,10 +55,12 @@ class Suite:
 
 ALL_SCENES = ("r1_fasteners", "r2_brackets_touching", "r3_plate_and_thin", "r4_dark_plastic", "r5_dense_touching",
               "r6_all_families")
-FULL = Suite(ALL_SCENES, views=48, spp=10, width=640, height=480, budget_s=150.0)
-"""48 of the plan's 78 views, 10 spp: ~4.5 s a view on this shared 2-core machine; ~55 min in all."""
-QUICK = Suite(ALL_SCENES[:2], views=32, spp=8, width=640, height=480, budget_s=110.0)
-"""Two scenes, 32 views at 8 spp, a 110 s field: ~13 min."""
+FULL = Suite(ALL_SCENES, views=40, spp=8, width=640, height=480, budget_s=120.0)
+"""40 of the plan's 78 views at 8 spp (3.7-6 s a view on this shared 2-core machine) and a 120 s
+field, to fit the 60 minutes: reduced from the cell's 78 views and 180 s (the renders of 78 views
+at 16 spp alone would take ~10 min a scene here)."""
+QUICK = Suite(ALL_SCENES[:2], views=24, spp=6, width=640, height=480, budget_s=100.0)
+"""Two scenes, 24 views at 6 spp, a 100 s field: ~10-15 min."""
 SMOKE = Suite(ALL_SCENES[1:2], views=6, spp=2, width=96, height=72, budget_s=3.0)
 """Seconds-sized, for the tests (numbers meaningless)."""
 
