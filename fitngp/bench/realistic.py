@@ -266,7 +266,7 @@ def run_realistic(config: Any, out: Path, suite: Suite, work: Path | None = None
             log(f"  {scene}: already done at {commit} (resumed)")
         cases.append(case)
     wall = time.time() - t_all
-    return write_realistic_report(out, suite, cases, wall, tag, cfg)
+    return write_realistic_report(out, suite, cases, wall, tag, cfg, commit)
 
 
 def family_rows(cases: list[dict]) -> list[list[Any]]:
@@ -286,10 +286,14 @@ def _ok(found: list[dict], tol: float) -> int:
     return sum(1 for r in found if r["translation_mm"] <= tol and r["rotation_deg"] <= tol)
 
 
-def write_realistic_report(out: Path, suite: Suite, cases: list[dict], wall_s: float, tag: str, cfg: Any) -> Path:
+def write_realistic_report(out: Path, suite: Suite, cases: list[dict], wall_s: float, tag: str, cfg: Any,
+                           commit: str | None = None) -> Path:
+    """The summaries; ``commit``: the commit the cases ran at (the stamp's is the one at writing time)."""
     from fitngp.bench.paper import _device
 
     stamp = machine_stamp(_device())
+    if commit:
+        stamp["commit"] = commit
     rows = []
     for c in cases:
         f = [r for r in c["per_object"] if r["found"]]
@@ -317,7 +321,8 @@ def write_realistic_report(out: Path, suite: Suite, cases: list[dict], wall_s: f
     cam = markdown_table(["scene", "camera pose error RMS mm", "RMS °", "phantoms on distractors",
                           "phantoms in empty space", "proposals"],
                          [[c["scene"], c["camera_error_rms_mm"] or "-", c["camera_error_rms_deg"] or "-",
-                           c["phantoms_on_distractors"], c["phantoms_empty"], c["proposals"] or "-"] for c in cases])
+                           c["phantoms_on_distractors"], c["phantoms_empty"],
+                           c["proposals"] if c["proposals"] is not None else "-"] for c in cases])
     proto = (f"{len(suite.scenes)} scenes · {suite.views or 78} views of the cell's scan plan · {suite.width}×"
              f"{suite.height} · physically based renders at {suite.spp} spp (Mitsuba 3 scalar_rgb) · field budget "
              f"{suite.budget_s:g} s · config/realistic/cell.yaml")
