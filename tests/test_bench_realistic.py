@@ -80,3 +80,19 @@ def test_smoke_run_end_to_end(tmp_path):
     assert (tmp_path / "out" / "realistic_smoke.png").is_file()
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["realistic_smoke.json", "realistic_smoke.md",
                                                                       "realistic_smoke.png"]
+
+
+def test_the_fit_stage_scores_file_frame_truth_in_canonical_frames(tmp_path):
+    from fitngp.cell.pipeline import score_against_truth
+    from fitngp.fitting.results import FitResult
+
+    cat = load_catalogue(CAT, n_points=200)
+    s = _fake_run(tmp_path / "a", "r1_fasteners", cat, shift_mm=0.5)
+    models = {e.model.name: e.model for e in cat.entries}
+    poses = json.loads((tmp_path / "a" / "poses.json").read_text())["objects"]
+    results = [FitResult(f"{o['model']}_{i}", o["model"], cat.index(o["model"]), np.asarray(o["base_T_obj"]), 0.9,
+                         0.1, models[o["model"]].symmetry) for i, o in enumerate(poses)]
+    report: dict = {}
+    score_against_truth(results, tmp_path / "a" / "scan" / "truth.json", report, models)
+    assert report["truth"]["matched"] == len(s.objects)
+    assert all(abs(r.error["translation_mm"] - 0.5) < 1e-6 and r.error["rotation_deg"] < 1e-3 for r in results)

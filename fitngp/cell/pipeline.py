@@ -330,6 +330,12 @@ def score_against_truth(results: list, truth_path: Path, report: dict, models: d
     from fitngp.fitting.results import load_truth
 
     truth, _doc = load_truth(truth_path)
+    for t in truth:  # a model whose mesh file is not canonical: its truth is in the file's frame
+        m = models.get(t.model)
+        F = getattr(m, "file_T_model", None)
+        if F is not None and not np.array_equal(F, np.eye(4)):
+            t.base_T_obj = m.from_file_frame(t.base_T_obj)
+            t.symmetry = m.symmetry
     try:
         from fitngp.fitting.fit_commands import _score
     except ImportError:
