@@ -226,7 +226,7 @@ def fit_stage(ctx: StageContext) -> bool:
     truth_path = ctx.run.scan_dir / "truth.json"
     if truth_path.is_file():
         score(results, load_truth(truth_path)[0], report, models)
-    write_poses_json(ctx.run.poses_path, results)
+    write_poses_json(ctx.run.poses_path, results, models)
     ctx.log(f"fitted {len(results)} objects at {len(proposals)} proposals in {time.time() - t0:.1f} s")
     for r in results:
         e = r.error or {}

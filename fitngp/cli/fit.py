@@ -74,7 +74,7 @@ def cmd_fit(args) -> int:
     if truth is not None:
         score(results, truth[0], report, models)
     out.mkdir(parents=True, exist_ok=True)
-    write_poses_json(out / "poses.json", results)
+    write_poses_json(out / "poses.json", results, {m.name: m for m in catalogue.models})
     ref = reference_view(dataset)
     write_bop_csv(out / "poses_bop.csv", results, dataset.frames[ref].base_T_cam, im_id=ref,
                   seconds=report["seconds"].get("total", -1.0))

@@ -139,12 +139,27 @@ def reference_view(dataset: Any) -> int:
     return int(np.argmax([f.base_T_cam[2, 3] for f in dataset.frames]))
 
 
+def _in_model_frame(t: Any, model: Any) -> Any:
+    """A true object whose model's mesh file is not canonical (a CAD export in its own frame) has
+    its truth in the file's frame; the fit's results are in the model's canonical frame."""
+    import copy
+
+    F = getattr(model, "file_T_model", None)
+    if F is None or np.array_equal(F, np.eye(4)):
+        return t
+    t = copy.copy(t)
+    t.base_T_obj = model.from_file_frame(t.base_T_obj)
+    t.symmetry = model.symmetry
+    return t
+
+
 def score(results: list, truth: list, report: dict[str, Any], models: dict[str, Any]) -> None:
     """Errors of every result matched to a true object (``r.error``: translation mm,
     symmetry-aware rotation deg) and the summary in ``report["truth"]``: found, wrong model,
     phantoms, medians and worst, the paper's pair errors, and the names missed and unmatched."""
     from fitngp.fitting.metrics import add_s_mm, match_to_truth, mssd_mm, relative_errors
 
+    truth = [_in_model_frame(t, models.get(t.model)) for t in truth]
     pairs = match_to_truth([(r.model, r.base_T_obj) for r in results], [(t.model, t.base_T_obj) for t in truth])
     te, re, Te, Tt, syms = [], [], [], [], []
     per = []
