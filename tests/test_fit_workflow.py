@@ -50,3 +50,26 @@ def test_proposals_round_trip_through_json():
     p = Proposal(centre=np.array([0.4, 0.0, 0.01]), extent=np.array([0.01, 0.02, 0.005]), volume_mm3=12.0, label=3)
     (q,) = proposals_from_json([p.to_json()])
     assert np.allclose(q.centre, p.centre) and np.allclose(q.extent, p.extent) and q.label == 3
+
+
+def test_fragments_of_one_part_merge_into_one_proposal_when_asked():
+    """Two blobs 2 mm apart (one part whose field came out in two pieces): two clusters by default,
+    one with ``merge`` wider than the gap; a third blob 20 mm away stays apart."""
+    import torch
+
+    from fitngp.fitting.proposals import propose_from_density
+
+    class Blobs:
+        device = torch.device("cpu")
+
+        def density(self, p):
+            c = torch.tensor([[0.0, 0.0, 0.004], [0.008, 0.0, 0.004], [0.030, 0.0, 0.004]])
+            d = torch.cdist(p, c).min(1).values
+            return torch.where(d < 0.003, torch.full_like(d, 1e5), torch.zeros_like(d))
+
+    lo, hi = np.array([-0.01, -0.01, 0.0]), np.array([0.04, 0.01, 0.01])
+    apart, _ = propose_from_density(Blobs(), lo, hi, 0.0, voxel=0.0005, min_volume_mm3=1.0)
+    merged, _ = propose_from_density(Blobs(), lo, hi, 0.0, voxel=0.0005, min_volume_mm3=1.0, merge=0.003)
+    assert len(apart) == 3 and len(merged) == 2
+    big = max(merged, key=lambda p: p.volume_mm3)
+    assert abs(big.centre[0] - 0.004) < 0.001 and big.extent[0] > 0.013

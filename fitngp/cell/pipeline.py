@@ -149,9 +149,16 @@ def field_stage(ctx: StageContext) -> bool:
             f"(budget {cfg.budget_s:g} s, {cfg.max_steps} steps)")
 
     def progress(p: Any) -> None:
-        # training ends on whichever budget comes first: show the larger fraction of the two
+        # the step budget: the global field, then the local fields one after another (the
+        # wall-clock cap, when it comes first, shows as the larger fraction)
         elapsed, step = float(getattr(p, "elapsed", 0.0)), int(getattr(p, "step", 0))
-        frac = min(1.0, max(elapsed / cfg.budget_s, step / cfg.max_steps))
+        phase = str(getattr(p, "phase", ""))
+        g = 1.0 - (cfg.local_budget_fraction if cfg.local_fields else 0.0)
+        by_steps = g * step / cfg.max_steps
+        if phase.startswith("local ") and "/" in phase:
+            i, n = (int(x) for x in phase.split()[1].split("/"))
+            by_steps = g + (1 - g) * (i - 1 + min(step / cfg.local_steps, 1.0)) / max(n, 1)
+        frac = min(1.0, max(elapsed / cfg.budget_s, by_steps))
         metrics = {"step": step, "loss": getattr(p, "loss", None), "psnr": getattr(p, "psnr", None),
                    "occupied": getattr(p, "occupied", None)}
         ctx.progress(int(round(1000 * frac)), 1000, str(getattr(p, "phase", "")),

@@ -70,7 +70,7 @@ def _realistic(args) -> int:
     if args.scenes:
         suite = _replace(suite, scenes=tuple(args.scenes.split(",")))
     if args.budget:
-        suite = _replace(suite, budget_s=float(args.budget))
+        suite = _replace(suite, cap_s=float(args.budget))  # the wall-clock cap; the budget is steps
     config = load_config(args.config or REALISTIC_CONFIG)
     if config.sim.render.engine == "pbr" and not available():
         raise InputError("fitngp bench realistic renders with Mitsuba 3: pip install -e \".[pbr]\" "

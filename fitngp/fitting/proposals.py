@@ -67,13 +67,15 @@ def estimate_table_z(field_: DensityField, box_min: np.ndarray, box_max: np.ndar
 
 def propose_from_density(field_: DensityField, box_min: np.ndarray, box_max: np.ndarray, table_z: float,
                          voxel: float = 0.001, beta_len: float = 0.001, occupied: float = 0.5,
-                         clearance: float = 0.0006, min_volume_mm3: float = 20.0,
+                         clearance: float = 0.0006, min_volume_mm3: float = 20.0, merge: float = 0.0,
                          ) -> tuple[list[Proposal], list[Proposal]]:
     """Occupied clusters above the table plane: (proposals, rejected small clusters).
 
     ``box_min``/``box_max``: the search box (base frame, m); only matter higher than
     ``table_z + clearance`` counts. Clusters under ``min_volume_mm3`` are returned apart (noise,
-    fog), so a report can say what was ignored.
+    fog), so a report can say what was ignored. ``merge`` (m): occupied cells closer than this
+    belong to one cluster (a part whose field came out in fragments — thin walls, a dark or shiny
+    face — is one proposal, not several too small for its model); 0 merges only touching cells.
     """
     box_min = np.asarray(box_min, float).copy()
     box_max = np.asarray(box_max, float)
@@ -82,7 +84,13 @@ def propose_from_density(field_: DensityField, box_min: np.ndarray, box_max: np.
         raise ValueError("the search box lies below the table plane")
     sigma, origin = bake_density(field_, box_min, box_max, voxel)
     occ = (occupancy(sigma, beta_len) > occupied).cpu().numpy()
-    labels, n = ndimage.label(occ, structure=np.ones((3, 3, 3), bool))
+    if merge > 0:
+        r = max(1, int(round(merge / voxel / 2)))  # each fragment grows by half the gap
+        ball = np.linalg.norm(np.mgrid[-r:r + 1, -r:r + 1, -r:r + 1], axis=0) <= r
+        grown, n = ndimage.label(ndimage.binary_dilation(occ, structure=ball), structure=np.ones((3, 3, 3), bool))
+        labels = np.where(occ, grown, 0)
+    else:
+        labels, n = ndimage.label(occ, structure=np.ones((3, 3, 3), bool))
     if n == 0:
         return [], []
     idx = np.arange(1, n + 1)
@@ -91,6 +99,8 @@ def propose_from_density(field_: DensityField, box_min: np.ndarray, box_max: np.
     vox_mm3 = (voxel * 1000.0) ** 3
     good, small = [], []
     for lab, cnt, sl in zip(idx, counts, slices):
+        if sl is None or cnt == 0:
+            continue
         lo = origin + voxel * np.array([s.start for s in sl], float)
         hi = origin + voxel * np.array([s.stop - 1 for s in sl], float)
         lo_c = lo.copy()

@@ -87,7 +87,8 @@ def propose(field: Any, cfg: FitConfig, scan_centre: Sequence[float], table_z: f
     with torch.no_grad():
         props, small = propose_from_density(field, lo, hi, z, voxel=cfg.proposal_voxel_m,
                                             beta_len=beta_length(cfg), occupied=cfg.proposal_occupancy,
-                                            clearance=cfg.table_clearance_m, min_volume_mm3=cfg.min_cluster_mm3)
+                                            clearance=cfg.table_clearance_m, min_volume_mm3=cfg.min_cluster_mm3,
+                                            merge=cfg.proposal_merge_m)
     return Proposals(z, lo, hi, props, small)
 
 
