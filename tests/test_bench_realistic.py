@@ -67,6 +67,7 @@ def test_score_realistic(tmp_path):
     assert (r["wrong_model"], r["phantoms_on_distractors"], r["phantoms_empty"]) == (1, 1, 1)
 
 
+@pytest.mark.slow
 def test_smoke_run_end_to_end(tmp_path):
     pytest.importorskip("mitsuba")
     from fitngp.bench.realistic import REALISTIC_CONFIG, SMOKE, run_realistic
