@@ -66,7 +66,7 @@ def perturbed_dataset(src: Path, dst: Path, trans_mm: float, rot_deg: float, com
         (dst / name).symlink_to((src / name).resolve())
     shutil.copy(src / "truth.json", dst / "truth.json")
     for i, fr in enumerate(doc["frames"]):
-        v = int(fr.get("view_index", i))
+        v = int(fr.get("fitngp", {}).get("view_index", fr.get("view_index", i)))
         fr["transform_matrix"] = cam_to_gl(true_by_view[v] @ E[i]).tolist()
     (dst / "transforms.json").write_text(json.dumps(doc))
 
