@@ -52,6 +52,12 @@ class Config:
         configs (the checkout's or the installed package's), else relative to the checkout."""
         return shipped(path)
 
+    def output(self, path: str | Path) -> Path:
+        """A folder the cell writes into (``calibration.out``, ``cell.runs_dir``): absolute as
+        given, else under the current directory — never beside the config or in the package."""
+        p = Path(path).expanduser()
+        return p if p.is_absolute() else Path.cwd() / p
+
 
 SECTION_TYPES = {
     "cell": CellConfig, "arm": ArmConfig, "camera": CameraConfig, "gripper": GripperConfig,

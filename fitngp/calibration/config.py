@@ -33,7 +33,7 @@ class CalibrationConfig:
     board_centre: tuple[float, float, float] = option((0.45, 0.0, 0.0), "where the board lies (base), m")
     board_yaw_deg: float = option(0.0, "turn of the board's x axis from the base's x about the table normal, deg",
                                   ge=-180, le=180)
-    out: str = option("calibration", "folder for the saved result")
+    out: str = option("runs/calibration", "folder for the saved result (relative: under the current directory)")
     intrinsics: str = option("calibrate", "'calibrate' from the board views, or 'factory' (the camera's own)",
                              choices=("calibrate", "factory"))
     distortion_model: str = option("k1k2", "free distortion terms when calibrating intrinsics",

@@ -593,7 +593,7 @@ def calibrate_cell(config, arm, camera, out: str | Path, *, sim_world=None, prog
 def wizard_flow(cell) -> CalibrationFlow:
     """The flow the UI's wizard drives, on the cell's devices; saves to ``calibration.out``."""
     config = cell.config
-    return CalibrationFlow(config, cell.arm, cell.camera, config.resolve(config.calibration.out),
+    return CalibrationFlow(config, cell.arm, cell.camera, config.output(config.calibration.out),
                            sim_world=getattr(cell, "sim_world", None), log=lambda s: None,
                            should_stop=getattr(cell, "_should_stop", None))
 

@@ -72,6 +72,8 @@ class Cell:
         self.sim_world = sim_world if sim_world is not None else getattr(arm, "world", None)
         self.runs_dir = Path(runs_dir) if runs_dir is not None else Path(config.cell.runs_dir)
         self.run: RunFolder | None = None
+        self.resumable: RunFolder | None = None
+        """A run from disk that ``r`` continues (``fitngp run --resume``, or the latest unfinished run)."""
         self.results: list[dict] = []
         self.last_image: Path | None = None
         self.last_error: str | None = None
@@ -151,16 +153,44 @@ class Cell:
                 self.run = run
                 self.machine.handle(Start(stage))
                 self.results = []
+                self.resumable = None  # a new run (or this one) replaces what was on offer
                 self._clear_requests()
             self.run.set(state=self.state.value)
             self.channel.log(f"run folder {self.run.root}")
             self._log({"kind": "job", "start": stage.value, "resumed": resume_dir is not None})
             return self._drive()
 
+    def offer_run(self, run_dir: str | Path | None) -> RunFolder | None:
+        """Make ``run_dir`` (a run folder on disk) the run that :meth:`resume` continues from a
+        resting state; None withdraws the offer. The run is shown as the cell's run until then."""
+        with self._lock:
+            if run_dir is None:
+                self.resumable = None
+                return None
+            run = RunFolder.open(run_dir)
+            self.resumable = run
+            if self.state not in ACTIVE and self.state not in _WAITING:
+                self.run = run
+            return run
+
+    def open_results(self, run_dir: str | Path) -> list[dict]:
+        """Show a finished run from disk: its folder becomes the cell's run, its poses its results."""
+        with self._lock:
+            if self.state in ACTIVE or self.state in _WAITING:
+                raise TransitionError(self.state, "open", "a job holds the cell: its results come when it ends")
+            self.run = RunFolder.open(run_dir)
+            self._load_results()
+            return self.results
+
     def resume(self) -> State:
         """Continue a paused, faulted or stopped job: check the devices (a protective stop or an
         e-stop must be cleared by the operator first), reconnect what was lost, then re-enter the
-        interrupted stage, which re-reads the arm's joints and re-plans."""
+        interrupted stage, which re-reads the arm's joints and re-plans.
+
+        From IDLE, READY or DONE with a run on offer (:meth:`offer_run`): connect if needed, then
+        continue that run in its folder at its first unfinished stage."""
+        if self.resumable is not None and self.state in (State.IDLE, State.READY, State.DONE):
+            return self._resume_offered()
         with self._job():
             with self._lock:
                 reason = self.refusal("resume", in_job=True)
@@ -176,6 +206,19 @@ class Cell:
                 self.machine.handle(Resume())
             self._log({"kind": "resume", "state": self.state.value})
             return self._drive()
+
+    def _resume_offered(self) -> State:
+        run = self.resumable
+        if self.state is State.IDLE:
+            self.connect()
+            if self.state is not State.READY:
+                return self.state
+        self.resumable = None
+        try:
+            return self.run_job(resume_dir=run.root)
+        except TransitionError:
+            self.resumable = run
+            raise
 
     def run_calibration(self) -> State:
         """Run the calibration flow (READY → CALIBRATING → READY, or FAULT/STOPPED/PAUSED)."""
@@ -254,6 +297,8 @@ class Cell:
             return f"the cell is {state.value} and its stage is still ending: wait until it has stopped"
         if command == "calibrate" and state is State.IDLE:
             return "the cell is not connected: connect first (c)"
+        if command == "resume" and self.resumable is not None and state in (State.IDLE, State.READY, State.DONE):
+            return None
         if command == "resume" and self._wizard_halted and self.machine.resume_to is State.CALIBRATING:
             return ("a calibration step was interrupted: clear it in the calibration wizard (a) and repeat "
                     "the step; calibration is never resumed half-way")

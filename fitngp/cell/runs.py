@@ -197,5 +197,42 @@ class RunFolder:
                     continue
         return out
 
+    def describe(self) -> str:
+        """A few words for the operator: "run 20261213-193512 stopped in field" or "finished"."""
+        nxt = self.next_stage()
+        if nxt is None:
+            return f"run {self.root.name} finished"
+        status = self.stage_status(nxt)
+        how = {"fault": "faulted", "interrupted": "stopped", "running": "stopped"}.get(status or "", "stopped")
+        return f"run {self.root.name} {how} in {nxt.value}"
+
     def __repr__(self) -> str:
         return f"RunFolder({str(self.root)!r})"
+
+
+def list_runs(runs_dir: str | Path) -> list[RunFolder]:
+    """The run folders directly under ``runs_dir``, newest first (by creation time, then name)."""
+    runs_dir = Path(runs_dir)
+    if not runs_dir.is_dir():
+        return []
+    runs = []
+    for d in runs_dir.iterdir():
+        if d.is_dir() and (d / RUN_FILE).is_file():
+            try:
+                runs.append(RunFolder(d))
+            except (OSError, ValueError):  # a half-written or foreign run.json: not a run to offer
+                continue
+    return sorted(runs, key=lambda r: (float(r.meta.get("created") or 0.0), r.root.name), reverse=True)
+
+
+def latest_run(runs_dir: str | Path, *, finished: bool) -> RunFolder | None:
+    """The newest run under ``runs_dir`` that is finished (every job stage done, poses written), or
+    the newest unfinished one that got somewhere (a stage started) — the one to offer for resume.
+    Only the newest run is looked at for the unfinished case: an older one was left behind on purpose."""
+    for run in list_runs(runs_dir):
+        done = run.next_stage() is None
+        if finished and done and run.poses_path.is_file():
+            return run
+        if not finished:
+            return None if done or not run.meta.get("stages") else run
+    return None

@@ -52,7 +52,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config(p)
     p.add_argument("--headless", action="store_true", help="no UI: run every step and print the report")
     p.add_argument("--sim", action="store_true", help="use the simulated cell")
-    p.add_argument("--out", metavar="DIR", help="folder for the result (default: calibration.out)")
+    p.add_argument("--out", metavar="DIR",
+                   help="folder for the result (default: calibration.out, runs/calibration under the current folder)")
 
     p = sub.add_parser("sim", help="the simulated cell: render datasets with ground truth")
     _add_config(p)

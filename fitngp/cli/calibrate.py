@@ -15,6 +15,8 @@ def cmd_calibrate(args) -> int:
     config = load_config(args.config)
     if args.sim:
         config = with_overrides(config, arm={"driver": "sim"}, camera={"driver": "sim"})
+    if args.out:  # the wizard saves where the headless run would
+        config = with_overrides(config, calibration={"out": str(Path(args.out).resolve())})
     if not args.headless:
         # the operator UI on the cell; its calibration wizard drives wizard_flow(cell)
         from fitngp.tui.app import run_app
@@ -22,7 +24,7 @@ def cmd_calibrate(args) -> int:
         cell = Cell.from_config(config, sim=bool(args.sim))
         return int(run_app(config, cell, calibration_flow=wizard_flow, start="calibrate") or 0)
 
-    out = Path(args.out) if args.out else config.resolve(config.calibration.out)
+    out = config.output(config.calibration.out)
     arm, camera, _gripper = build_drivers(config)
     world = getattr(arm, "world", None)  # the simulated arm's world (its truth joins the report)
 

@@ -40,7 +40,7 @@ def cmd_run(args) -> int:
         from fitngp.tui.app import run_app
 
         try:
-            return int(run_app(config, cell) or 0)
+            return int(run_app(config, cell, resume_dir=resume) or 0)
         finally:
             cell.close()
 

@@ -41,7 +41,8 @@ class FitngpApp(App):
     ]
 
     def __init__(self, config: Any, cell: Any, image_renderer: str = "auto",
-                 calibration_flow: Callable[[Any], Any] | None = None, start: str = "operator") -> None:
+                 calibration_flow: Callable[[Any], Any] | None = None, start: str = "operator",
+                 resume_dir: Any = None, offer_latest: bool = True) -> None:
         super().__init__()
         if start not in ("operator", "calibrate"):
             raise ValueError(f"start={start!r}: allowed: operator, calibrate")
@@ -53,14 +54,38 @@ class FitngpApp(App):
         """Builds the wizard's flow from the cell (default: fitngp.cell.calibrate.wizard_flow)."""
         self.operator = OperatorScreen()
         self._unsubscribe = None
+        self.resume_dir = resume_dir
+        """``fitngp run --resume RUN_DIR``: the UI opens on that run and ``r`` continues it."""
+        self.offer_latest = offer_latest
+        """Without ``resume_dir``: offer the newest unfinished run of the runs folder for ``r``."""
 
     def get_default_screen(self) -> Screen:
         return self.operator
 
     def on_mount(self) -> None:
         self._unsubscribe = self.cell.channel.subscribe(self._from_cell)
+        self._offer_run()
         if self.start == "calibrate":  # `fitngp calibrate`: the wizard over the operator screen
             self.show_wizard()
+
+    def _offer_run(self) -> None:
+        """The run ``r`` continues: ``--resume RUN_DIR``, else the newest unfinished run on disk."""
+        from fitngp.cell.runs import latest_run
+
+        run = None
+        try:
+            if self.resume_dir is not None:
+                run = self.cell.offer_run(self.resume_dir)
+            elif self.offer_latest and self.start == "operator" and getattr(self.cell, "runs_dir", None):
+                latest = latest_run(self.cell.runs_dir, finished=False)
+                if latest is not None:
+                    run = self.cell.offer_run(latest.root)
+        except Exception as e:  # noqa: BLE001 - a broken run folder must not keep the UI from starting
+            self.note(f"cannot offer the run {self.resume_dir}: {e}", "error")
+            return
+        if run is not None:
+            self.note(f"{run.describe()} — r resumes it, s starts a new run ({run.root})")
+            self.operator.refresh_state()
 
     def on_unmount(self) -> None:
         if self._unsubscribe is not None:
@@ -159,19 +184,24 @@ class FitngpApp(App):
 
 
 def make_app(config: Any, cell: Any, image_renderer: str = "auto",
-             calibration_flow: Callable[[Any], Any] | None = None, start: str = "operator") -> FitngpApp:
+             calibration_flow: Callable[[Any], Any] | None = None, start: str = "operator",
+             resume_dir: Any = None, offer_latest: bool = True) -> FitngpApp:
     """The app on ``cell`` (a :class:`fitngp.cell.cell.Cell`, real or simulated).
 
     ``image_renderer``: ``auto`` (the terminal's best graphics protocol), ``halfcell`` or
     ``unicode``. ``calibration_flow(cell)`` builds the wizard's steps (default:
     ``fitngp.cell.calibrate.wizard_flow``; tests pass their own). ``start="calibrate"`` opens the
-    calibration wizard first (``fitngp calibrate``).
+    calibration wizard first (``fitngp calibrate``). ``resume_dir`` (``fitngp run --resume``): the
+    UI opens on that run and ``r`` continues it; without it, the newest unfinished run of the
+    cell's runs folder is offered (``offer_latest=False``: not).
     """
-    return FitngpApp(config, cell, image_renderer=image_renderer, calibration_flow=calibration_flow, start=start)
+    return FitngpApp(config, cell, image_renderer=image_renderer, calibration_flow=calibration_flow, start=start,
+                     resume_dir=resume_dir, offer_latest=offer_latest)
 
 
 def run_app(config: Any, cell: Any, image_renderer: str = "auto",
-            calibration_flow: Callable[[Any], Any] | None = None, start: str | None = None) -> int:
+            calibration_flow: Callable[[Any], Any] | None = None, start: str | None = None,
+            resume_dir: Any = None) -> int:
     """Run the operator UI until the operator quits; stops and closes the cell on every path.
 
     ``start``: ``operator`` or ``calibrate`` (the wizard first); by default the wizard opens when
@@ -183,7 +213,8 @@ def run_app(config: Any, cell: Any, image_renderer: str = "auto",
 
     if start is None:  # `fitngp calibrate` passes its flow: open the wizard
         start = "calibrate" if calibration_flow is not None else "operator"
-    app = make_app(config, cell, image_renderer=image_renderer, calibration_flow=calibration_flow, start=start)
+    app = make_app(config, cell, image_renderer=image_renderer, calibration_flow=calibration_flow, start=start,
+                   resume_dir=resume_dir)
     final = None
     try:
         app.run()

@@ -110,7 +110,11 @@ class OperatorScreen(ExplainsDisabledKeys, Screen):
         if run_dir:
             title.append(f"  run: {run_dir}", style="dim")
         self.query_one("#title", Static).update(title)
-        self.query_one(FaultBanner).show(state, cell.machine.last_fault)
+        banner = self.query_one(FaultBanner)
+        banner.show(state, cell.machine.last_fault)
+        offered = getattr(cell, "resumable", None)
+        if offered is not None and state in (State.IDLE, State.READY, State.DONE):
+            banner.offer(f"{offered.describe()} — press r to resume it (s starts a new run)")
         self.refresh_bindings()
 
     def refresh_devices(self) -> None:
@@ -164,6 +168,19 @@ class OperatorScreen(ExplainsDisabledKeys, Screen):
         self.app.cell_now("abort")
 
     def action_results(self) -> None:
+        cell = self.app.cell
+        if not getattr(cell, "results", None) and cell.machine.state in (State.IDLE, State.READY, State.DONE):
+            # nothing in memory (a fresh start): the newest finished run on disk
+            from fitngp.cell.runs import latest_run
+
+            latest = latest_run(cell.runs_dir, finished=True) if getattr(cell, "runs_dir", None) else None
+            if latest is not None:
+                try:
+                    cell.open_results(latest.root)
+                    self.app.note(f"results of {latest.describe()} ({latest.root}), read from disk")
+                    self.refresh_state()
+                except Exception as e:  # noqa: BLE001 - a broken run folder: say so, show nothing
+                    self.app.note(f"cannot read the results of {latest.root}: {e}", "error")
         self.app.show_results()
 
     def action_calibrate(self) -> None:

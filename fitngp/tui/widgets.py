@@ -240,10 +240,18 @@ class FaultBanner(Static):
     FaultBanner.fault { display: block; background: $error; color: $text; }
     FaultBanner.stopped { display: block; background: $error-darken-1; color: $text; }
     FaultBanner.paused { display: block; background: $warning-darken-2; color: $text; }
+    FaultBanner.offer { display: block; background: $primary-darken-2; color: $text; }
+    FaultBanner.warning { display: block; background: $warning-darken-3; color: $text; }
     """
 
+    def offer(self, text: str) -> None:
+        """A run waiting to be resumed (shown only when no fault banner is due)."""
+        if not any(self.has_class(c) for c in ("fault", "stopped", "paused")):
+            self.add_class("offer")
+            self.update(text)
+
     def show(self, state: State, fault: Fault | None) -> None:
-        self.remove_class("fault", "stopped", "paused")
+        self.remove_class("fault", "stopped", "paused", "offer", "warning")
         banner = banner_text(state, fault)
         if banner is None:
             self.update("")
