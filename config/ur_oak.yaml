@@ -32,7 +32,7 @@ camera:
   iso: 400
   white_balance_k: 0            # 0: auto for a moment at connect, then locked
   capture_timeout_s: 2.0
-  hand_eye_file: ""             # set by `fitngp calibrate` (until then the nominal tcp_T_cam is used)
+  hand_eye_file: current        # the last `fitngp calibrate` (until then the nominal tcp_T_cam, with a warning)
 gripper:
   driver: robotiq
   model: 2f85

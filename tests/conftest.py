@@ -1,4 +1,22 @@
 import os
 
+import pytest
+
 # 2-core CI machines: keep torch from oversubscribing when tests run
 os.environ.setdefault("OMP_NUM_THREADS", "2")
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _session_cwd_in_tmp(tmp_path_factory):
+    """Module- and session-scoped fixtures run in a folder of their own, too (see below)."""
+    before = os.getcwd()
+    os.chdir(tmp_path_factory.mktemp("cwd"))
+    yield
+    os.chdir(before)
+
+
+@pytest.fixture(autouse=True)
+def _cwd_in_tmp(tmp_path, monkeypatch):
+    """Every test runs in its own folder: what the cell writes under the current folder (runs/,
+    the record of the current calibration) never lands in the checkout or leaks between tests."""
+    monkeypatch.chdir(tmp_path)

@@ -34,6 +34,9 @@ class CalibrationConfig:
     board_yaw_deg: float = option(0.0, "turn of the board's x axis from the base's x about the table normal, deg",
                                   ge=-180, le=180)
     out: str = option("runs/calibration", "folder for the saved result (relative: under the current directory)")
+    current: str = option("runs/calibration/current.yaml",
+                          "record of the cell's current calibration, written on every save and read by "
+                          "camera.hand_eye_file: current (relative: under the current directory)")
     intrinsics: str = option("calibrate", "'calibrate' from the board views, or 'factory' (the camera's own)",
                              choices=("calibrate", "factory"))
     distortion_model: str = option("k1k2", "free distortion terms when calibrating intrinsics",

@@ -377,7 +377,9 @@ class CalibrationFlow:
 
         # what the cell believes now: a previous calibration (camera.hand_eye_file) or the nominal mount
         self.tcp_T_cam_nominal = nominal_tcp_T_cam(config)
-        self.before_name = "previous" if config.camera.hand_eye_file else "nominal"
+        from fitngp.cell.hand_eye import hand_eye_in_use
+
+        self.before_name = "nominal" if hand_eye_in_use(config).nominal else "previous"
         self.calibration_plan: CalibrationPlan | None = None
         self.captures: list[Capture] = []
         self.solution: CalibrationSolution | None = None
@@ -486,6 +488,10 @@ class CalibrationFlow:
         serial = self.config.camera.device_id or ("sim" if self.sim_world is not None else "")
         files = save_outputs(self.out, self.config, self.solution, self.report, self.captures, serial)
         files.update({f"board_{p.suffix[1:]}": p for p in write_printable(self.config.board, self.out / "board")})
+        from fitngp.cell.hand_eye import record_current
+
+        # the next job uses it: camera.hand_eye_file 'current' (the default) reads this record
+        files["current"] = record_current(self.config, files["hand_eye"], files.get("intrinsics"))
         self.files = files
         return files
 

@@ -157,6 +157,7 @@ class Cell:
                 self._clear_requests()
             self.run.set(state=self.state.value)
             self.channel.log(f"run folder {self.run.root}")
+            self._record_hand_eye()
             self._log({"kind": "job", "start": stage.value, "resumed": resume_dir is not None})
             return self._drive()
 
@@ -206,6 +207,30 @@ class Cell:
                 self.machine.handle(Resume())
             self._log({"kind": "resume", "state": self.state.value})
             return self._drive()
+
+    def hand_eye(self) -> Any:
+        """The hand-eye a job started now would use (:func:`fitngp.cell.hand_eye.hand_eye_in_use`);
+        None when the config names a file that cannot be read (the scan then fails and says why)."""
+        from fitngp.cell.hand_eye import hand_eye_in_use
+        from fitngp.errors import InputError
+
+        try:
+            return hand_eye_in_use(self.config)
+        except InputError as e:
+            self.last_error = str(e)
+            return None
+
+    def _record_hand_eye(self) -> None:
+        """Which hand-eye this run's camera poses come from: in run.json (``hand_eye``) and the log.
+        A resumed run keeps the record of its first start (its scan was posed with that one)."""
+        if self.run is None or self.run.meta.get("hand_eye"):
+            return
+        used = self.hand_eye()
+        if used is None:
+            self.channel.log(f"the hand-eye cannot be read: {self.last_error}", "error")
+            return
+        self.run.set(hand_eye=used.as_dict())
+        self.channel.log(used.line(), "warning" if used.nominal else "info")
 
     def _resume_offered(self) -> State:
         run = self.resumable

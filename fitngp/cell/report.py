@@ -39,12 +39,32 @@ def truth_summary(truth: dict) -> str:
 
 
 
+def hand_eye_line(run: RunFolder) -> str:
+    """Which hand-eye the run's camera poses came from, and how old it was when the run started."""
+    import datetime as dt
+
+    from fitngp.cell.hand_eye import HandEyeInUse
+
+    d = run.meta.get("hand_eye")
+    if not isinstance(d, dict):
+        return "- hand-eye: not recorded"
+    used = HandEyeInUse.from_dict(d)
+    if used.nominal:
+        return ("- **hand-eye: NOMINAL** (the uncalibrated mount `camera.tcp_T_cam`): camera poses may be "
+                "several mm off; calibrate the cell (`fitngp calibrate`) and run again")
+    created = run.meta.get("created")
+    at = dt.datetime.fromtimestamp(float(created), dt.timezone.utc) if created else None
+    age = used.age(at).replace(" old", " before this run").replace("just now", "just before this run")
+    bits = [x for x in (used.source, used.method, used.date, age, used.residual_text()) if x]
+    return f"- hand-eye: `{used.path}` ({', '.join(bits)})"
+
+
 def write_report(run: RunFolder, config: Any) -> Path:
     """Write ``report.md`` from what the run folder holds; returns its path."""
     lines = [f"# fitngp run {run.root.name}", ""]
     cell_name = config.cell.name or run.meta.get("cell", "")
     lines += [f"- cell: {cell_name}", f"- written: {time.strftime('%Y-%m-%d %H:%M:%S')}",
-              "- config: [config.yaml](config.yaml)", ""]
+              "- config: [config.yaml](config.yaml)", hand_eye_line(run), ""]
 
     tf = _read_json(run.scan_dir / "transforms.json")
     n_views = len(tf.get("frames", [])) if isinstance(tf, dict) else 0

@@ -86,7 +86,8 @@ class CameraConfig:
     tcp_T_cam: tuple[float, float, float, float, float, float, float] = option(
         (0.0, -0.06, 0.04, 0.0, 0.0, 0.0, 1.0),
         "nominal hand-eye: camera pose in the TCP frame [x y z qx qy qz qw], m (replaced by calibration)")
-    hand_eye_file: str = option("", "calibrated hand-eye YAML (fitngp calibrate); empty uses tcp_T_cam")
+    hand_eye_file: str = option("current", "calibrated hand-eye YAML; 'current': the cell's current calibration "
+                                "(calibration.current, written by fitngp calibrate); empty: the nominal tcp_T_cam")
 
 
 @dataclass(frozen=True)

@@ -60,6 +60,7 @@ class OperatorScreen(ExplainsDisabledKeys, Screen):
         self._ready = False
         self._shown_state: State | None = None
         self._early: list[object] = []  # cell messages that arrived before the widgets existed
+        self._hand_eye = None  # fitngp.cell.hand_eye.HandEyeInUse of the run shown
 
     def on_unmount(self) -> None:
         self._ready = False  # a job's last message can arrive while the app is closing: nothing to show it on
@@ -113,9 +114,24 @@ class OperatorScreen(ExplainsDisabledKeys, Screen):
         banner = self.query_one(FaultBanner)
         banner.show(state, cell.machine.last_fault)
         offered = getattr(cell, "resumable", None)
+        self._hand_eye = self._hand_eye_in_use()
         if offered is not None and state in (State.IDLE, State.READY, State.DONE):
             banner.offer(f"{offered.describe()} — press r to resume it (s starts a new run)")
+        elif self._hand_eye is not None and self._hand_eye.nominal:
+            banner.warn("NOMINAL hand-eye: no calibration recorded; poses may be mm off. Calibrate (k).")
         self.refresh_bindings()
+        self.refresh_devices()
+
+    def _hand_eye_in_use(self):
+        """The hand-eye of the run shown (what its scan used), else what a job started now would use."""
+        cell = self.app.cell
+        run = getattr(cell, "run", None)
+        recorded = getattr(run, "meta", {}).get("hand_eye") if run is not None else None
+        if isinstance(recorded, dict):
+            from fitngp.cell.hand_eye import HandEyeInUse
+
+            return HandEyeInUse.from_dict(recorded)
+        return cell.hand_eye() if hasattr(cell, "hand_eye") else None
 
     def refresh_devices(self) -> None:
         if not self._ready:
@@ -125,6 +141,11 @@ class OperatorScreen(ExplainsDisabledKeys, Screen):
             self.refresh_state()
         text = device_lines(getattr(cell, "arm", None), getattr(cell, "camera", None),
                             getattr(cell, "gripper", None))
+        he = getattr(self, "_hand_eye", None)
+        if he is not None:
+            text.append("\n● ", style="yellow" if he.nominal else "green")
+            text.append(f"{'hand-eye':<9}")
+            text.append(he.short(), style="yellow" if he.nominal else "")
         self.query_one("#devices", Static).update(text)
         arm_status = _status(getattr(cell, "arm", None))
         if arm_status != getattr(self, "_arm_status", None):  # e.g. a protective stop cleared

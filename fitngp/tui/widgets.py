@@ -83,7 +83,7 @@ def device_lines(arm: object | None, camera: object | None, gripper: object | No
             except Exception:  # noqa: BLE001 - status() never raises by contract; be safe anyway
                 what = "status unknown"
         out.append(f"{dot} ", style=style)
-        out.append(f"{name:<8}")
+        out.append(f"{name:<9}")
         out.append(f"{what}\n", style=style if style != "green" else "")
     out.rstrip()
     return out
@@ -248,6 +248,12 @@ class FaultBanner(Static):
         """A run waiting to be resumed (shown only when no fault banner is due)."""
         if not any(self.has_class(c) for c in ("fault", "stopped", "paused")):
             self.add_class("offer")
+            self.update(text)
+
+    def warn(self, text: str) -> None:
+        """A standing warning (the nominal hand-eye), shown only when no other banner is due."""
+        if not any(self.has_class(c) for c in ("fault", "stopped", "paused", "offer")):
+            self.add_class("warning")
             self.update(text)
 
     def show(self, state: State, fault: Fault | None) -> None:

@@ -140,12 +140,16 @@ def control_period(config) -> float:
 
 
 def nominal_tcp_T_cam(config) -> np.ndarray:
-    """The hand-eye the cell believes: the calibrated one (``camera.hand_eye_file``, written by
-    ``fitngp calibrate``) when set, else the nominal mount ``camera.tcp_T_cam``."""
-    if config.camera.hand_eye_file:
+    """The hand-eye the cell believes: the calibrated one (``camera.hand_eye_file``; by default the
+    cell's current calibration, written by ``fitngp calibrate``) when there is one, else the
+    nominal mount ``camera.tcp_T_cam``."""
+    from fitngp.cell.hand_eye import hand_eye_in_use
+
+    used = hand_eye_in_use(config)  # 'current': the last saved calibration (fitngp.cell.hand_eye)
+    if used.path is not None:
         from fitngp.calibration.store import load_hand_eye
 
-        return np.asarray(load_hand_eye(config.resolve(config.camera.hand_eye_file)).tcp_T_cam, float)
+        return np.asarray(load_hand_eye(used.path).tcp_T_cam, float)
     return from_xyz_quat(config.camera.tcp_T_cam)
 
 
