@@ -302,6 +302,34 @@ class Cell:
                     self._finish(Stage.CALIBRATE)
             return result
 
+    @property
+    def worker_running(self) -> bool:
+        """A blocking call (a job, a stage, a wizard step, connect) is still running in its thread."""
+        return self._busy.locked()
+
+    def pending(self) -> tuple[str, str] | None:
+        """A request that waits for the running stage's safe point: ``("pausing" | "stopping" |
+        "aborting", stage name)``; None when nothing waits. A STOP halts the arm at once, but the
+        stage's thread ends at its next check (a field training step, a fit batch)."""
+        with self._lock:
+            if not self._busy.locked():
+                return None
+            state = self.state
+            if state in ACTIVE:
+                stage = STATE_STAGE[state].value
+                if self._abort_ev.is_set():
+                    return ("aborting", stage)
+                if self._stop_ev.is_set():
+                    return ("stopping", stage)
+                if self._pause_ev.is_set():
+                    return ("pausing", stage)
+                return None
+            if state is State.CONNECTING or not (self._stop_ev.is_set() or self._abort_ev.is_set()):
+                return None
+            rt = self.machine.resume_to
+            stage = STATE_STAGE[rt].value if rt in STATE_STAGE else "running"
+            return ("stopping" if self._stop_ev.is_set() and state is State.STOPPED else "aborting", stage)
+
     def refusal(self, command: str, *, in_job: bool = False) -> str | None:
         """Why ``command`` cannot act now, in words for the operator; None when it can.
 

@@ -138,6 +138,21 @@ class FitngpApp(App):
             getattr(self.cell, name)()
         except TransitionError as e:
             self.note(str(e), "warning")
+        self.operator.refresh_state()  # PAUSING… / ABORTING… at once, not at the next poll
+
+    def confirm_abort(self) -> None:
+        """``a``: ask first — an abort ends the job (the run folder keeps what was done)."""
+        from fitngp.tui.dialogs import Confirm
+
+        def answered(yes: bool | None) -> None:
+            if yes:
+                self.cell_now("abort")
+            else:
+                self.note("abort cancelled")
+
+        run = getattr(self.cell, "run_dir", None)
+        self.push_screen(Confirm("Abort the job?", f"The job ends; {run or 'the run folder'} keeps what was "
+                                 "done, but it cannot be resumed from the UI's r after a new job starts."), answered)
 
     def on_job_ended(self, message: JobEnded) -> None:
         if message.error:
@@ -162,13 +177,50 @@ class FitngpApp(App):
             log.exception("cell.stop failed")
             self.note(f"STOP FAILED: {e} — use the pendant's e-stop", "error")
             return
+        self.operator.refresh_state()
         self.note("STOP: arm.stop() sent" + ("; the job waits for r (resume) or a (abort)" if running else ""),
                   "warning")
 
+    def job_holds_the_cell(self) -> bool:
+        """A stage runs (or is still ending): quitting needs a confirmation and a safe stop."""
+        return self.cell.machine.state in ACTIVE or bool(getattr(self.cell, "worker_running", False))
+
     async def action_quit(self) -> None:
-        if self.cell.machine.state in ACTIVE:
+        from fitngp.tui.dialogs import Confirm, StoppingSafely
+
+        if isinstance(self.screen, StoppingSafely):  # ctrl+q again while waiting: close now
+            self.exit()
+            return
+        if isinstance(self.screen, Confirm) and getattr(self.screen, "quitting", False):
+            self.screen.dismiss(True)
+            return
+        if not self.job_holds_the_cell():
+            self.exit()
+            return
+
+        def answered(yes: bool | None) -> None:
+            if yes:
+                self.quit_safely()
+            else:
+                self.note("quit cancelled")
+
+        dialog = Confirm("Quit while a job runs?", "The arm stops now and the running stage ends at its next "
+                         "safe point before the UI closes; the run stays resumable (fitngp run --resume).")
+        dialog.quitting = True
+        self.push_screen(dialog, answered)
+
+    def quit_safely(self) -> None:
+        """Stop the arm, then wait (a screen says so) until the job's thread has ended, then exit."""
+        from fitngp.cell.machine import STATE_STAGE
+        from fitngp.tui.dialogs import StoppingSafely
+
+        state = self.cell.machine.state
+        stage = STATE_STAGE.get(state)
+        if state in ACTIVE:
             self.cell.stop()  # never leave the arm moving behind a closed UI
-        self.exit()
+        self.note("quit: arm stopped; waiting for the stage to end", "warning")
+        what = f"the {stage.value} stage" if stage is not None else ""
+        self.push_screen(StoppingSafely(lambda: not self.job_holds_the_cell(), self.exit, what))
 
     def show_results(self) -> None:
         if isinstance(self.screen, ResultsScreen):

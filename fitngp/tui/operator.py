@@ -61,6 +61,7 @@ class OperatorScreen(ExplainsDisabledKeys, Screen):
         self._shown_state: State | None = None
         self._early: list[object] = []  # cell messages that arrived before the widgets existed
         self._hand_eye = None  # fitngp.cell.hand_eye.HandEyeInUse of the run shown
+        self._shown_pending: tuple[str, str] | None = None
 
     def on_unmount(self) -> None:
         self._ready = False  # a job's last message can arrive while the app is closing: nothing to show it on
@@ -102,17 +103,22 @@ class OperatorScreen(ExplainsDisabledKeys, Screen):
             return
         cell = self.app.cell
         state = cell.machine.state
+        pending = cell.pending() if hasattr(cell, "pending") else None
         self._shown_state = state
+        self._shown_pending = pending
         title = Text()
         title.append(" fitngp ", style="bold reverse")
         title.append(f"  {self.app.config.cell.name}  ")
-        title.append(f" {state.value.upper()} ", style=f"{STATE_STYLE.get(state, '')} reverse")
+        if pending is not None:  # the request is in; the stage has not reached its safe point yet
+            title.append(f" {pending[0].upper()}… ", style="bold yellow reverse")
+        else:
+            title.append(f" {state.value.upper()} ", style=f"{STATE_STYLE.get(state, '')} reverse")
         run_dir = getattr(cell, "run_dir", None)
         if run_dir:
             title.append(f"  run: {run_dir}", style="dim")
         self.query_one("#title", Static).update(title)
         banner = self.query_one(FaultBanner)
-        banner.show(state, cell.machine.last_fault)
+        banner.show(state, cell.machine.last_fault, pending)
         offered = getattr(cell, "resumable", None)
         self._hand_eye = self._hand_eye_in_use()
         if offered is not None and state in (State.IDLE, State.READY, State.DONE):
@@ -137,8 +143,10 @@ class OperatorScreen(ExplainsDisabledKeys, Screen):
         if not self._ready:
             return
         cell = self.app.cell
-        if cell.machine.state is not self._shown_state:  # a transition the channel did not carry
-            self.refresh_state()
+        pending = cell.pending() if hasattr(cell, "pending") else None
+        if cell.machine.state is not self._shown_state or pending != self._shown_pending:
+            self.refresh_state()  # a transition the channel did not carry, or the stage reached its safe point
+            return
         text = device_lines(getattr(cell, "arm", None), getattr(cell, "camera", None),
                             getattr(cell, "gripper", None))
         he = getattr(self, "_hand_eye", None)
@@ -186,7 +194,7 @@ class OperatorScreen(ExplainsDisabledKeys, Screen):
         self.app.cell_now("pause")
 
     def action_abort(self) -> None:
-        self.app.cell_now("abort")
+        self.app.confirm_abort()
 
     def action_results(self) -> None:
         cell = self.app.cell

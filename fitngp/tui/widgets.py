@@ -219,8 +219,21 @@ def resume_hint(hint: str) -> str:
     return hint + "; then press r to resume"
 
 
-def banner_text(state: State, fault: Fault | None) -> tuple[str, str] | None:
-    """(css class, text) of the banner for ``state``, or None when no banner is due."""
+PENDING_TEXT = {
+    "pausing": "PAUSING… waiting for the {stage} stage to reach its next safe point (between views, "
+               "between training steps). STOP (space) halts the arm at once.",
+    "stopping": "STOPPING… the arm is halted; waiting for the {stage} stage to end at its next check. "
+                "r resumes once it has (please wait).",
+    "aborting": "ABORTING… waiting for the {stage} stage to end; the run folder keeps what was done.",
+}
+
+
+def banner_text(state: State, fault: Fault | None, pending: tuple[str, str] | None = None) -> tuple[str, str] | None:
+    """(css class, text) of the banner for ``state``, or None when no banner is due. ``pending``
+    (:meth:`fitngp.cell.cell.Cell.pending`): a pause / stop / abort still waiting for its stage."""
+    if pending is not None:
+        what, stage = pending
+        return ("paused" if what == "pausing" else "stopped", PENDING_TEXT[what].format(stage=stage))
     if state is State.FAULT:
         cause = fault.cause if fault else "a device fault"
         return ("fault", f"FAULT: {cause}\n{resume_hint(fault.hint if fault else '')} (a aborts)")
@@ -256,9 +269,9 @@ class FaultBanner(Static):
             self.add_class("warning")
             self.update(text)
 
-    def show(self, state: State, fault: Fault | None) -> None:
+    def show(self, state: State, fault: Fault | None, pending: tuple[str, str] | None = None) -> None:
         self.remove_class("fault", "stopped", "paused", "offer", "warning")
-        banner = banner_text(state, fault)
+        banner = banner_text(state, fault, pending)
         if banner is None:
             self.update("")
             return
