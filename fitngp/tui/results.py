@@ -44,14 +44,63 @@ def rotation_text(obj: dict) -> str:
     return " ".join(f"{v * k + 0.0:.1f}" for v in (x, y, z))
 
 
+ERROR_OFF_MM = 5.0
+ERROR_OFF_DEG = 5.0
+"""Where the truth is known (the simulated cell): an error at or above either is "off", never "ok"."""
+
+
 def status_text(obj: dict) -> Text:
-    """ok / check (a low margin: the runner-up pose fits almost as well) / failed."""
+    """The object's status, from the fit's own confidence and, where known, the truth:
+
+    - the fit's reason (red) when it failed;
+    - ``off vs truth`` (red) when the error against the ground truth is ≥ 5 mm or ≥ 5°;
+    - ``check: spin`` (yellow) when the spin about the part's axis was not observable;
+    - ``check`` (yellow) when the margin is below 0.02 (the runner-up pose fits almost as well);
+    - ``ok`` (green) otherwise.
+    """
     if obj.get("failed") or obj.get("status") == "failed" or obj.get("position_m") is None:
         return Text(str(obj.get("reason", "failed")), style="bold red")
-    margin = obj.get("margin")
-    if margin is None or margin >= MARGIN_LOW:
-        return Text("ok", style="green")
-    return Text("check", style="yellow")
+    err = obj.get("error")
+    if isinstance(err, dict):
+        t, r = _float(err.get("translation_mm")), _float(err.get("rotation_deg"))
+        if (t is not None and t >= ERROR_OFF_MM) or (r is not None and r >= ERROR_OFF_DEG):
+            return Text("off vs truth", style="bold red")
+    if obj.get("spin_observable") is False:
+        return Text("check: spin", style="yellow")
+    margin = _float(obj.get("margin"))
+    if margin is not None and margin < MARGIN_LOW:
+        return Text("check", style="yellow")
+    return Text("ok", style="green")
+
+
+def _float(v: object) -> float | None:
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        return None
+    return None if math.isnan(f) else f
+
+
+def unexplained_text(run_dir: Path | None) -> Text | None:
+    """The clusters of density that no model explained (``fit_report.json``'s ``unexplained``)."""
+    import json
+
+    if run_dir is None:
+        return None
+    try:
+        rep = json.loads((Path(run_dir) / "fit_report.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    items = rep.get("unexplained") if isinstance(rep, dict) else None
+    if not items:
+        return None
+    text = Text(f"{len(items)} unexplained cluster{'s' if len(items) != 1 else ''} (something is there that "
+                "no model fits — check the table):", style="bold yellow")
+    for u in items:
+        centre = " ".join(f"{1000.0 * float(v):.1f}" for v in u.get("centre_m", ()))
+        why = u.get("why") or (f"best {u.get('best_model', '?')}, fitness {_num(u.get('best_fitness'), '.3f')}")
+        text.append(f"\n  at {centre} mm: {why}", style="yellow")
+    return text
 
 
 def truth_text(obj: dict) -> str:
@@ -114,6 +163,7 @@ class ResultsScreen(Screen):
     def compose(self) -> ComposeResult:
         yield Static(" results ", id="results-title")
         yield DataTable(id="objects", cursor_type="row", zebra_stripes=True)
+        yield Static(id="unexplained")
         with Horizontal(id="results-main"):
             yield ImagePane("overlay", renderer=self.app.image_renderer, empty="no overlay image", id="overlay")
             yield Static(id="files")
@@ -142,7 +192,19 @@ class ResultsScreen(Screen):
         title = f" results: {n} object{'s' if n != 1 else ''} "
         if not objects:
             title += "— nothing was fitted; the report in the run folder says why "
+        statuses = [status_text(o).plain for o in objects]
+        off = sum(st == "off vs truth" for st in statuses)
+        check = sum(st.startswith("check") for st in statuses)
+        notes = [f"{off} off vs truth" if off else "", f"{check} to check" if check else ""]
+        unexplained = unexplained_text(getattr(cell, "run_dir", None))
+        if unexplained is not None:
+            notes.append(unexplained.plain.split(" (")[0])
+        if any(notes):
+            title += "— " + ", ".join(x for x in notes if x) + " "
         self.query_one("#results-title", Static).update(Text(title, style="bold reverse"))
+        box = self.query_one("#unexplained", Static)
+        box.update(unexplained or "")
+        box.display = unexplained is not None
         self.query_one("#files", Static).update(run_files(getattr(cell, "run_dir", None)))
         self.show_overlay(0 if objects else None)
         table.focus()

@@ -1,0 +1,64 @@
+"""Honest results (#24 item 4): a status is never ``ok`` beside a ≥ 5 mm / 5° error in sim, nor
+when the spin is not observable or the margin is low; unexplained clusters are listed on screen."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+
+import pytest
+from test_tui_app import wait_for
+from test_tui_fakecell import fake_cell, fake_result, table_rows
+
+from fitngp.tui.app import make_app
+from fitngp.tui.results import ResultsScreen, status_text
+
+pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
+
+
+def obj(**kw) -> dict:
+    o = fake_result("nut_1", 0)  # margin 0.12, error 0.4 mm / 0.9°
+    o.update(kw)
+    return o
+
+
+@pytest.mark.parametrize("changes, status", [
+    ({}, "ok"),
+    ({"error": {"translation_mm": 0.8, "rotation_deg": 7.9}}, "off vs truth"),
+    ({"error": {"translation_mm": 5.0, "rotation_deg": 0.1}}, "off vs truth"),
+    ({"error": {"translation_mm": 0.8, "rotation_deg": 4.9}}, "ok"),
+    ({"spin_observable": False}, "check: spin"),
+    ({"margin": 0.005}, "check"),
+    ({"margin": 0.005, "error": {"translation_mm": 9.0, "rotation_deg": 1.0}}, "off vs truth"),
+    ({"error": None}, "ok"),  # a real cell: no truth, the fit's own confidence
+    ({"position_m": None, "reason": "no fit"}, "no fit"),
+])
+def test_status(changes, status):
+    assert status_text(obj(**changes)).plain == status
+
+
+def test_results_screen_lists_unexplained_clusters_and_off_objects(tmp_path):
+    cell = fake_cell(tmp_path)
+    cell.connect()
+    cell.run_job()
+    cell.results = [obj(), obj(name="bolt_1", error={"translation_mm": 0.7, "rotation_deg": 7.9})]
+    (cell.run_dir / "fit_report.json").write_text(json.dumps({"unexplained": [
+        {"centre_m": [0.41, -0.03, 0.005], "best_model": "m8_nut", "best_fitness": 0.21}]}))
+
+    async def main():
+        app = make_app(cell.config, cell, image_renderer="halfcell")
+        async with app.run_test(size=(120, 40)) as pilot:
+            app.show_results()
+            await wait_for(pilot, lambda: isinstance(app.screen, ResultsScreen) and table_rows(app) == 2,
+                           what="the results table")
+            screen = app.screen
+            text = str(screen.query_one("#unexplained").render())
+            assert "1 unexplained cluster" in text and "410.0 -30.0 5.0 mm" in text and "m8_nut" in text
+            title = str(screen.query_one("#results-title").render())
+            assert "1 off vs truth" in title and "1 unexplained cluster" in title
+            from textual.widgets import DataTable
+
+            table = screen.query_one(DataTable)
+            statuses = [str(table.get_row_at(i)[5]) for i in range(2)]
+            assert statuses == ["ok", "off vs truth"]
+    asyncio.run(main())
