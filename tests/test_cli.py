@@ -41,3 +41,34 @@ def test_every_subcommand_has_its_handler():
     for target in HANDLERS.values():
         module, func = target.split(":")
         assert module.startswith("fitngp.cli.") and callable(getattr(importlib.import_module(module), func))
+
+
+def test_config_before_the_subcommand_is_the_one_checked(tmp_path, capsys):
+    """`fitngp --config X config` checks X (it checked sim.yaml)."""
+    p = tmp_path / "c.yaml"
+    p.write_text("scan:\n  radius: -3\n")
+    assert main(["--config", str(p), "config"]) == 2
+    assert f"{p}:2: scan.radius" in capsys.readouterr().err
+    ok = tmp_path / "ok.yaml"
+    ok.write_text("scan:\n  radius: 0.3\n")
+    assert main(["--config", str(ok), "config"]) == 0
+    assert f"{ok}: ok" in capsys.readouterr().out
+
+
+def test_a_bad_scene_exits_2_before_any_run_folder(tmp_path, capsys):
+    out = tmp_path / "runs"
+    assert main(["run", "--headless", "--sim", "--scene", "nosuch", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "--scene nosuch: unknown scene" in err and "m8_1" in err and "run folder" not in err
+    assert not out.exists()
+    assert main(["run", "--headless", "--scene", "m8_1", "--config", "config/ur_oak.yaml"]) == 2
+    assert "add --sim" in capsys.readouterr().err
+
+
+def test_run_help_has_a_description_defaults_and_examples():
+    from fitngp.cli import build_parser
+
+    sub = build_parser()._subparsers._group_actions[0].choices["run"]
+    text = sub.format_help()
+    assert "scan the table" in text and "exit codes" in text and "examples:" in text
+    assert "fitngp run --resume" in text and "default: cell.runs_dir" in text and "default: field.budget_s" in text

@@ -59,6 +59,14 @@ def test_results_screen_lists_unexplained_clusters_and_off_objects(tmp_path):
             from textual.widgets import DataTable
 
             table = screen.query_one(DataTable)
-            statuses = [str(table.get_row_at(i)[5]) for i in range(2)]
+            statuses = [str(table.get_row_at(i)[1]) for i in range(2)]
             assert statuses == ["ok", "off vs truth"]
     asyncio.run(main())
+
+
+def test_the_fit_bar_counts_objects():
+    from fitngp.cell.progress import Progress
+    from fitngp.tui.widgets import progress_detail
+
+    detail = progress_detail(Progress("fit", 2, 5, "fit", metrics={"proposals": 5, "fraction": 0.45}))
+    assert detail.startswith("5 objects in one batch, 45%") and "/1000" not in detail

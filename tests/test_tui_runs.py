@@ -50,7 +50,7 @@ def test_ui_opens_on_the_run_and_r_finishes_it(tmp_path, how):
             await wait_for(pilot, lambda: banner.has_class("offer"), what="the offer banner")
             text = str(banner.render())
             assert run.root.name in text and "faulted in scan" in text
-            assert "r to resume" in text
+            assert "r resumes it" in text
             assert cell.run_dir == run.root  # the title names that run
             await pilot.press("r")  # connects, then continues the run in its folder
             await wait_for(pilot, lambda: isinstance(app.screen, ResultsScreen), what="results after resume")

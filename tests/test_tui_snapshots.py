@@ -8,6 +8,7 @@ have a total, no indeterminate pulse; no cursor blink: nothing here has a text c
 
 from __future__ import annotations
 
+import json
 import shutil
 import time
 from pathlib import Path
@@ -107,9 +108,18 @@ def test_operator_fault_banner(snap_compare, tmp_path, files):
     assert app.return_code == 0  # a crash would still leave a (blank) screenshot
 
 
-def test_results_screen(snap_compare, tmp_path, files):
+SIZES = pytest.mark.parametrize("size", [(120, 40), (80, 24)], ids=["120x40", "80x24"])
+
+
+@SIZES
+def test_results_screen(snap_compare, tmp_path, files, size):
     cell = fake_cell(tmp_path)
-    cell.results = [fake_result("nut_1", 0), fake_result("washer_1", 1)]
+    off = fake_result("m8x25_socket_screw_1", 2)
+    off["error"] = {"translation_mm": 0.79, "rotation_deg": 8.86}
+    off["spin_observable"] = False
+    cell.results = [fake_result("nut_1", 0), fake_result("washer_1", 1), off]
+    (files / "fit_report.json").write_text(json.dumps({"unexplained": [
+        {"centre_m": [0.412, -0.031, 0.005], "best_model": "m8_nut", "best_fitness": 0.214}]}))
     cell.run = RunFolder(files)
     app = make_app(cell.config, cell, image_renderer="halfcell")
 
@@ -117,11 +127,12 @@ def test_results_screen(snap_compare, tmp_path, files):
         app.show_results()
         await pilot.pause(0.1)
 
-    assert snap_compare(app, terminal_size=(120, 40), run_before=before)
+    assert snap_compare(app, terminal_size=size, run_before=before)
     assert app.return_code == 0  # a crash would still leave a (blank) screenshot
 
 
-def test_calibration_wizard_capture_step(snap_compare, tmp_path, files):
+@SIZES
+def test_calibration_wizard_capture_step(snap_compare, tmp_path, files, size):
     cell = fake_cell(tmp_path)
     cell.connect()
     app = make_app(cell.config, cell, image_renderer="halfcell", calibration_flow=lambda c: None)
@@ -140,5 +151,36 @@ def test_calibration_wizard_capture_step(snap_compare, tmp_path, files):
         wiz.refresh_view()
         await pilot.pause(0.1)
 
-    assert snap_compare(app, terminal_size=(120, 40), run_before=before)
+    assert snap_compare(app, terminal_size=size, run_before=before)
     assert app.return_code == 0  # a crash would still leave a (blank) screenshot
+
+
+@SIZES
+def test_operator_idle_with_a_run_on_offer(snap_compare, tmp_path, size, monkeypatch):
+    """The main screen at start: the newest unfinished run offered for r (#24 item 2)."""
+    import fitngp.tui.app
+
+    monkeypatch.setattr(fitngp.tui.app, "LogLine", lambda m, level="info": LogLine(m, level, time=T0))
+    shutil.rmtree(FIXED, ignore_errors=True)
+    run = RunFolder.create(FIXED, fake_cell(tmp_path).config, name="20270115-080000")
+    run.mark(Stage.SCAN, "done")
+    run.mark(Stage.FIELD, "interrupted")
+    cell = fake_cell(FIXED)
+    app = make_app(cell.config, cell, image_renderer="halfcell")
+
+    async def before(pilot):
+        await pilot.pause(0.1)
+
+    assert snap_compare(app, terminal_size=size, run_before=before)
+
+
+@SIZES
+def test_help_screen(snap_compare, tmp_path, size):
+    cell = fake_cell(tmp_path)
+    app = make_app(cell.config, cell, image_renderer="halfcell")
+
+    async def before(pilot):
+        await pilot.press("question_mark")
+        await pilot.pause(0.1)
+
+    assert snap_compare(app, terminal_size=size, run_before=before)

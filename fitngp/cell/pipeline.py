@@ -217,8 +217,12 @@ def fit_stage(ctx: StageContext) -> bool:
     models = {m.name: m for m in catalogue.models}
     t0 = time.time()
 
+    n_objects = max(1, len(proposals))
+
     def progress(phase: str, frac: float) -> None:
-        ctx.progress(int(round(1000 * min(max(float(frac), 0.0), 1.0))), 1000, str(phase), proposals=len(proposals))
+        # the bar counts objects (the proposals fitted together in one batch), not per mille
+        frac = min(max(float(frac), 0.0), 1.0)
+        ctx.progress(int(frac * n_objects), n_objects, str(phase), proposals=len(proposals), fraction=round(frac, 3))
 
     dataset = load_dataset(ctx.run.scan_dir)
     views = PosedViews.from_dataset(dataset, getattr(fld, "refined_poses", None)) if fc.spin_views else None

@@ -25,9 +25,27 @@ HANDLERS = {
 }
 
 
-def _add_config(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", metavar="FILE", default=None,
+def _add_config(p: argparse.ArgumentParser, top: bool = False) -> None:
+    # a subcommand's --config defaults to SUPPRESS so that `fitngp --config X config` keeps X
+    p.add_argument("--config", metavar="FILE", default=None if top else argparse.SUPPRESS,
                    help="cell configuration YAML (default: config/sim.yaml, the simulated cell)")
+
+
+RUN_DESCRIPTION = """Run the cell's job: scan the table with the wrist camera, train the radiance field, propose where
+the objects are and fit their models; the run folder (RUNS_DIR/<timestamp>/) gets poses.json,
+overlays and report.md. Without --headless: the operator UI (STOP: space or escape).
+
+exit codes: 0 done; 1 the job failed (a fault, a failed quality gate; the message says what to
+do and how to resume); 2 bad usage or bad input (an unknown --scene, a bad config); 130 stopped
+by Ctrl-C (headless: the run stays resumable)."""
+
+RUN_EPILOG = """examples:
+  fitngp run --sim                              the operator UI on the simulated cell
+  fitngp run --headless --sim --scene m8_1      the whole job, no UI, on a built-in scene
+  fitngp run --headless --sim --budget 60       a shorter field (60 s cap)
+  fitngp run --resume runs/20261218-093000      continue a run that stopped (UI: press r)
+  fitngp run --sim --out /data/runs             run folders under /data/runs
+  fitngp sim scenes                             list the built-in scenes"""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -35,18 +53,26 @@ def build_parser() -> argparse.ArgumentParser:
         prog="fitngp",
         description="Find the 6-DoF poses of known objects on a table with a wrist camera "
                     "(scan, radiance field, Fit-NGP fit). With no subcommand: the operator UI.")
-    _add_config(parser)
+    _add_config(parser, top=True)
     parser.add_argument("--version", action="version", version="fitngp 0.1.0")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
-    p = sub.add_parser("run", help="run the cell: the operator UI, or the whole job headless")
+    p = sub.add_parser("run", help="run the cell: the operator UI, or the whole job headless",
+                       description=RUN_DESCRIPTION, epilog=RUN_EPILOG,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
     _add_config(p)
-    p.add_argument("--headless", action="store_true", help="no UI: print progress and results")
-    p.add_argument("--sim", action="store_true", help="use the simulated arm and camera")
-    p.add_argument("--scene", metavar="NAME", help="simulated scene name or scene YAML (with --sim)")
-    p.add_argument("--resume", metavar="RUN_DIR", help="continue a run that stopped")
-    p.add_argument("--out", metavar="RUNS_DIR", help="folder for run folders (default: cell.runs_dir)")
-    p.add_argument("--budget", metavar="SECONDS", type=float, help="field training budget")
+    p.add_argument("--headless", action="store_true", help="no UI: print progress and results (default: the UI)")
+    p.add_argument("--sim", action="store_true",
+                   help="use the simulated arm and camera (default: the config's drivers)")
+    p.add_argument("--scene", metavar="NAME",
+                   help="simulated scene: a built-in name (fitngp sim scenes) or a scene YAML (default: sim.scene, "
+                        "'default')")
+    p.add_argument("--resume", metavar="RUN_DIR",
+                   help="continue a run that stopped, in its folder, on its own config (default: a new run)")
+    p.add_argument("--out", metavar="RUNS_DIR",
+                   help="folder for run folders (default: cell.runs_dir, runs/ under the current folder)")
+    p.add_argument("--budget", metavar="SECONDS", type=float,
+                   help="field training wall-clock cap (default: field.budget_s)")
 
     p = sub.add_parser("calibrate", help="camera intrinsics and eye-in-hand calibration (wizard)")
     _add_config(p)

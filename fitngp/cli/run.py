@@ -32,8 +32,24 @@ def _load(args):
     return config, resume
 
 
+def _check_scene(args, config) -> None:
+    """A bad --scene is bad input (exit 2), found before any run folder is made or device moves."""
+    if not args.scene:
+        return
+    from fitngp.errors import InputError
+
+    if not (args.sim or config.arm.driver == "sim"):
+        raise InputError("--scene chooses a simulated scene: add --sim (or use a config with arm.driver: sim)")
+    from fitngp.sim.scene import scene_names
+
+    if not Path(args.scene).is_file() and args.scene not in scene_names():
+        raise InputError(f"--scene {args.scene}: unknown scene; built-in scenes: {', '.join(scene_names())}, "
+                         "or pass a scene YAML file (fitngp sim scenes lists them)")
+
+
 def cmd_run(args) -> int:
     config, resume = _load(args)
+    _check_scene(args, config)
     runs_dir = Path(config.cell.runs_dir) if resume is None else resume.parent
     cell = Cell.from_config(config, sim=bool(args.sim), scene=args.scene, runs_dir=runs_dir)
     if not args.headless:

@@ -38,6 +38,7 @@ class FitngpApp(App):
         # every screen also lists widgets.STOP_BINDING first, which puts this one first in the footer
         Binding("space,escape", "stop", "STOP", key_display="space/esc", priority=True),
         Binding("ctrl+q", "quit", "Quit", priority=True),
+        Binding("question_mark", "help", "Help", key_display="?"),
     ]
 
     def __init__(self, config: Any, cell: Any, image_renderer: str = "auto",
@@ -180,6 +181,12 @@ class FitngpApp(App):
         self.operator.refresh_state()
         self.note("STOP: arm.stop() sent" + ("; the job waits for r (resume) or a (abort)" if running else ""),
                   "warning")
+
+    def action_help(self) -> None:
+        from fitngp.tui.help import HelpScreen
+
+        if not isinstance(self.screen, HelpScreen):
+            self.push_screen(HelpScreen())
 
     def job_holds_the_cell(self) -> bool:
         """A stage runs (or is still ending): quitting needs a confirmation and a safe stop."""

@@ -13,7 +13,9 @@ from fitngp.cell.machine import State, Transition
 from fitngp.cell.progress import LogLine, Progress
 from fitngp.tui.images import ImagePane
 from fitngp.tui.widgets import (
+    HELP_BINDING,
     LOGGED_STAGES,
+    QUIT_BINDING,
     STATE_STYLE,
     STOP_BINDING,
     CellLog,
@@ -32,7 +34,7 @@ class OperatorScreen(ExplainsDisabledKeys, Screen):
     """The base screen. Keys here: c s p r a; STOP (space, escape) is the app's, on every screen."""
 
     BINDINGS = [
-        STOP_BINDING,
+        STOP_BINDING, QUIT_BINDING, HELP_BINDING,
         # shown only on the simulated cell during a protective stop: second, so 80 columns show it
         Binding("u", "sim_pendant", "Unlock (sim pendant)"),
         Binding("c", "connect", "Connect"),
@@ -122,7 +124,7 @@ class OperatorScreen(ExplainsDisabledKeys, Screen):
         offered = getattr(cell, "resumable", None)
         self._hand_eye = self._hand_eye_in_use()
         if offered is not None and state in (State.IDLE, State.READY, State.DONE):
-            banner.offer(f"{offered.describe()} — press r to resume it (s starts a new run)")
+            banner.offer(f"{offered.describe()} — r resumes it, s starts a new run")
         elif self._hand_eye is not None and self._hand_eye.nominal:
             banner.warn("NOMINAL hand-eye: no calibration recorded; poses may be mm off. Calibrate (k).")
         self.refresh_bindings()

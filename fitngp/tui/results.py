@@ -14,13 +14,14 @@ from textual.screen import Screen
 from textual.widgets import DataTable, Footer, Static
 
 from fitngp.tui.images import ImagePane
-from fitngp.tui.widgets import STOP_BINDING
+from fitngp.tui.widgets import HELP_BINDING, QUIT_BINDING, STOP_BINDING
 
 MARGIN_LOW = 0.02
 """Below this confidence margin the best pose barely beats the runner-up: the table says "check"."""
 
-COLUMNS = ("object", "position x y z mm", "rotation rx ry rz °", "fitness", "margin", "status")
-"""Most important first: at 80 columns the last ones (truth error, model) scroll to the right."""
+COLUMNS = ("position x y z mm", "rotation rx ry rz °", "fitness", "margin")
+"""After name, status and (where the truth is known) the error, which stay visible at 80
+columns; these and the model scroll to the right there."""
 TRUTH_COLUMN = "vs truth"
 
 
@@ -158,7 +159,8 @@ def run_files(run_dir: Path | None) -> Text:
 class ResultsScreen(Screen):
     """The objects of the last run, their poses (mm, degrees) and the selected one's overlay."""
 
-    BINDINGS = [STOP_BINDING, Binding("b", "back", "Back"), Binding("o", "back", "Operator", show=False)]
+    BINDINGS = [STOP_BINDING, QUIT_BINDING, HELP_BINDING, Binding("b", "back", "Back"),
+                Binding("o", "back", "Operator", show=False)]
 
     def compose(self) -> ComposeResult:
         yield Static(" results ", id="results-title")
@@ -183,11 +185,12 @@ class ResultsScreen(Screen):
         table = self.query_one(DataTable)
         table.clear(columns=True)
         truth = any(truth_text(o) for o in objects)
-        table.add_columns(*COLUMNS, *((TRUTH_COLUMN,) if truth else ()), "model")
+        table.add_columns("object", "status", *((TRUTH_COLUMN,) if truth else ()), *COLUMNS, "model")
         for i, obj in enumerate(objects):
-            row = [str(obj.get("name", f"#{i}")), position_text(obj), rotation_text(obj),
-                   _num(obj.get("fitness"), ".3f"), _num(obj.get("margin"), ".3f"), status_text(obj)]
-            table.add_row(*row, *((truth_text(obj),) if truth else ()), str(obj.get("model", "")), key=str(i))
+            row = [str(obj.get("name", f"#{i}")), status_text(obj), *((truth_text(obj),) if truth else ()),
+                   position_text(obj), rotation_text(obj), _num(obj.get("fitness"), ".3f"),
+                   _num(obj.get("margin"), ".3f")]
+            table.add_row(*row, str(obj.get("model", "")), key=str(i))
         n = len(objects)
         title = f" results: {n} object{'s' if n != 1 else ''} "
         if not objects:

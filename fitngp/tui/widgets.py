@@ -17,6 +17,11 @@ STOP_BINDING = Binding("space", "app.stop", "STOP", key_display="space/esc")
 """First in every screen's BINDINGS so that STOP comes first in the footer: the App's priority
 binding for the same key replaces it in place (and is the one that acts)."""
 
+QUIT_BINDING = Binding("ctrl+q", "app.quit", "Quit", key_display="^q")
+HELP_BINDING = Binding("question_mark", "app.help", "Help", key_display="?")
+"""Second and third on every screen, so that at 80 columns the footer keeps them (the screen's
+own keys follow; the last ones are cut first)."""
+
 class ExplainsDisabledKeys:
     """Mixin for a screen: a key whose action is disabled now (``check_action`` returned None, so
     the footer shows it dimmed) says why when pressed, in a notification and in the log, instead
@@ -118,7 +123,9 @@ def progress_detail(p: Progress) -> str:
         if psnr is not None:
             parts.append(f"held-out PSNR {float(psnr):.1f} dB")
     elif p.stage == "fit":
-        if p.n:
+        if "fraction" in m and p.n:  # the real fit: every object in one batch
+            parts.append(f"{p.n} object{'s' if p.n != 1 else ''} in one batch, {float(m['fraction']):.0%}")
+        elif p.n:
             parts.append(f"object {p.k}/{p.n}")
         if "object" in m:
             parts.append(str(m["object"]))
@@ -171,7 +178,8 @@ class StageRow(Vertical):
         self._pending = None
         bar = self.query_one(ProgressBar)
         if p.n:
-            bar.update(total=p.n, progress=p.k)
+            frac = (p.metrics or {}).get("fraction")
+            bar.update(total=p.n, progress=float(frac) * p.n if frac is not None else p.k)
         self.query_one(".stage-detail", Static).update(progress_detail(p) or "running")
 
     def reset(self) -> None:

@@ -25,7 +25,7 @@ from textual.widgets import DataTable, Footer, Static
 
 from fitngp.cell.calibrate import StepResult, wizard_flow
 from fitngp.tui.images import ImagePane
-from fitngp.tui.widgets import STOP_BINDING, ExplainsDisabledKeys
+from fitngp.tui.widgets import HELP_BINDING, QUIT_BINDING, STOP_BINDING, ExplainsDisabledKeys
 
 STEPS: tuple[tuple[str, str], ...] = (
     ("board", "Board check"),
@@ -77,7 +77,7 @@ class CalibrationWizard(ExplainsDisabledKeys, Screen):
     the one-job-at-a-time rule apply as to any stage)."""
 
     BINDINGS = [
-        STOP_BINDING,
+        STOP_BINDING, QUIT_BINDING, HELP_BINDING,
         Binding("enter", "run_step", "Run step"),
         Binding("n", "next_step", "Next"),
         Binding("u", "previous_step", "Previous"),
