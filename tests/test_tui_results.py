@@ -70,3 +70,30 @@ def test_the_fit_bar_counts_objects():
 
     detail = progress_detail(Progress("fit", 2, 5, "fit", metrics={"proposals": 5, "fraction": 0.45}))
     assert detail.startswith("5 objects in one batch, 45%") and "/1000" not in detail
+
+
+def test_the_overlay_follows_the_selected_object_cropped_to_it(tmp_path):
+    import numpy as np
+    from PIL import Image
+
+    from fitngp.camera import cam_to_gl
+    from fitngp.tui.results import overlay_crop
+
+    run = tmp_path / "run"
+    (run / "overlays").mkdir(parents=True)
+    (run / "scan").mkdir()
+    base_T_cam = np.eye(4)
+    base_T_cam[:3, :3] = np.array([[1, 0, 0], [0, -1, 0], [0, 0, -1]], float).T  # looking straight down
+    base_T_cam[:3, 3] = [0.45, 0.0, 0.30]
+    (run / "scan" / "transforms.json").write_text(json.dumps({
+        "fl_x": 600.0, "fl_y": 600.0, "cx": 320.0, "cy": 240.0, "w": 640, "h": 480,
+        "frames": [{"file_path": "images/frame_0000.png", "transform_matrix": cam_to_gl(base_T_cam).tolist()}]}))
+    img = np.zeros((480, 640, 3), np.uint8)
+    img[230:250, 410:430] = 255  # the object at x = 0.50 m: u = 320 + 600 * 0.05 / 0.3 = 420
+    Image.fromarray(img).save(run / "overlays" / "overlay_0000.png")
+    crop = overlay_crop(run, {"name": "nut_1", "position_m": [0.50, 0.0, 0.0]}, tmp_path / "crops")
+    got = np.asarray(Image.open(crop))
+    assert got.shape[:2] == (120, 160)
+    ys, xs = np.nonzero(got[..., 0])
+    assert abs(xs.mean() - 80) < 2 and abs(ys.mean() - 60) < 2  # centred on the object
+    assert overlay_crop(run, {"name": "x", "position_m": [3.0, 0.0, 0.0]}, tmp_path / "crops") is None

@@ -140,6 +140,63 @@ def overlay_for(run_dir: Path | None, name: str) -> Path | None:
     return pick[0] if pick else None
 
 
+def _overlay_index(path: Path) -> int | None:
+    try:
+        return int(path.stem.rsplit("_", 1)[-1])
+    except ValueError:
+        return None
+
+
+def overlay_crop(run_dir: Path | None, obj: dict, out_dir: Path, half_px: int = 60) -> Path | None:
+    """The selected object's part of an overlay view (``overlays/overlay_<frame>.png``): the view
+    where it is nearest the centre, cropped around its projection, so the pane shows that object
+    large. None when the object, the overlays or the scan's poses are not there."""
+    import json
+
+    from PIL import Image
+
+    from fitngp.camera import gl_to_cam
+
+    pos = obj.get("position_m")
+    if run_dir is None or pos is None:
+        return None
+    run_dir = Path(run_dir)
+    try:
+        tf = json.loads((run_dir / "scan" / "transforms.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    frames = tf.get("frames") or []
+    best = None
+    for path in sorted((run_dir / "overlays").glob("overlay_*.png")):
+        i = _overlay_index(path)
+        if i is None or not 0 <= i < len(frames):
+            continue
+        fr = frames[i]
+        w, h = float(fr.get("w", tf.get("w", 0))), float(fr.get("h", tf.get("h", 0)))
+        fx, fy = float(fr.get("fl_x", tf.get("fl_x", 0))), float(fr.get("fl_y", tf.get("fl_y", 0)))
+        cx, cy = float(fr.get("cx", tf.get("cx", w / 2))), float(fr.get("cy", tf.get("cy", h / 2)))
+        cam_T_base = np.linalg.inv(gl_to_cam(np.asarray(fr["transform_matrix"], float)))
+        p = cam_T_base @ np.array([*map(float, pos), 1.0])
+        if p[2] <= 1e-6 or not w or not h:
+            continue
+        u, v = fx * p[0] / p[2] + cx, fy * p[1] / p[2] + cy
+        off = abs(u / w - 0.5) + abs(v / h - 0.5)
+        if 0 <= u < w and 0 <= v < h and (best is None or off < best[0]):
+            best = (off, path, u / w, v / h)
+    if best is None:
+        return None
+    _, path, fu, fv = best
+    img = Image.open(path)
+    W, H = img.size
+    half = max(8, int(half_px * W / 640))
+    u, v = int(fu * W), int(fv * H)
+    box = (max(0, u - half * 4 // 3), max(0, v - half), min(W, u + half * 4 // 3), min(H, v + half))
+    out_dir.mkdir(parents=True, exist_ok=True)
+    out = out_dir / f"{run_dir.name}-{obj.get('name', 'object')}-{path.stem}.png"
+    img.crop(box).save(out)
+    return out
+
+
 def run_files(run_dir: Path | None) -> Text:
     if run_dir is None:
         return Text("no run folder", style="dim")
@@ -219,7 +276,29 @@ class ResultsScreen(Screen):
         if index is None or not 0 <= index < len(objects):
             pane.show(None)
             return
-        pane.show(overlay_for(getattr(cell, "run_dir", None), str(objects[index].get("name", ""))))
+        run_dir = getattr(cell, "run_dir", None)
+        obj = objects[index]
+        named = overlay_for(run_dir, str(obj.get("name", "")))
+        if named is not None and named.stem == str(obj.get("name", "")):
+            pane.show(named)  # an overlay of this object alone
+            return
+        try:  # the object's part of a view that shows all of them, cropped to it
+            crop = overlay_crop(run_dir, obj, self._crop_dir())
+        except Exception:  # noqa: BLE001 - a broken image or pose file: the whole overlay instead
+            crop = None
+        pane.show(crop or named)
+
+    def _crop_dir(self) -> Path:
+        import tempfile
+
+        if getattr(self, "_crops", None) is None:
+            self._crops = tempfile.TemporaryDirectory(prefix="fitngp-overlay-")
+        return Path(self._crops.name)
+
+    def on_unmount(self) -> None:
+        if getattr(self, "_crops", None) is not None:
+            self._crops.cleanup()
+            self._crops = None
 
     def on_data_table_row_highlighted(self, event: DataTable.RowHighlighted) -> None:
         if event.row_key is not None and event.row_key.value is not None:
