@@ -148,3 +148,36 @@ def test_quit_when_idle_needs_no_confirmation(tmp_path):
             await pilot.press("ctrl+q")
             await wait_for(pilot, lambda: not app.is_running, what="the app to close")
     asyncio.run(main())
+
+
+def test_after_done_the_stage_rows_say_done_without_leftover_text(tmp_path):
+    cell = fake_cell(tmp_path)
+
+    async def main():
+        app = make_app(cell.config, cell, image_renderer="halfcell")
+        async with app.run_test(size=(120, 40)) as pilot:
+            await pilot.press("c")
+            await wait_for(pilot, lambda: cell.state is State.READY, what="ready")
+            await pilot.press("s")
+            await wait_for(pilot, lambda: cell.state is State.DONE, what="done")
+            await pilot.press("b")
+            await wait_for(pilot, lambda: app.screen is app.operator, what="the operator screen")
+            details = {}
+
+            def read():
+                details.update({s: str(app.operator.query_one(f"#stage-{s} .stage-detail").render())
+                                for s in ("scan", "field", "fit")})
+                return all(d.startswith("done") for d in details.values())
+
+            await wait_for(pilot, read, what="every row done")
+            assert all("ETA" not in d for d in details.values()), details
+            assert "view 6/6" in details["scan"]
+    asyncio.run(main())
+
+
+def test_the_eta_comes_right_after_the_count():
+    from fitngp.cell.progress import Progress
+    from fitngp.tui.widgets import progress_detail
+
+    d = progress_detail(Progress("scan", 3, 78, "re-planned from the arm's joints around view 17", 130.0))
+    assert d.startswith("view 3/78 · ETA 2:10")

@@ -156,7 +156,7 @@ def run_scene(config: Any, scene: str, scan_root: Path, work: Path, log=print) -
         cell.close()
     from fitngp.fitting.catalogue import load_catalogue
 
-    catalogue = load_catalogue(Path(config.objects.catalogue), n_points=256)
+    catalogue = load_catalogue(config.resolve(config.objects.catalogue), n_points=256)
     return {"scene": scene, "seconds": seconds, **score_realistic(run.root, catalogue)}
 
 

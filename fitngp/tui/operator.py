@@ -97,6 +97,8 @@ class OperatorScreen(ExplainsDisabledKeys, Screen):
             if item.before in (State.READY, State.DONE) and item.after not in (State.FAULT, State.STOPPED):
                 if item.after in (State.SCANNING, State.CALIBRATING):
                     self.query_one(StageBars).reset()
+            if item.after is State.DONE:
+                self.query_one(StageBars).finish()  # no training text or ETA left over from the run
             self.refresh_state()
             self.refresh_devices()
 

@@ -136,8 +136,8 @@ def progress_detail(p: Progress) -> str:
     if p.message:
         parts.append(p.message)
     eta = format_eta(p.eta_s) if p.k < p.n else ""
-    if eta:
-        parts.append(eta)
+    if eta:  # right after the count, so a narrow row cuts the planner's message, not the ETA
+        parts.insert(min(1, len(parts)), eta)
     return " · ".join(parts)
 
 
@@ -159,6 +159,7 @@ class StageRow(Vertical):
         super().__init__(id=f"stage-{stage}", classes="stage-row", **kw)
         self.stage = stage
         self._pending: Progress | None = None
+        self._last: Progress | None = None  # the latest progress shown (for finish())
 
     def compose(self) -> ComposeResult:
         with Horizontal():
@@ -176,6 +177,7 @@ class StageRow(Vertical):
             self._pending = p
             return
         self._pending = None
+        self._last = p
         bar = self.query_one(ProgressBar)
         if p.n:
             frac = (p.metrics or {}).get("fraction")
@@ -183,10 +185,25 @@ class StageRow(Vertical):
         self.query_one(".stage-detail", Static).update(progress_detail(p) or "running")
 
     def reset(self) -> None:
+        self._last = None
         if not self.query(ProgressBar):
             return
         self.query_one(ProgressBar).update(total=1, progress=0)
         self.query_one(".stage-detail", Static).update("waiting")
+
+    def finish(self) -> None:
+        """The job is done: the bar full, "done" and the stage's last figures (no ETA, no phase)."""
+        if not self.query(ProgressBar):
+            return
+        last = getattr(self, "_last", None)
+        if last is None:
+            return  # the stage did not run in this job (e.g. skipped on resume): leave it
+        bar = self.query_one(ProgressBar)
+        bar.update(total=max(1, last.n), progress=max(1, last.n))
+        done = Progress(last.stage, last.n, last.n, "", None, dict(last.metrics or {}))
+        done.metrics.pop("fraction", None)
+        detail = progress_detail(done)
+        self.query_one(".stage-detail", Static).update("done" + (f" · {detail}" if detail else ""))
 
 
 class StageBars(Vertical):
@@ -216,6 +233,10 @@ class StageBars(Vertical):
     def reset(self) -> None:
         for row in self.query(StageRow):
             row.reset()
+
+    def finish(self) -> None:
+        for row in self.query(StageRow):
+            row.finish()
 
 
 def resume_hint(hint: str) -> str:
