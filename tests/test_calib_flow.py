@@ -113,8 +113,12 @@ def test_wizard_steps_board_check_and_plan(tmp_path):
         assert plan.ok and len(plan.rows) == 20
         with pytest.raises(CalibrationError, match="nothing captured yet"):
             flow.run_step("solve", lambda r: None)
+        (tmp_path / "hand_eye.yaml").write_text("an older calibration\n")
         flow.abandon()
         assert not any(p.name == "charuco_board" for p in (world.scene.patches if world.scene else []))
+        # an abandoned wizard leaves nothing behind (#24), and the older calibration stays
+        assert not board.image.exists() and not (tmp_path / "wizard").exists()
+        assert (tmp_path / "hand_eye.yaml").read_text() == "an older calibration\n"
     finally:
         camera.close()
         arm.close()

@@ -389,6 +389,7 @@ class CalibrationFlow:
         self.timings: dict[str, float] = {}
         self._scene_before = None
         self._swapped = False
+        self._wizard_images: list[Path] = []  # written by the wizard's steps; gone if it is abandoned
         # the board goes on the simulated table when a step runs, never here: building the flow
         # (the wizard opens) must not change the world a job may be scanning
 
@@ -493,6 +494,7 @@ class CalibrationFlow:
         # the next job uses it: camera.hand_eye_file 'current' (the default) reads this record
         files["current"] = record_current(self.config, files["hand_eye"], files.get("intrinsics"))
         self.files = files
+        self._wizard_images = []  # saved with the calibration: kept
         return files
 
     def run_all(self) -> CalibrationOutcome:
@@ -567,15 +569,25 @@ class CalibrationFlow:
         raise InputError(f"unknown calibration step {step!r}; steps: {', '.join(WIZARD_STEPS)}")
 
     def abandon(self) -> None:
-        """Stop what runs (the arm stops at once); nothing is saved; the old files stay."""
+        """Stop what runs (the arm stops at once); nothing is saved; the old files stay; the images
+        the wizard's steps wrote are deleted."""
         self._stop_requested = True
         try:
             self.arm.stop()
         finally:
             self.restore_scene()
+            self._remove_wizard_images()
 
-    @staticmethod
-    def _annotated(image: np.ndarray, v: ViewResult, path: Path) -> Path:
+    def _remove_wizard_images(self) -> None:
+        """An abandoned wizard leaves nothing behind: the images its steps wrote are deleted."""
+        for p in self._wizard_images:
+            p.unlink(missing_ok=True)
+        self._wizard_images = []
+        folder = self.out / "wizard"
+        if folder.is_dir() and not any(folder.iterdir()):
+            folder.rmdir()
+
+    def _annotated(self, image: np.ndarray, v: ViewResult, path: Path) -> Path:
         import cv2
 
         from fitngp.io import write_image
@@ -585,6 +597,7 @@ class CalibrationFlow:
             for x, y in v.detection.corners:
                 cv2.circle(img, (int(round(x)), int(round(y))), 4, (0, 255, 0), 1, cv2.LINE_AA)
         write_image(path, img)
+        self._wizard_images.append(Path(path))
         return path
 
 
