@@ -21,6 +21,8 @@ target_position, target_velocity, target_acceleration, duration_discretization
 can_focus  # textual widgets
 DEFAULT_CSS, CSS_PATH, TITLE, ENABLE_COMMAND_PALETTE  # textual App / Widget class attributes
 get_default_screen  # textual App hook
+COMMAND_PALETTE_DISPLAY, COMMANDS  # textual App: the command palette's key and providers
+discover  # textual command Provider hook (the palette's list before typing)
 forward  # torch.nn.Module.forward, called through __call__
 
 # register and command codes of the Robotiq Modbus map and the RTDE wire protocol, kept complete

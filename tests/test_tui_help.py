@@ -63,3 +63,39 @@ def test_every_operator_key_is_in_the_help():
     helped = {k for screen, k, _, _ in KEY_HELP if screen == "operator"}
     keys = {b.key for b in OperatorScreen.BINDINGS if b.key not in ("space", "ctrl+q", "question_mark")}
     assert keys <= helped
+
+
+def palette_has_hits(app, name: str) -> bool:
+    """The palette's highlighted hit is the command ``name`` (its search has caught up)."""
+    from textual.command import CommandList, CommandPalette
+
+    if not isinstance(app.screen, CommandPalette):
+        return False
+    lst = app.screen.query(CommandList)
+    if not lst or lst.first().option_count == 0 or lst.first().highlighted is None:
+        return False
+    prompt = lst.first().get_option_at_index(lst.first().highlighted).prompt
+    return name in getattr(prompt, "plain", str(prompt))
+
+
+def test_the_command_palette_has_the_cell_commands_and_asks_the_cell_first(tmp_path):
+    cell = fake_cell(tmp_path)
+    notes = []
+
+    async def main():
+        app = make_app(cell.config, cell, image_renderer="halfcell")
+        async with app.run_test(size=(120, 40)) as pilot:
+            real_note = app.note
+            app.note = lambda m, level="info": (notes.append(m), real_note(m, level))
+            await pilot.press("ctrl+p")
+            await pilot.press(*"Start a job")
+            await wait_for(pilot, lambda: palette_has_hits(app, "Start a job"), what="the palette's hit")
+            await pilot.press("enter")
+            await wait_for(pilot, lambda: any("not connected" in n for n in notes), what="the refusal")
+            assert cell.state is State.IDLE
+            await pilot.press("ctrl+p")
+            await pilot.press(*"Connect the")
+            await wait_for(pilot, lambda: palette_has_hits(app, "Connect the cell"), what="the palette's hit")
+            await pilot.press("enter")
+            await wait_for(pilot, lambda: cell.state is State.READY, what="connected from the palette")
+    asyncio.run(main())

@@ -21,6 +21,7 @@ from textual.screen import Screen
 
 from fitngp.cell.machine import ACTIVE, State, TransitionError
 from fitngp.cell.progress import LogLine
+from fitngp.tui.commands import CellCommands
 from fitngp.tui.messages import CellUpdate, JobEnded
 from fitngp.tui.operator import OperatorScreen
 from fitngp.tui.results import ResultsScreen
@@ -33,13 +34,16 @@ class FitngpApp(App):
 
     CSS_PATH = "fitngp.tcss"
     TITLE = "fitngp"
-    ENABLE_COMMAND_PALETTE = False
+    ENABLE_COMMAND_PALETTE = True  # ctrl+p: the cell's commands (fitngp.tui.commands), not Textual's own
+    COMMAND_PALETTE_DISPLAY = "^p"
     BINDINGS = [
         # every screen also lists widgets.STOP_BINDING first, which puts this one first in the footer
         Binding("space,escape", "stop", "STOP", key_display="space/esc", priority=True),
         Binding("ctrl+q", "quit", "Quit", priority=True),
         Binding("question_mark", "help", "Help", key_display="?"),
     ]
+
+    COMMANDS = {CellCommands}
 
     def __init__(self, config: Any, cell: Any, image_renderer: str = "auto",
                  calibration_flow: Callable[[Any], Any] | None = None, start: str = "operator",

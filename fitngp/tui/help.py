@@ -17,6 +17,7 @@ KEY_HELP: tuple[tuple[str, str, str, str], ...] = (
     # (screen, key, what it does, when it acts)
     ("every screen", "space / esc", "STOP: the arm halts at once; the stage ends at its next check", "always"),
     ("every screen", "?", "this help", "always"),
+    ("every screen", "ctrl+p", "command palette: the cell's commands by name (each asks the cell first)", "always"),
     ("every screen", "ctrl+q", "quit; mid-job asks y/n, stops the arm and waits for the stage to end", "always"),
     ("operator", "c", "connect the arm, camera and gripper", "idle"),
     ("operator", "s", "start a job: scan → field → propose → fit (a new run folder)", "ready, done"),

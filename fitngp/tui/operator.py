@@ -55,7 +55,7 @@ class OperatorScreen(ExplainsDisabledKeys, Screen):
                 yield StageBars(tuple(self.app.config.cell.stages), id="stages")
             yield ImagePane("latest image", renderer=self.app.image_renderer, id="latest")
         yield CellLog(id="log")
-        yield Footer(compact=True)
+        yield Footer(compact=True, show_command_palette=False)  # ctrl+p: the ? help names it
 
     def __init__(self) -> None:
         super().__init__()

@@ -226,7 +226,7 @@ class ResultsScreen(Screen):
         with Horizontal(id="results-main"):
             yield ImagePane("overlay", renderer=self.app.image_renderer, empty="no overlay image", id="overlay")
             yield Static(id="files")
-        yield Footer(compact=True)
+        yield Footer(compact=True, show_command_palette=False)  # ctrl+p: the ? help names it
 
     def on_mount(self) -> None:
         from textual.css.query import NoMatches

@@ -117,7 +117,7 @@ class CalibrationWizard(ExplainsDisabledKeys, Screen):
                 table.can_focus = False  # enter runs the step; the table only shows
                 yield table
             yield ImagePane("camera", renderer=self.app.image_renderer, empty="no image", id="wizard-image")
-        yield Footer(compact=True)
+        yield Footer(compact=True, show_command_palette=False)  # ctrl+p: the ? help names it
 
     def on_mount(self) -> None:
         self.refresh_view()
