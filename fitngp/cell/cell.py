@@ -72,6 +72,8 @@ class Cell:
         self.sim_world = sim_world if sim_world is not None else getattr(arm, "world", None)
         self.runs_dir = Path(runs_dir) if runs_dir is not None else Path(config.cell.runs_dir)
         self.run: RunFolder | None = None
+        self.resumable: RunFolder | None = None
+        """A run from disk that ``r`` continues (``fitngp run --resume``, or the latest unfinished run)."""
         self.results: list[dict] = []
         self.last_image: Path | None = None
         self.last_error: str | None = None
@@ -151,16 +153,45 @@ class Cell:
                 self.run = run
                 self.machine.handle(Start(stage))
                 self.results = []
+                self.resumable = None  # a new run (or this one) replaces what was on offer
                 self._clear_requests()
             self.run.set(state=self.state.value)
             self.channel.log(f"run folder {self.run.root}")
+            self._record_hand_eye()
             self._log({"kind": "job", "start": stage.value, "resumed": resume_dir is not None})
             return self._drive()
+
+    def offer_run(self, run_dir: str | Path | None) -> RunFolder | None:
+        """Make ``run_dir`` (a run folder on disk) the run that :meth:`resume` continues from a
+        resting state; None withdraws the offer. The run is shown as the cell's run until then."""
+        with self._lock:
+            if run_dir is None:
+                self.resumable = None
+                return None
+            run = RunFolder.open(run_dir)
+            self.resumable = run
+            if self.state not in ACTIVE and self.state not in _WAITING:
+                self.run = run
+            return run
+
+    def open_results(self, run_dir: str | Path) -> list[dict]:
+        """Show a finished run from disk: its folder becomes the cell's run, its poses its results."""
+        with self._lock:
+            if self.state in ACTIVE or self.state in _WAITING:
+                raise TransitionError(self.state, "open", "a job holds the cell: its results come when it ends")
+            self.run = RunFolder.open(run_dir)
+            self._load_results()
+            return self.results
 
     def resume(self) -> State:
         """Continue a paused, faulted or stopped job: check the devices (a protective stop or an
         e-stop must be cleared by the operator first), reconnect what was lost, then re-enter the
-        interrupted stage, which re-reads the arm's joints and re-plans."""
+        interrupted stage, which re-reads the arm's joints and re-plans.
+
+        From IDLE, READY or DONE with a run on offer (:meth:`offer_run`): connect if needed, then
+        continue that run in its folder at its first unfinished stage."""
+        if self.resumable is not None and self.state in (State.IDLE, State.READY, State.DONE):
+            return self._resume_offered()
         with self._job():
             with self._lock:
                 reason = self.refusal("resume", in_job=True)
@@ -176,6 +207,43 @@ class Cell:
                 self.machine.handle(Resume())
             self._log({"kind": "resume", "state": self.state.value})
             return self._drive()
+
+    def hand_eye(self) -> Any:
+        """The hand-eye a job started now would use (:func:`fitngp.cell.hand_eye.hand_eye_in_use`);
+        None when the config names a file that cannot be read (the scan then fails and says why)."""
+        from fitngp.cell.hand_eye import hand_eye_in_use
+        from fitngp.errors import InputError
+
+        try:
+            return hand_eye_in_use(self.config)
+        except InputError as e:
+            self.last_error = str(e)
+            return None
+
+    def _record_hand_eye(self) -> None:
+        """Which hand-eye this run's camera poses come from: in run.json (``hand_eye``) and the log.
+        A resumed run keeps the record of its first start (its scan was posed with that one)."""
+        if self.run is None or self.run.meta.get("hand_eye"):
+            return
+        used = self.hand_eye()
+        if used is None:
+            self.channel.log(f"the hand-eye cannot be read: {self.last_error}", "error")
+            return
+        self.run.set(hand_eye=used.as_dict())
+        self.channel.log(used.line(), "warning" if used.nominal else "info")
+
+    def _resume_offered(self) -> State:
+        run = self.resumable
+        if self.state is State.IDLE:
+            self.connect()
+            if self.state is not State.READY:
+                return self.state
+        self.resumable = None
+        try:
+            return self.run_job(resume_dir=run.root)
+        except TransitionError:
+            self.resumable = run
+            raise
 
     def run_calibration(self) -> State:
         """Run the calibration flow (READY → CALIBRATING → READY, or FAULT/STOPPED/PAUSED)."""
@@ -234,6 +302,34 @@ class Cell:
                     self._finish(Stage.CALIBRATE)
             return result
 
+    @property
+    def worker_running(self) -> bool:
+        """A blocking call (a job, a stage, a wizard step, connect) is still running in its thread."""
+        return self._busy.locked()
+
+    def pending(self) -> tuple[str, str] | None:
+        """A request that waits for the running stage's safe point: ``("pausing" | "stopping" |
+        "aborting", stage name)``; None when nothing waits. A STOP halts the arm at once, but the
+        stage's thread ends at its next check (a field training step, a fit batch)."""
+        with self._lock:
+            if not self._busy.locked():
+                return None
+            state = self.state
+            if state in ACTIVE:
+                stage = STATE_STAGE[state].value
+                if self._abort_ev.is_set():
+                    return ("aborting", stage)
+                if self._stop_ev.is_set():
+                    return ("stopping", stage)
+                if self._pause_ev.is_set():
+                    return ("pausing", stage)
+                return None
+            if state is State.CONNECTING or not (self._stop_ev.is_set() or self._abort_ev.is_set()):
+                return None
+            rt = self.machine.resume_to
+            stage = STATE_STAGE[rt].value if rt in STATE_STAGE else "running"
+            return ("stopping" if self._stop_ev.is_set() and state is State.STOPPED else "aborting", stage)
+
     def refusal(self, command: str, *, in_job: bool = False) -> str | None:
         """Why ``command`` cannot act now, in words for the operator; None when it can.
 
@@ -254,6 +350,8 @@ class Cell:
             return f"the cell is {state.value} and its stage is still ending: wait until it has stopped"
         if command == "calibrate" and state is State.IDLE:
             return "the cell is not connected: connect first (c)"
+        if command == "resume" and self.resumable is not None and state in (State.IDLE, State.READY, State.DONE):
+            return None
         if command == "resume" and self._wizard_halted and self.machine.resume_to is State.CALIBRATING:
             return ("a calibration step was interrupted: clear it in the calibration wizard (a) and repeat "
                     "the step; calibration is never resumed half-way")

@@ -21,6 +21,7 @@ from textual.screen import Screen
 
 from fitngp.cell.machine import ACTIVE, State, TransitionError
 from fitngp.cell.progress import LogLine
+from fitngp.tui.commands import CellCommands
 from fitngp.tui.messages import CellUpdate, JobEnded
 from fitngp.tui.operator import OperatorScreen
 from fitngp.tui.results import ResultsScreen
@@ -33,15 +34,20 @@ class FitngpApp(App):
 
     CSS_PATH = "fitngp.tcss"
     TITLE = "fitngp"
-    ENABLE_COMMAND_PALETTE = False
+    ENABLE_COMMAND_PALETTE = True  # ctrl+p: the cell's commands (fitngp.tui.commands), not Textual's own
+    COMMAND_PALETTE_DISPLAY = "^p"
     BINDINGS = [
         # every screen also lists widgets.STOP_BINDING first, which puts this one first in the footer
         Binding("space,escape", "stop", "STOP", key_display="space/esc", priority=True),
         Binding("ctrl+q", "quit", "Quit", priority=True),
+        Binding("question_mark", "help", "Help", key_display="?"),
     ]
 
+    COMMANDS = {CellCommands}
+
     def __init__(self, config: Any, cell: Any, image_renderer: str = "auto",
-                 calibration_flow: Callable[[Any], Any] | None = None, start: str = "operator") -> None:
+                 calibration_flow: Callable[[Any], Any] | None = None, start: str = "operator",
+                 resume_dir: Any = None, offer_latest: bool = True) -> None:
         super().__init__()
         if start not in ("operator", "calibrate"):
             raise ValueError(f"start={start!r}: allowed: operator, calibrate")
@@ -53,14 +59,38 @@ class FitngpApp(App):
         """Builds the wizard's flow from the cell (default: fitngp.cell.calibrate.wizard_flow)."""
         self.operator = OperatorScreen()
         self._unsubscribe = None
+        self.resume_dir = resume_dir
+        """``fitngp run --resume RUN_DIR``: the UI opens on that run and ``r`` continues it."""
+        self.offer_latest = offer_latest
+        """Without ``resume_dir``: offer the newest unfinished run of the runs folder for ``r``."""
 
     def get_default_screen(self) -> Screen:
         return self.operator
 
     def on_mount(self) -> None:
         self._unsubscribe = self.cell.channel.subscribe(self._from_cell)
+        self._offer_run()
         if self.start == "calibrate":  # `fitngp calibrate`: the wizard over the operator screen
             self.show_wizard()
+
+    def _offer_run(self) -> None:
+        """The run ``r`` continues: ``--resume RUN_DIR``, else the newest unfinished run on disk."""
+        from fitngp.cell.runs import latest_run
+
+        run = None
+        try:
+            if self.resume_dir is not None:
+                run = self.cell.offer_run(self.resume_dir)
+            elif self.offer_latest and self.start == "operator" and getattr(self.cell, "runs_dir", None):
+                latest = latest_run(self.cell.runs_dir, finished=False)
+                if latest is not None:
+                    run = self.cell.offer_run(latest.root)
+        except Exception as e:  # noqa: BLE001 - a broken run folder must not keep the UI from starting
+            self.note(f"cannot offer the run {self.resume_dir}: {e}", "error")
+            return
+        if run is not None:
+            self.note(f"{run.describe()} — r resumes it, s starts a new run ({run.root})")
+            self.operator.refresh_state()
 
     def on_unmount(self) -> None:
         if self._unsubscribe is not None:
@@ -113,6 +143,21 @@ class FitngpApp(App):
             getattr(self.cell, name)()
         except TransitionError as e:
             self.note(str(e), "warning")
+        self.operator.refresh_state()  # PAUSING… / ABORTING… at once, not at the next poll
+
+    def confirm_abort(self) -> None:
+        """``a``: ask first — an abort ends the job (the run folder keeps what was done)."""
+        from fitngp.tui.dialogs import Confirm
+
+        def answered(yes: bool | None) -> None:
+            if yes:
+                self.cell_now("abort")
+            else:
+                self.note("abort cancelled")
+
+        run = getattr(self.cell, "run_dir", None)
+        self.push_screen(Confirm("Abort the job?", f"The job ends; {run or 'the run folder'} keeps what was "
+                                 "done, but it cannot be resumed from the UI's r after a new job starts."), answered)
 
     def on_job_ended(self, message: JobEnded) -> None:
         if message.error:
@@ -137,13 +182,56 @@ class FitngpApp(App):
             log.exception("cell.stop failed")
             self.note(f"STOP FAILED: {e} — use the pendant's e-stop", "error")
             return
+        self.operator.refresh_state()
         self.note("STOP: arm.stop() sent" + ("; the job waits for r (resume) or a (abort)" if running else ""),
                   "warning")
 
+    def action_help(self) -> None:
+        from fitngp.tui.help import HelpScreen
+
+        if not isinstance(self.screen, HelpScreen):
+            self.push_screen(HelpScreen())
+
+    def job_holds_the_cell(self) -> bool:
+        """A stage runs (or is still ending): quitting needs a confirmation and a safe stop."""
+        return self.cell.machine.state in ACTIVE or bool(getattr(self.cell, "worker_running", False))
+
     async def action_quit(self) -> None:
-        if self.cell.machine.state in ACTIVE:
+        from fitngp.tui.dialogs import Confirm, StoppingSafely
+
+        if isinstance(self.screen, StoppingSafely):  # ctrl+q again while waiting: close now
+            self.exit()
+            return
+        if isinstance(self.screen, Confirm) and getattr(self.screen, "quitting", False):
+            self.screen.dismiss(True)
+            return
+        if not self.job_holds_the_cell():
+            self.exit()
+            return
+
+        def answered(yes: bool | None) -> None:
+            if yes:
+                self.quit_safely()
+            else:
+                self.note("quit cancelled")
+
+        dialog = Confirm("Quit while a job runs?", "The arm stops now and the running stage ends at its next "
+                         "safe point before the UI closes; the run stays resumable (fitngp run --resume).")
+        dialog.quitting = True
+        self.push_screen(dialog, answered)
+
+    def quit_safely(self) -> None:
+        """Stop the arm, then wait (a screen says so) until the job's thread has ended, then exit."""
+        from fitngp.cell.machine import STATE_STAGE
+        from fitngp.tui.dialogs import StoppingSafely
+
+        state = self.cell.machine.state
+        stage = STATE_STAGE.get(state)
+        if state in ACTIVE:
             self.cell.stop()  # never leave the arm moving behind a closed UI
-        self.exit()
+        self.note("quit: arm stopped; waiting for the stage to end", "warning")
+        what = f"the {stage.value} stage" if stage is not None else ""
+        self.push_screen(StoppingSafely(lambda: not self.job_holds_the_cell(), self.exit, what))
 
     def show_results(self) -> None:
         if isinstance(self.screen, ResultsScreen):
@@ -159,19 +247,24 @@ class FitngpApp(App):
 
 
 def make_app(config: Any, cell: Any, image_renderer: str = "auto",
-             calibration_flow: Callable[[Any], Any] | None = None, start: str = "operator") -> FitngpApp:
+             calibration_flow: Callable[[Any], Any] | None = None, start: str = "operator",
+             resume_dir: Any = None, offer_latest: bool = True) -> FitngpApp:
     """The app on ``cell`` (a :class:`fitngp.cell.cell.Cell`, real or simulated).
 
     ``image_renderer``: ``auto`` (the terminal's best graphics protocol), ``halfcell`` or
     ``unicode``. ``calibration_flow(cell)`` builds the wizard's steps (default:
     ``fitngp.cell.calibrate.wizard_flow``; tests pass their own). ``start="calibrate"`` opens the
-    calibration wizard first (``fitngp calibrate``).
+    calibration wizard first (``fitngp calibrate``). ``resume_dir`` (``fitngp run --resume``): the
+    UI opens on that run and ``r`` continues it; without it, the newest unfinished run of the
+    cell's runs folder is offered (``offer_latest=False``: not).
     """
-    return FitngpApp(config, cell, image_renderer=image_renderer, calibration_flow=calibration_flow, start=start)
+    return FitngpApp(config, cell, image_renderer=image_renderer, calibration_flow=calibration_flow, start=start,
+                     resume_dir=resume_dir, offer_latest=offer_latest)
 
 
 def run_app(config: Any, cell: Any, image_renderer: str = "auto",
-            calibration_flow: Callable[[Any], Any] | None = None, start: str | None = None) -> int:
+            calibration_flow: Callable[[Any], Any] | None = None, start: str | None = None,
+            resume_dir: Any = None) -> int:
     """Run the operator UI until the operator quits; stops and closes the cell on every path.
 
     ``start``: ``operator`` or ``calibrate`` (the wizard first); by default the wizard opens when
@@ -183,7 +276,8 @@ def run_app(config: Any, cell: Any, image_renderer: str = "auto",
 
     if start is None:  # `fitngp calibrate` passes its flow: open the wizard
         start = "calibrate" if calibration_flow is not None else "operator"
-    app = make_app(config, cell, image_renderer=image_renderer, calibration_flow=calibration_flow, start=start)
+    app = make_app(config, cell, image_renderer=image_renderer, calibration_flow=calibration_flow, start=start,
+                   resume_dir=resume_dir)
     final = None
     try:
         app.run()

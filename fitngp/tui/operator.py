@@ -13,7 +13,9 @@ from fitngp.cell.machine import State, Transition
 from fitngp.cell.progress import LogLine, Progress
 from fitngp.tui.images import ImagePane
 from fitngp.tui.widgets import (
+    HELP_BINDING,
     LOGGED_STAGES,
+    QUIT_BINDING,
     STATE_STYLE,
     STOP_BINDING,
     CellLog,
@@ -32,7 +34,7 @@ class OperatorScreen(ExplainsDisabledKeys, Screen):
     """The base screen. Keys here: c s p r a; STOP (space, escape) is the app's, on every screen."""
 
     BINDINGS = [
-        STOP_BINDING,
+        STOP_BINDING, QUIT_BINDING, HELP_BINDING,
         # shown only on the simulated cell during a protective stop: second, so 80 columns show it
         Binding("u", "sim_pendant", "Unlock (sim pendant)"),
         Binding("c", "connect", "Connect"),
@@ -53,13 +55,15 @@ class OperatorScreen(ExplainsDisabledKeys, Screen):
                 yield StageBars(tuple(self.app.config.cell.stages), id="stages")
             yield ImagePane("latest image", renderer=self.app.image_renderer, id="latest")
         yield CellLog(id="log")
-        yield Footer(compact=True)
+        yield Footer(compact=True, show_command_palette=False)  # ctrl+p: the ? help names it
 
     def __init__(self) -> None:
         super().__init__()
         self._ready = False
         self._shown_state: State | None = None
         self._early: list[object] = []  # cell messages that arrived before the widgets existed
+        self._hand_eye = None  # fitngp.cell.hand_eye.HandEyeInUse of the run shown
+        self._shown_pending: tuple[str, str] | None = None
 
     def on_unmount(self) -> None:
         self._ready = False  # a job's last message can arrive while the app is closing: nothing to show it on
@@ -93,6 +97,8 @@ class OperatorScreen(ExplainsDisabledKeys, Screen):
             if item.before in (State.READY, State.DONE) and item.after not in (State.FAULT, State.STOPPED):
                 if item.after in (State.SCANNING, State.CALIBRATING):
                     self.query_one(StageBars).reset()
+            if item.after is State.DONE:
+                self.query_one(StageBars).finish()  # no training text or ETA left over from the run
             self.refresh_state()
             self.refresh_devices()
 
@@ -101,26 +107,57 @@ class OperatorScreen(ExplainsDisabledKeys, Screen):
             return
         cell = self.app.cell
         state = cell.machine.state
+        pending = cell.pending() if hasattr(cell, "pending") else None
         self._shown_state = state
+        self._shown_pending = pending
         title = Text()
         title.append(" fitngp ", style="bold reverse")
         title.append(f"  {self.app.config.cell.name}  ")
-        title.append(f" {state.value.upper()} ", style=f"{STATE_STYLE.get(state, '')} reverse")
+        if pending is not None:  # the request is in; the stage has not reached its safe point yet
+            title.append(f" {pending[0].upper()}… ", style="bold yellow reverse")
+        else:
+            title.append(f" {state.value.upper()} ", style=f"{STATE_STYLE.get(state, '')} reverse")
         run_dir = getattr(cell, "run_dir", None)
         if run_dir:
             title.append(f"  run: {run_dir}", style="dim")
         self.query_one("#title", Static).update(title)
-        self.query_one(FaultBanner).show(state, cell.machine.last_fault)
+        banner = self.query_one(FaultBanner)
+        banner.show(state, cell.machine.last_fault, pending)
+        offered = getattr(cell, "resumable", None)
+        self._hand_eye = self._hand_eye_in_use()
+        if offered is not None and state in (State.IDLE, State.READY, State.DONE):
+            banner.offer(f"{offered.describe()} — r resumes it, s starts a new run")
+        elif self._hand_eye is not None and self._hand_eye.nominal:
+            banner.warn("NOMINAL hand-eye: no calibration recorded; poses may be mm off. Calibrate (k).")
         self.refresh_bindings()
+        self.refresh_devices()
+
+    def _hand_eye_in_use(self):
+        """The hand-eye of the run shown (what its scan used), else what a job started now would use."""
+        cell = self.app.cell
+        run = getattr(cell, "run", None)
+        recorded = getattr(run, "meta", {}).get("hand_eye") if run is not None else None
+        if isinstance(recorded, dict):
+            from fitngp.cell.hand_eye import HandEyeInUse
+
+            return HandEyeInUse.from_dict(recorded)
+        return cell.hand_eye() if hasattr(cell, "hand_eye") else None
 
     def refresh_devices(self) -> None:
         if not self._ready:
             return
         cell = self.app.cell
-        if cell.machine.state is not self._shown_state:  # a transition the channel did not carry
-            self.refresh_state()
+        pending = cell.pending() if hasattr(cell, "pending") else None
+        if cell.machine.state is not self._shown_state or pending != self._shown_pending:
+            self.refresh_state()  # a transition the channel did not carry, or the stage reached its safe point
+            return
         text = device_lines(getattr(cell, "arm", None), getattr(cell, "camera", None),
                             getattr(cell, "gripper", None))
+        he = getattr(self, "_hand_eye", None)
+        if he is not None:
+            text.append("\n● ", style="yellow" if he.nominal else "green")
+            text.append(f"{'hand-eye':<9}")
+            text.append(he.short(), style="yellow" if he.nominal else "")
         self.query_one("#devices", Static).update(text)
         arm_status = _status(getattr(cell, "arm", None))
         if arm_status != getattr(self, "_arm_status", None):  # e.g. a protective stop cleared
@@ -161,9 +198,22 @@ class OperatorScreen(ExplainsDisabledKeys, Screen):
         self.app.cell_now("pause")
 
     def action_abort(self) -> None:
-        self.app.cell_now("abort")
+        self.app.confirm_abort()
 
     def action_results(self) -> None:
+        cell = self.app.cell
+        if not getattr(cell, "results", None) and cell.machine.state in (State.IDLE, State.READY, State.DONE):
+            # nothing in memory (a fresh start): the newest finished run on disk
+            from fitngp.cell.runs import latest_run
+
+            latest = latest_run(cell.runs_dir, finished=True) if getattr(cell, "runs_dir", None) else None
+            if latest is not None:
+                try:
+                    cell.open_results(latest.root)
+                    self.app.note(f"results of {latest.describe()} ({latest.root}), read from disk")
+                    self.refresh_state()
+                except Exception as e:  # noqa: BLE001 - a broken run folder: say so, show nothing
+                    self.app.note(f"cannot read the results of {latest.root}: {e}", "error")
         self.app.show_results()
 
     def action_calibrate(self) -> None:

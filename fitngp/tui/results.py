@@ -14,13 +14,14 @@ from textual.screen import Screen
 from textual.widgets import DataTable, Footer, Static
 
 from fitngp.tui.images import ImagePane
-from fitngp.tui.widgets import STOP_BINDING
+from fitngp.tui.widgets import HELP_BINDING, QUIT_BINDING, STOP_BINDING
 
 MARGIN_LOW = 0.02
 """Below this confidence margin the best pose barely beats the runner-up: the table says "check"."""
 
-COLUMNS = ("object", "position x y z mm", "rotation rx ry rz °", "fitness", "margin", "status")
-"""Most important first: at 80 columns the last ones (truth error, model) scroll to the right."""
+COLUMNS = ("position x y z mm", "rotation rx ry rz °", "fitness", "margin")
+"""After name, status and (where the truth is known) the error, which stay visible at 80
+columns; these and the model scroll to the right there."""
 TRUTH_COLUMN = "vs truth"
 
 
@@ -44,14 +45,63 @@ def rotation_text(obj: dict) -> str:
     return " ".join(f"{v * k + 0.0:.1f}" for v in (x, y, z))
 
 
+ERROR_OFF_MM = 5.0
+ERROR_OFF_DEG = 5.0
+"""Where the truth is known (the simulated cell): an error at or above either is "off", never "ok"."""
+
+
 def status_text(obj: dict) -> Text:
-    """ok / check (a low margin: the runner-up pose fits almost as well) / failed."""
+    """The object's status, from the fit's own confidence and, where known, the truth:
+
+    - the fit's reason (red) when it failed;
+    - ``off vs truth`` (red) when the error against the ground truth is ≥ 5 mm or ≥ 5°;
+    - ``check: spin`` (yellow) when the spin about the part's axis was not observable;
+    - ``check`` (yellow) when the margin is below 0.02 (the runner-up pose fits almost as well);
+    - ``ok`` (green) otherwise.
+    """
     if obj.get("failed") or obj.get("status") == "failed" or obj.get("position_m") is None:
         return Text(str(obj.get("reason", "failed")), style="bold red")
-    margin = obj.get("margin")
-    if margin is None or margin >= MARGIN_LOW:
-        return Text("ok", style="green")
-    return Text("check", style="yellow")
+    err = obj.get("error")
+    if isinstance(err, dict):
+        t, r = _float(err.get("translation_mm")), _float(err.get("rotation_deg"))
+        if (t is not None and t >= ERROR_OFF_MM) or (r is not None and r >= ERROR_OFF_DEG):
+            return Text("off vs truth", style="bold red")
+    if obj.get("spin_observable") is False:
+        return Text("check: spin", style="yellow")
+    margin = _float(obj.get("margin"))
+    if margin is not None and margin < MARGIN_LOW:
+        return Text("check", style="yellow")
+    return Text("ok", style="green")
+
+
+def _float(v: object) -> float | None:
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        return None
+    return None if math.isnan(f) else f
+
+
+def unexplained_text(run_dir: Path | None) -> Text | None:
+    """The clusters of density that no model explained (``fit_report.json``'s ``unexplained``)."""
+    import json
+
+    if run_dir is None:
+        return None
+    try:
+        rep = json.loads((Path(run_dir) / "fit_report.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    items = rep.get("unexplained") if isinstance(rep, dict) else None
+    if not items:
+        return None
+    text = Text(f"{len(items)} unexplained cluster{'s' if len(items) != 1 else ''} (something is there that "
+                "no model fits — check the table):", style="bold yellow")
+    for u in items:
+        centre = " ".join(f"{1000.0 * float(v):.1f}" for v in u.get("centre_m", ()))
+        why = u.get("why") or (f"best {u.get('best_model', '?')}, fitness {_num(u.get('best_fitness'), '.3f')}")
+        text.append(f"\n  at {centre} mm: {why}", style="yellow")
+    return text
 
 
 def truth_text(obj: dict) -> str:
@@ -90,6 +140,63 @@ def overlay_for(run_dir: Path | None, name: str) -> Path | None:
     return pick[0] if pick else None
 
 
+def _overlay_index(path: Path) -> int | None:
+    try:
+        return int(path.stem.rsplit("_", 1)[-1])
+    except ValueError:
+        return None
+
+
+def overlay_crop(run_dir: Path | None, obj: dict, out_dir: Path, half_px: int = 60) -> Path | None:
+    """The selected object's part of an overlay view (``overlays/overlay_<frame>.png``): the view
+    where it is nearest the centre, cropped around its projection, so the pane shows that object
+    large. None when the object, the overlays or the scan's poses are not there."""
+    import json
+
+    from PIL import Image
+
+    from fitngp.camera import gl_to_cam
+
+    pos = obj.get("position_m")
+    if run_dir is None or pos is None:
+        return None
+    run_dir = Path(run_dir)
+    try:
+        tf = json.loads((run_dir / "scan" / "transforms.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    frames = tf.get("frames") or []
+    best = None
+    for path in sorted((run_dir / "overlays").glob("overlay_*.png")):
+        i = _overlay_index(path)
+        if i is None or not 0 <= i < len(frames):
+            continue
+        fr = frames[i]
+        w, h = float(fr.get("w", tf.get("w", 0))), float(fr.get("h", tf.get("h", 0)))
+        fx, fy = float(fr.get("fl_x", tf.get("fl_x", 0))), float(fr.get("fl_y", tf.get("fl_y", 0)))
+        cx, cy = float(fr.get("cx", tf.get("cx", w / 2))), float(fr.get("cy", tf.get("cy", h / 2)))
+        cam_T_base = np.linalg.inv(gl_to_cam(np.asarray(fr["transform_matrix"], float)))
+        p = cam_T_base @ np.array([*map(float, pos), 1.0])
+        if p[2] <= 1e-6 or not w or not h:
+            continue
+        u, v = fx * p[0] / p[2] + cx, fy * p[1] / p[2] + cy
+        off = abs(u / w - 0.5) + abs(v / h - 0.5)
+        if 0 <= u < w and 0 <= v < h and (best is None or off < best[0]):
+            best = (off, path, u / w, v / h)
+    if best is None:
+        return None
+    _, path, fu, fv = best
+    img = Image.open(path)
+    W, H = img.size
+    half = max(8, int(half_px * W / 640))
+    u, v = int(fu * W), int(fv * H)
+    box = (max(0, u - half * 4 // 3), max(0, v - half), min(W, u + half * 4 // 3), min(H, v + half))
+    out_dir.mkdir(parents=True, exist_ok=True)
+    out = out_dir / f"{run_dir.name}-{obj.get('name', 'object')}-{path.stem}.png"
+    img.crop(box).save(out)
+    return out
+
+
 def run_files(run_dir: Path | None) -> Text:
     if run_dir is None:
         return Text("no run folder", style="dim")
@@ -109,15 +216,17 @@ def run_files(run_dir: Path | None) -> Text:
 class ResultsScreen(Screen):
     """The objects of the last run, their poses (mm, degrees) and the selected one's overlay."""
 
-    BINDINGS = [STOP_BINDING, Binding("b", "back", "Back"), Binding("o", "back", "Operator", show=False)]
+    BINDINGS = [STOP_BINDING, QUIT_BINDING, HELP_BINDING, Binding("b", "back", "Back"),
+                Binding("o", "back", "Operator", show=False)]
 
     def compose(self) -> ComposeResult:
         yield Static(" results ", id="results-title")
         yield DataTable(id="objects", cursor_type="row", zebra_stripes=True)
+        yield Static(id="unexplained")
         with Horizontal(id="results-main"):
             yield ImagePane("overlay", renderer=self.app.image_renderer, empty="no overlay image", id="overlay")
             yield Static(id="files")
-        yield Footer(compact=True)
+        yield Footer(compact=True, show_command_palette=False)  # ctrl+p: the ? help names it
 
     def on_mount(self) -> None:
         from textual.css.query import NoMatches
@@ -133,16 +242,29 @@ class ResultsScreen(Screen):
         table = self.query_one(DataTable)
         table.clear(columns=True)
         truth = any(truth_text(o) for o in objects)
-        table.add_columns(*COLUMNS, *((TRUTH_COLUMN,) if truth else ()), "model")
+        table.add_columns("object", "status", *((TRUTH_COLUMN,) if truth else ()), *COLUMNS, "model")
         for i, obj in enumerate(objects):
-            row = [str(obj.get("name", f"#{i}")), position_text(obj), rotation_text(obj),
-                   _num(obj.get("fitness"), ".3f"), _num(obj.get("margin"), ".3f"), status_text(obj)]
-            table.add_row(*row, *((truth_text(obj),) if truth else ()), str(obj.get("model", "")), key=str(i))
+            row = [str(obj.get("name", f"#{i}")), status_text(obj), *((truth_text(obj),) if truth else ()),
+                   position_text(obj), rotation_text(obj), _num(obj.get("fitness"), ".3f"),
+                   _num(obj.get("margin"), ".3f")]
+            table.add_row(*row, str(obj.get("model", "")), key=str(i))
         n = len(objects)
         title = f" results: {n} object{'s' if n != 1 else ''} "
         if not objects:
             title += "— nothing was fitted; the report in the run folder says why "
+        statuses = [status_text(o).plain for o in objects]
+        off = sum(st == "off vs truth" for st in statuses)
+        check = sum(st.startswith("check") for st in statuses)
+        notes = [f"{off} off vs truth" if off else "", f"{check} to check" if check else ""]
+        unexplained = unexplained_text(getattr(cell, "run_dir", None))
+        if unexplained is not None:
+            notes.append(unexplained.plain.split(" (")[0])
+        if any(notes):
+            title += "— " + ", ".join(x for x in notes if x) + " "
         self.query_one("#results-title", Static).update(Text(title, style="bold reverse"))
+        box = self.query_one("#unexplained", Static)
+        box.update(unexplained or "")
+        box.display = unexplained is not None
         self.query_one("#files", Static).update(run_files(getattr(cell, "run_dir", None)))
         self.show_overlay(0 if objects else None)
         table.focus()
@@ -154,7 +276,29 @@ class ResultsScreen(Screen):
         if index is None or not 0 <= index < len(objects):
             pane.show(None)
             return
-        pane.show(overlay_for(getattr(cell, "run_dir", None), str(objects[index].get("name", ""))))
+        run_dir = getattr(cell, "run_dir", None)
+        obj = objects[index]
+        named = overlay_for(run_dir, str(obj.get("name", "")))
+        if named is not None and named.stem == str(obj.get("name", "")):
+            pane.show(named)  # an overlay of this object alone
+            return
+        try:  # the object's part of a view that shows all of them, cropped to it
+            crop = overlay_crop(run_dir, obj, self._crop_dir())
+        except Exception:  # noqa: BLE001 - a broken image or pose file: the whole overlay instead
+            crop = None
+        pane.show(crop or named)
+
+    def _crop_dir(self) -> Path:
+        import tempfile
+
+        if getattr(self, "_crops", None) is None:
+            self._crops = tempfile.TemporaryDirectory(prefix="fitngp-overlay-")
+        return Path(self._crops.name)
+
+    def on_unmount(self) -> None:
+        if getattr(self, "_crops", None) is not None:
+            self._crops.cleanup()
+            self._crops = None
 
     def on_data_table_row_highlighted(self, event: DataTable.RowHighlighted) -> None:
         if event.row_key is not None and event.row_key.value is not None:

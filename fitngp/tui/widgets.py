@@ -17,6 +17,11 @@ STOP_BINDING = Binding("space", "app.stop", "STOP", key_display="space/esc")
 """First in every screen's BINDINGS so that STOP comes first in the footer: the App's priority
 binding for the same key replaces it in place (and is the one that acts)."""
 
+QUIT_BINDING = Binding("ctrl+q", "app.quit", "Quit", key_display="^q")
+HELP_BINDING = Binding("question_mark", "app.help", "Help", key_display="?")
+"""Second and third on every screen, so that at 80 columns the footer keeps them (the screen's
+own keys follow; the last ones are cut first)."""
+
 class ExplainsDisabledKeys:
     """Mixin for a screen: a key whose action is disabled now (``check_action`` returned None, so
     the footer shows it dimmed) says why when pressed, in a notification and in the log, instead
@@ -83,7 +88,7 @@ def device_lines(arm: object | None, camera: object | None, gripper: object | No
             except Exception:  # noqa: BLE001 - status() never raises by contract; be safe anyway
                 what = "status unknown"
         out.append(f"{dot} ", style=style)
-        out.append(f"{name:<8}")
+        out.append(f"{name:<9}")
         out.append(f"{what}\n", style=style if style != "green" else "")
     out.rstrip()
     return out
@@ -118,7 +123,9 @@ def progress_detail(p: Progress) -> str:
         if psnr is not None:
             parts.append(f"held-out PSNR {float(psnr):.1f} dB")
     elif p.stage == "fit":
-        if p.n:
+        if "fraction" in m and p.n:  # the real fit: every object in one batch
+            parts.append(f"{p.n} object{'s' if p.n != 1 else ''} in one batch, {float(m['fraction']):.0%}")
+        elif p.n:
             parts.append(f"object {p.k}/{p.n}")
         if "object" in m:
             parts.append(str(m["object"]))
@@ -129,8 +136,8 @@ def progress_detail(p: Progress) -> str:
     if p.message:
         parts.append(p.message)
     eta = format_eta(p.eta_s) if p.k < p.n else ""
-    if eta:
-        parts.append(eta)
+    if eta:  # right after the count, so a narrow row cuts the planner's message, not the ETA
+        parts.insert(min(1, len(parts)), eta)
     return " · ".join(parts)
 
 
@@ -152,6 +159,7 @@ class StageRow(Vertical):
         super().__init__(id=f"stage-{stage}", classes="stage-row", **kw)
         self.stage = stage
         self._pending: Progress | None = None
+        self._last: Progress | None = None  # the latest progress shown (for finish())
 
     def compose(self) -> ComposeResult:
         with Horizontal():
@@ -169,16 +177,33 @@ class StageRow(Vertical):
             self._pending = p
             return
         self._pending = None
+        self._last = p
         bar = self.query_one(ProgressBar)
         if p.n:
-            bar.update(total=p.n, progress=p.k)
+            frac = (p.metrics or {}).get("fraction")
+            bar.update(total=p.n, progress=float(frac) * p.n if frac is not None else p.k)
         self.query_one(".stage-detail", Static).update(progress_detail(p) or "running")
 
     def reset(self) -> None:
+        self._last = None
         if not self.query(ProgressBar):
             return
         self.query_one(ProgressBar).update(total=1, progress=0)
         self.query_one(".stage-detail", Static).update("waiting")
+
+    def finish(self) -> None:
+        """The job is done: the bar full, "done" and the stage's last figures (no ETA, no phase)."""
+        if not self.query(ProgressBar):
+            return
+        last = getattr(self, "_last", None)
+        if last is None:
+            return  # the stage did not run in this job (e.g. skipped on resume): leave it
+        bar = self.query_one(ProgressBar)
+        bar.update(total=max(1, last.n), progress=max(1, last.n))
+        done = Progress(last.stage, last.n, last.n, "", None, dict(last.metrics or {}))
+        done.metrics.pop("fraction", None)
+        detail = progress_detail(done)
+        self.query_one(".stage-detail", Static).update("done" + (f" · {detail}" if detail else ""))
 
 
 class StageBars(Vertical):
@@ -209,6 +234,10 @@ class StageBars(Vertical):
         for row in self.query(StageRow):
             row.reset()
 
+    def finish(self) -> None:
+        for row in self.query(StageRow):
+            row.finish()
+
 
 def resume_hint(hint: str) -> str:
     """The driver's hint ("clear it on the pendant, then resume") with the key that resumes."""
@@ -219,8 +248,21 @@ def resume_hint(hint: str) -> str:
     return hint + "; then press r to resume"
 
 
-def banner_text(state: State, fault: Fault | None) -> tuple[str, str] | None:
-    """(css class, text) of the banner for ``state``, or None when no banner is due."""
+PENDING_TEXT = {
+    "pausing": "PAUSING… waiting for the {stage} stage to reach its next safe point (between views, "
+               "between training steps). STOP (space) halts the arm at once.",
+    "stopping": "STOPPING… the arm is halted; waiting for the {stage} stage to end at its next check. "
+                "r resumes once it has (please wait).",
+    "aborting": "ABORTING… waiting for the {stage} stage to end; the run folder keeps what was done.",
+}
+
+
+def banner_text(state: State, fault: Fault | None, pending: tuple[str, str] | None = None) -> tuple[str, str] | None:
+    """(css class, text) of the banner for ``state``, or None when no banner is due. ``pending``
+    (:meth:`fitngp.cell.cell.Cell.pending`): a pause / stop / abort still waiting for its stage."""
+    if pending is not None:
+        what, stage = pending
+        return ("paused" if what == "pausing" else "stopped", PENDING_TEXT[what].format(stage=stage))
     if state is State.FAULT:
         cause = fault.cause if fault else "a device fault"
         return ("fault", f"FAULT: {cause}\n{resume_hint(fault.hint if fault else '')} (a aborts)")
@@ -240,11 +282,25 @@ class FaultBanner(Static):
     FaultBanner.fault { display: block; background: $error; color: $text; }
     FaultBanner.stopped { display: block; background: $error-darken-1; color: $text; }
     FaultBanner.paused { display: block; background: $warning-darken-2; color: $text; }
+    FaultBanner.offer { display: block; background: $primary-darken-2; color: $text; }
+    FaultBanner.warning { display: block; background: $warning-darken-3; color: $text; }
     """
 
-    def show(self, state: State, fault: Fault | None) -> None:
-        self.remove_class("fault", "stopped", "paused")
-        banner = banner_text(state, fault)
+    def offer(self, text: str) -> None:
+        """A run waiting to be resumed (shown only when no fault banner is due)."""
+        if not any(self.has_class(c) for c in ("fault", "stopped", "paused")):
+            self.add_class("offer")
+            self.update(text)
+
+    def warn(self, text: str) -> None:
+        """A standing warning (the nominal hand-eye), shown only when no other banner is due."""
+        if not any(self.has_class(c) for c in ("fault", "stopped", "paused", "offer")):
+            self.add_class("warning")
+            self.update(text)
+
+    def show(self, state: State, fault: Fault | None, pending: tuple[str, str] | None = None) -> None:
+        self.remove_class("fault", "stopped", "paused", "offer", "warning")
+        banner = banner_text(state, fault, pending)
         if banner is None:
             self.update("")
             return

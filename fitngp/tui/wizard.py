@@ -25,7 +25,7 @@ from textual.widgets import DataTable, Footer, Static
 
 from fitngp.cell.calibrate import StepResult, wizard_flow
 from fitngp.tui.images import ImagePane
-from fitngp.tui.widgets import STOP_BINDING, ExplainsDisabledKeys
+from fitngp.tui.widgets import HELP_BINDING, QUIT_BINDING, STOP_BINDING, ExplainsDisabledKeys
 
 STEPS: tuple[tuple[str, str], ...] = (
     ("board", "Board check"),
@@ -77,7 +77,7 @@ class CalibrationWizard(ExplainsDisabledKeys, Screen):
     the one-job-at-a-time rule apply as to any stage)."""
 
     BINDINGS = [
-        STOP_BINDING,
+        STOP_BINDING, QUIT_BINDING, HELP_BINDING,
         Binding("enter", "run_step", "Run step"),
         Binding("n", "next_step", "Next"),
         Binding("u", "previous_step", "Previous"),
@@ -117,7 +117,7 @@ class CalibrationWizard(ExplainsDisabledKeys, Screen):
                 table.can_focus = False  # enter runs the step; the table only shows
                 yield table
             yield ImagePane("camera", renderer=self.app.image_renderer, empty="no image", id="wizard-image")
-        yield Footer(compact=True)
+        yield Footer(compact=True, show_command_palette=False)  # ctrl+p: the ? help names it
 
     def on_mount(self) -> None:
         self.refresh_view()
