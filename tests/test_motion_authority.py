@@ -225,3 +225,27 @@ def test_a_quality_gate_failure_shows_a_banner_with_the_gate_and_what_to_try(tmp
             assert "fit.gate_min_objects" in banner and "check the catalogue" in banner
             assert not isinstance(app.screen, type(None)) and cell.results == []
     asyncio.run(main())
+
+
+@pytest.mark.parametrize("key, said", [("s", "Start: a job starts only from READY or DONE; the cell is scanning"),
+                                       ("c", "Connect: already connected: the cell is scanning"),
+                                       ("r", "Resume: nothing to resume: the cell is scanning")])
+def test_every_other_cell_command_during_a_scan_is_refused_with_its_reason(tmp_path, key, said):
+    cell = fake_cell(tmp_path / "runs", period=0.01, move_steps=MOVE_STEPS, views=VIEWS)
+
+    async def main():
+        app = make_app(cell.config, cell, image_renderer="halfcell")
+        async with app.run_test(size=(120, 40)) as pilot:
+            await pilot.press("c")
+            await wait_for(pilot, lambda: cell.state is State.READY, what="ready")
+            await pilot.press("s")
+            await wait_for(pilot, lambda: cell.state is State.SCANNING, what="scanning")
+            run_dir, steps = cell.run_dir, cell.arm.steps
+            await pilot.press(key)
+            await pilot.pause(0.05)
+            assert said in log_text(app)
+            assert cell.run_dir == run_dir  # no second job, no other run folder
+            await wait_for(pilot, lambda: cell.state is State.DONE and table_rows(app) == len(cell.results),
+                           what="the job's end")
+            assert cell.arm.steps == VIEWS * MOVE_STEPS and steps <= cell.arm.steps
+    asyncio.run(main())
