@@ -15,6 +15,18 @@ def _session_cwd_in_tmp(tmp_path_factory):
     os.chdir(before)
 
 
+@pytest.fixture(scope="module", autouse=True)
+def _module_cwd_in_tmp(tmp_path_factory):
+    """Each module's module-scoped fixtures run in a folder of their own: a fixture that saves a
+    calibration (which records the cell's current one under ./runs/calibration) must not change
+    the hand-eye another module's scan fixture believes (test_scan_execute's resumed scan came
+    out 7 mrad off its module fixture's uninterrupted one after test_calib_flow ran)."""
+    before = os.getcwd()
+    os.chdir(tmp_path_factory.mktemp("module"))
+    yield
+    os.chdir(before)
+
+
 @pytest.fixture(autouse=True)
 def _cwd_in_tmp(tmp_path, monkeypatch):
     """Every test runs in its own folder: what the cell writes under the current folder (runs/,
