@@ -70,8 +70,14 @@ SMOKE = Protocol(("default",), (8, 16), (60.0, 180.0), seeds=1, budget_s=4.0, wi
 def _base_config(config: Any, proto: Protocol) -> Any:
     from fitngp.options import with_overrides
 
+    # the protocol's field budget is wall-clock time, as when its stored cases were measured: no
+    # step budget (global or local), evaluations every eval_every_s, and the quality gates off
+    # (a benchmark measures what a field of that budget gives, however poor)
     return with_overrides(config, camera={"width": proto.width, "height": proto.height},
-                          field={"budget_s": proto.budget_s})
+                          field={"budget_s": proto.budget_s, "max_steps": 100000, "local_steps": 100000,
+                                 "eval_every_steps": 0, "gate_min_psnr_db": 0, "gate_min_step_fraction": 0,
+                                 "gate_max_occupied": 1},
+                          fit={"gate_min_objects": 0})
 
 
 def scan_scene(config: Any, proto: Protocol, scene: str, work: Path, log=print) -> Path:
