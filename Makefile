@@ -1,5 +1,5 @@
 # fitngp: `make demo` sets everything up and runs the simulated job; `make test` sets up and runs the
-# fast checks (ruff, the import layering, dead code, the tests not marked slow); `make test-all` adds
+# fast checks (ruff, the import layering, types, dead code, the tests not marked slow); `make test-all` adds
 # the slow ones (field training, whole jobs).
 PYTHON ?= python3
 VENV   ?= .venv
@@ -33,10 +33,12 @@ test-slow: $(STAMP)
 test-all: lint
 	$(BIN)/python -m pytest -q
 
-# ruff, the layering contracts of docs/architecture.md (pyproject's [tool.importlinter]) and dead code
+# ruff, the layering contracts of docs/architecture.md (pyproject's [tool.importlinter]), the type
+# checker (pyproject's [tool.mypy]) and dead code
 lint: $(STAMP)
 	$(BIN)/python -m ruff check fitngp tests
 	$(BIN)/lint-imports
+	$(BIN)/mypy
 	$(MAKE) --no-print-directory deadcode
 
 # vulture reads fitngp/, tests/ and bench/ (a use anywhere counts) and reports what fitngp/ never uses;

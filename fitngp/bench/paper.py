@@ -635,7 +635,7 @@ def _by_seed(curves: dict) -> str | None:
     cols = [(curve, x, f"{float(x):g}{unit}") for curve, unit in (("views", " views"), ("coverage", "°"))
             for x in sorted(curves.get(curve, {}))
             if any(_seed(c) is not None for c in curves[curve][x])]
-    seeds = sorted({_seed(c) for curve, x, _ in cols for c in curves[curve][x]} - {None})
+    seeds = sorted({sd for sd in (_seed(c) for curve, x, _ in cols for c in curves[curve][x]) if sd is not None})
     if not seeds:
         return None
     rows = []

@@ -34,9 +34,9 @@ def run_speed(config: Any, out: Path, quick: bool = False) -> Path:
     finally:
         cell.close()
     wall = time.time() - t0
-    if state is not State.DONE:
-        raise RuntimeError(f"the timed job ended in {state.value}: see {cell.run_dir}")
     run = cell.run_dir
+    if state is not State.DONE or run is None:
+        raise RuntimeError(f"the timed job ended in {state.value}: see {run}")
     meta = json.loads((run / "run.json").read_text())
     stages = {k: v.get("seconds") for k, v in meta["stages"].items()}
     field = json.loads((run / "field" / "report.json").read_text())

@@ -76,8 +76,9 @@ def calibrate_intrinsics(views: list[ViewResult], image_size: tuple[int, int], g
             f"only {len(usable)} usable board view(s) for intrinsics (need {min_views}): capture more "
             "views with the whole board in the image, or use the camera's factory intrinsics")
     w, h = image_size
-    obj = [v.detection.object_points.astype(np.float32).reshape(-1, 1, 3) for v in usable]
-    img = [v.detection.corners.astype(np.float32).reshape(-1, 1, 2) for v in usable]
+    dets = [v.detection for v in usable if v.detection is not None]  # all of them (usable's filter)
+    obj = [d.object_points.astype(np.float32).reshape(-1, 1, 3) for d in dets]
+    img = [d.corners.astype(np.float32).reshape(-1, 1, 2) for d in dets]
     flags = _flags(distortion_model)
     if guess is not None:
         K0 = guess.K.copy()

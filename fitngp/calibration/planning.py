@@ -78,7 +78,9 @@ def is_near_duplicate(T: np.ndarray, others, min_mm: float, min_deg: float) -> b
 
 def reject_near_duplicates(poses, min_mm: float = 20.0, min_deg: float = 5.0) -> tuple[list[int], list[int]]:
     """Indices kept and indices rejected (near-duplicates of an earlier kept pose)."""
-    kept, rejected, kept_T = [], [], []
+    kept: list[int] = []
+    rejected: list[int] = []
+    kept_T: list[np.ndarray] = []
     for i, T in enumerate(poses):
         if is_near_duplicate(T, kept_T, min_mm, min_deg):
             rejected.append(i)
@@ -122,7 +124,8 @@ def plan_calibration_poses(board: BoardConfig, base_T_board: np.ndarray, tcp_T_c
         base_T_cam = make_T(R, aim - R[:, 2] * d)
         if not sees_board(base_T_cam, outline, intr, board_normal=normal):
             continue
-        cands.append(PlannedPose(base_T_cam, base_T_cam @ invert(tcp_T_cam), tuple(float(x) for x in ang), d))
+        angles = (float(ang[0]), float(ang[1]), float(ang[2]))
+        cands.append(PlannedPose(base_T_cam, base_T_cam @ invert(tcp_T_cam), angles, d))
     chosen: list[PlannedPose] = []
     refused = 0
     remaining = list(cands)

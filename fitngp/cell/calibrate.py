@@ -215,7 +215,8 @@ def solve_captures(config, captures: list[Capture], camera_intrinsics: Intrinsic
         intr = calibrate_intrinsics(detected, size, guess=None, distortion_model=cal.distortion_model)
     views = [with_pose(v, intr.intrinsics, cal.max_pnp_rms_px) for v in detected]
     by_index = {c.index: c for c in captures}
-    usable = [v for v in views if v.ok]
+    usable = [v for v in views if v.ok and v.detection is not None]
+    dets = [v.detection for v in usable if v.detection is not None]  # all of them (usable's filter)
     T = np.array([by_index[v.index].base_T_tcp for v in usable]).reshape(-1, 4, 4)
     C = np.array([v.cam_T_board for v in usable]).reshape(-1, 4, 4)
     he = calibrate_hand_eye(T, C, cal.method, max_disagreement_mm=cal.max_disagreement_mm,
@@ -223,8 +224,8 @@ def solve_captures(config, captures: list[Capture], camera_intrinsics: Intrinsic
                             min_axis_spread_deg=cal.min_axis_spread_deg, view_indices=[v.index for v in usable])
     # the closed-form result refined on the corners' reprojection error (reported; saved if calibration.refine)
     k = intr.intrinsics
-    X_ref, _, rms = refine_hand_eye(T, [v.detection.corners for v in usable],
-                                    [v.detection.object_points for v in usable], k.K, np.asarray(k.dist),
+    X_ref, _, rms = refine_hand_eye(T, [d.corners for d in dets],
+                                    [d.object_points for d in dets], k.K, np.asarray(k.dist),
                                     he.tcp_T_cam, he.base_T_board)
     he.methods["refined"] = X_ref
     he.agreement["refined"] = pose_error(X_ref, he.tcp_T_cam)
@@ -533,10 +534,10 @@ class CalibrationFlow:
                               path)
         if step == "plan":
             p = self.plan()
-            rows = [(i, *(round(a, 1) for a in pp.angles_deg), round(pp.distance_m, 3))
-                    for i, pp in enumerate(p.poses)]
+            plan_rows = [(i, *(round(a, 1) for a in pp.angles_deg), round(pp.distance_m, 3))
+                         for i, pp in enumerate(p.poses)]
             return StepResult(True, f"{len(p.poses)} poses; {p.motion.summary()}",
-                              ("pose", "about x°", "about y°", "about z°", "distance m"), rows)
+                              ("pose", "about x°", "about y°", "about z°", "distance m"), plan_rows)
         if step == "capture":
             rows: list[tuple[Any, ...]] = []
 

@@ -191,7 +191,7 @@ class Cell:
         From IDLE, READY or DONE with a run on offer (:meth:`offer_run`): connect if needed, then
         continue that run in its folder at its first unfinished stage."""
         if self.resumable is not None and self.state in (State.IDLE, State.READY, State.DONE):
-            return self._resume_offered()
+            return self._resume_offered(self.resumable)
         with self._job():
             with self._lock:
                 reason = self.refusal("resume", in_job=True)
@@ -223,17 +223,17 @@ class Cell:
     def _record_hand_eye(self) -> None:
         """Which hand-eye this run's camera poses come from: in run.json (``hand_eye``) and the log.
         A resumed run keeps the record of its first start (its scan was posed with that one)."""
-        if self.run is None or self.run.meta.get("hand_eye"):
+        run = self.run
+        if run is None or run.meta.get("hand_eye"):
             return
         used = self.hand_eye()
         if used is None:
             self.channel.log(f"the hand-eye cannot be read: {self.last_error}", "error")
             return
-        self.run.set(hand_eye=used.as_dict())
+        run.set(hand_eye=used.as_dict())
         self.channel.log(used.line(), "warning" if used.nominal else "info")
 
-    def _resume_offered(self) -> State:
-        run = self.resumable
+    def _resume_offered(self, run: RunFolder) -> State:
         if self.state is State.IDLE:
             self.connect()
             if self.state is not State.READY:
@@ -387,7 +387,7 @@ class Cell:
             self._stop_ev.set()
             self.machine.handle(Stop())
         if self.run is not None:
-            self._safe_mark_run()
+            self._safe_mark_run(self.run)
 
     def pause(self) -> None:
         """Ask the running stage to pause at its next safe point (between views / training steps)."""
@@ -507,7 +507,7 @@ class Cell:
                 except Exception:
                     log.exception("could not rewrite report.md")
         if self.run is not None:
-            self._safe_mark_run()
+            self._safe_mark_run(self.run)
         return final
 
     def _run_stage(self, stage: Stage) -> None:
@@ -611,13 +611,12 @@ class Cell:
         if self.run is not None and self.run.poses_path.is_file():
             self.results = list(json.loads(self.run.poses_path.read_text(encoding="utf-8")).get("objects", []))
 
-    def _safe_mark_run(self) -> None:
+    def _safe_mark_run(self, run: RunFolder) -> None:
         try:
             fault = self.machine.last_fault
-            self.run.set(state=self.state.value,
-                         resume_to=self.machine.resume_to.value if self.machine.resume_to else None,
-                         fault=None if fault is None else {"cause": fault.cause, "hint": fault.hint,
-                                                           "kind": fault.kind})
+            run.set(state=self.state.value,
+                    resume_to=self.machine.resume_to.value if self.machine.resume_to else None,
+                    fault=None if fault is None else {"cause": fault.cause, "hint": fault.hint, "kind": fault.kind})
         except Exception:
             log.exception("could not update run.json")
 

@@ -32,7 +32,8 @@ class StageContext:
     """What a stage gets: the config, the run folder, the drivers and the cell's channel."""
 
     config: Any
-    run: RunFolder
+    folder: RunFolder | None
+    """The job's run folder; None for the connect stage, which runs before a job has one."""
     arm: Arm
     camera: Camera
     gripper: Gripper | None
@@ -42,6 +43,13 @@ class StageContext:
     sim_world: Any = None
     """The simulated world when the drivers are simulated (ground truth), else None."""
     state: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def run(self) -> RunFolder:
+        """The run folder of the job this stage belongs to (every stage but connect has one)."""
+        if self.folder is None:
+            raise RuntimeError(f"the {self.stage.value} stage needs a run folder and runs outside a job")
+        return self.folder
 
     def progress(self, k: int = 0, n: int = 0, message: str = "", image: str | None = None, **metrics: Any) -> None:
         self.channel.progress(self.stage.value, k, n, message, image, **metrics)
@@ -159,7 +167,7 @@ def field_stage(ctx: StageContext) -> bool:
             i, n = (int(x) for x in phase.split()[1].split("/"))
             by_steps = g + (1 - g) * (i - 1 + min(step / cfg.local_steps, 1.0)) / max(n, 1)
         frac = min(1.0, max(elapsed / cfg.budget_s, by_steps))
-        metrics = {"step": step, "loss": getattr(p, "loss", None), "psnr": getattr(p, "psnr", None),
+        metrics: dict[str, Any] = {"step": step, "loss": getattr(p, "loss", None), "psnr": getattr(p, "psnr", None),
                    "occupied": getattr(p, "occupied", None)}
         ctx.progress(int(round(1000 * frac)), 1000, str(getattr(p, "phase", "")),
                      **{k: v for k, v in metrics.items() if v is not None})

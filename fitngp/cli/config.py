@@ -10,7 +10,7 @@ def cmd_config(args) -> int:
     cfg = load_config(args.config)
     if args.show:
         for name, cls in SECTION_TYPES.items():
-            print(f"{name}:  # {cls.__doc__.strip().splitlines()[0]}")
+            print(f"{name}:  # {(cls.__doc__ or cls.__name__).strip().splitlines()[0]}")
             print(describe(cls, 2))
     else:
         print(f"{cfg.source}: ok")

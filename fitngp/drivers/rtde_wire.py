@@ -175,7 +175,7 @@ def probe_rtde(host: str, port: int = 30004, timeout: float = 2.0,
             values = unpack_values(types, payload[1:])
             step = "pause"
             send_package(sock, CONTROL_PACKAGE_PAUSE)
-            return ProbeResult(tuple(version), dict(zip(variables, values)))  # type: ignore[arg-type]
+            return ProbeResult(tuple(version), dict(zip(variables, values)))
     except TimeoutError as e:
         raise RtdeProtocolError(f"RTDE at {host}:{port}: no answer within {timeout:g} s at step '{step}'") from e
     except RtdeProtocolError as e:

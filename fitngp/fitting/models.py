@@ -20,6 +20,7 @@ the axis.)
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -213,7 +214,7 @@ def _dihedral_x(mesh: trimesh.Trimesh, T: np.ndarray, symmetry: Symmetry, seed: 
 
 def model_from_mesh(mesh: trimesh.Trimesh, name: str, symmetry: Symmetry | str = "none", *,
                     units_to_m: float = 1.0, n_points: int = 1280, seed: int = 0, source: str = "",
-                    check_symmetry: bool = True, axis: np.ndarray | None = None) -> ObjectModel:
+                    check_symmetry: bool = True, axis: np.ndarray | Sequence[float] | None = None) -> ObjectModel:
     """An :class:`ObjectModel` from a mesh in any units (``units_to_m`` converts to metres).
 
     The mesh may be in any frame (``axis``: the symmetry axis in it, default its z): the model is
@@ -277,7 +278,7 @@ def model_from_mesh(mesh: trimesh.Trimesh, name: str, symmetry: Symmetry | str =
 
 
 def load_model(path: str | Path, name: str | None = None, symmetry: Symmetry | str = "none", units: str = "mm",
-               n_points: int = 1280, seed: int = 0, axis: np.ndarray | None = None) -> ObjectModel:
+               n_points: int = 1280, seed: int = 0, axis: np.ndarray | Sequence[float] | None = None) -> ObjectModel:
     """Read a mesh file (any format trimesh reads) in ``units`` as an :class:`ObjectModel`."""
     path = Path(path)
     if units not in UNITS_TO_M:

@@ -97,7 +97,8 @@ def propose_from_density(field_: DensityField, box_min: np.ndarray, box_max: np.
     counts = ndimage.sum_labels(np.ones_like(labels), labels, idx)
     slices = ndimage.find_objects(labels)
     vox_mm3 = (voxel * 1000.0) ** 3
-    good, small = [], []
+    good: list[Proposal] = []
+    small: list[Proposal] = []
     for lab, cnt, sl in zip(idx, counts, slices):
         if sl is None or cnt == 0:
             continue

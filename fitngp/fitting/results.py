@@ -189,7 +189,7 @@ def write_poses_json(path: str | Path, results: list[FitResult], models: dict | 
         d = r.to_json()
         m = (models or {}).get(r.model)
         F = getattr(m, "file_T_model", None)
-        if F is not None and not np.array_equal(F, np.eye(4)):
+        if m is not None and F is not None and not np.array_equal(F, np.eye(4)):
             d["base_T_file"] = m.to_file_frame(np.asarray(d["base_T_obj"], float)).tolist()
         objs.append(d)
     atomic_write_json(path, {"frame": "base", "units": "m", "objects": objs})

@@ -37,6 +37,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import cast
 
 import numpy as np
 import trimesh
@@ -132,8 +133,11 @@ class _Scorer:
         self.pad = int(np.ceil(cfg.spin_views_shift_px))
         self.labels = _face_labels(model)
         self.n_labels = int(self.labels.max()) + 3           # facets, other object, background
+        self.views: list[_View]
         if same_views_as is not None:
             self.views = same_views_as.views
+        elif views is None:
+            raise ValueError("a _Scorer needs the posed views or another scorer's (same_views_as)")
         else:
             P, N = spin_points(model, cfg) if points is None else points
             self.views = self._select(views, P, N, others, crop_world)
@@ -145,7 +149,9 @@ class _Scorer:
         mesh = self.model.mesh
         Pw = P @ T[:3, :3].T + T[:3, 3]
         Nw = N @ T[:3, :3].T
-        other_mesh = trimesh.util.concatenate([m.copy().apply_transform(To) for m, To in others]) if others else None
+        # concatenating meshes gives a mesh (trimesh types it as the Geometry base)
+        moved = [m.copy().apply_transform(To) for m, To in others]
+        other_mesh = cast(trimesh.Trimesh, trimesh.util.concatenate(moved)) if others else None
         cands = []
         for i in range(len(views)):
             cam = views.poses[i][:3, 3]
@@ -273,16 +279,16 @@ def refine_spin_views(views: PosedViews, model: ObjectModel, base_T_obj: np.ndar
     grid = np.arange(-half, half + 1e-9, step)
     scores = {0.0: sc.score(0.0)}   # first at the fitted spin: it fixes each view's shift
     scores.update({float(a): sc.score(np.radians(a)) for a in grid if float(a) not in scores})
-    best = min(scores, key=scores.get)
+    best = min(scores, key=lambda a: scores[a])
     coarse = dict(scores)
     # each view's shift again, at the coarse optimum (a start 15° off biases the first one)
     sc.shift.clear()
     scores = {best: sc.score(np.radians(best))}
-    for a in np.arange(best - step + 1.0, best + step - 0.5, 1.0):
-        a = float(round(a, 6))
+    for a_grid in np.arange(best - step + 1.0, best + step - 0.5, 1.0):
+        a = float(round(a_grid, 6))
         if a not in scores:
             scores[a] = sc.score(np.radians(a))
-    best = min(scores, key=scores.get)
+    best = min(scores, key=lambda a: scores[a])
     lo_s, hi_s = scores.get(round(best - 1.0, 6)), scores.get(round(best + 1.0, 6))
     turn = best
     if lo_s is not None and hi_s is not None:

@@ -33,8 +33,8 @@ def table_height(field: Any, cfg: FitConfig, scan_centre: Sequence[float], table
     table_z = float(table_z)
     if cfg.table_from_density:
         c = np.asarray(scan_centre, float)
-        est = estimate_table_z(field, [c[0] - 0.05, c[1] - 0.05, table_z - 0.02],
-                               [c[0] + 0.05, c[1] + 0.05, table_z + 0.02], 0.0005, beta_length(cfg))
+        est = estimate_table_z(field, np.array([c[0] - 0.05, c[1] - 0.05, table_z - 0.02]),
+                               np.array([c[0] + 0.05, c[1] + 0.05, table_z + 0.02]), 0.0005, beta_length(cfg))
         if est is not None:
             return est
     return table_z

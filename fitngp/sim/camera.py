@@ -5,12 +5,16 @@ exactly as a real cell's do. Implements :class:`fitngp.drivers.base.Camera`.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from fitngp.camera import Intrinsics
 from fitngp.drivers.base import CameraDisconnected, CameraTimeout, Frame
+
+if TYPE_CHECKING:  # both import heavy modules (pbr: mitsuba); connect() picks one
+    from fitngp.sim.pbr import PbrRenderer
+    from fitngp.sim.render import Renderer, RenderOutput
 
 
 class SimCamera:
@@ -24,10 +28,10 @@ class SimCamera:
     def __init__(self, world: Any):
         self.world = world
         self._connected = False
-        self._renderer = None
+        self._renderer: Renderer | PbrRenderer | None = None
         self._count = 0
         self._timeout_fired = False
-        self.last_render = None  # the RenderOutput of the last capture (depth, mask: ground truth)
+        self.last_render: RenderOutput | None = None  # the RenderOutput of the last capture (depth, mask: ground truth)
 
     # lifecycle --------------------------------------------------------------------------------
     @property
@@ -94,6 +98,8 @@ class SimCamera:
             t = float(self.world.time)
             # capture noise: seeded by the sim seed and the capture count (reproducible runs)
             rng = np.random.default_rng([self.world.sim.seed, 7919, view])
+        if self._renderer is None:
+            raise CameraDisconnected("the simulated camera is not connected")
         out = self._renderer.render(base_T_cam, self.world.intrinsics, rng)
         self.last_render = out
         return Frame(out.rgb, t, float(self.world.camera.exposure_us),

@@ -133,7 +133,7 @@ def _wood_image(n: int = 512, seed: int = 3) -> np.ndarray:
     noise = rng.normal(0, 1, (n // 8, n // 8))
     import cv2
 
-    noise = cv2.resize(noise, (n, n), interpolation=cv2.INTER_CUBIC)
+    noise = np.asarray(cv2.resize(noise, (n, n), interpolation=cv2.INTER_CUBIC), float)
     v = 0.75 + 0.12 * grain + 0.05 * noise
     base = np.array([0.36, 0.25, 0.15])
     return np.clip(v[..., None] * base, 0, 1).astype(np.float32)
@@ -294,7 +294,8 @@ class PbrRenderer:
         if view.remap is not None:
             import cv2
 
-            img = cv2.remap(img, view.remap[0], view.remap[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            img = np.asarray(cv2.remap(img, view.remap[0], view.remap[1], cv2.INTER_LINEAR,
+                                       borderMode=cv2.BORDER_REPLICATE), np.float32)
         return np.clip(1.0 - img, 0.0, 1.0)
 
     def close(self) -> None:
@@ -322,7 +323,8 @@ class PbrRenderer:
         if view.remap is not None:
             import cv2
 
-            img = cv2.remap(img, view.remap[0], view.remap[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            img = np.asarray(cv2.remap(img, view.remap[0], view.remap[1], cv2.INTER_LINEAR,
+                                       borderMode=cv2.BORDER_REPLICATE), np.float32)
         return img * np.float32(self.cfg.pbr_exposure)
 
     def render(self, base_T_cam: np.ndarray, K: Intrinsics, rng: np.random.Generator | None = None) -> RenderOutput:

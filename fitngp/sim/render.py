@@ -289,6 +289,7 @@ class Renderer:
         albedo = np.zeros((n, 3))
         normal = np.zeros((n, 3))
         table = which == 0
+        sel: slice | np.ndarray
         if table.all():
             sel = slice(None)
             tz, ds, dus, dvs, x, y = t, d, du, dv, px, py

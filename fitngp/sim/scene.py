@@ -285,7 +285,7 @@ class _Request:
 def _place(requests: list[_Request], centre: tuple[float, float], radius: float, table_z: float,
            rng: np.random.Generator, clearance: float, where: str) -> list[SceneObject]:
     placed: list[SceneObject] = []
-    shapes = []
+    shapes: list[Any] = []  # the placed footprints (shapely polygons)
     counts: dict[str, int] = {}
     # explicit positions first, then the largest random ones (they are the hardest to fit), the
     # ones that touch another last

@@ -68,7 +68,8 @@ class MipTexture:
         self.texel = texel
         self.levels = [img]
         while min(self.levels[-1].shape[:2]) > 2:
-            self.levels.append(cv2.resize(self.levels[-1], None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA))
+            half = cv2.resize(self.levels[-1], None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA)
+            self.levels.append(np.asarray(half, np.float32))
 
     def sample(self, x: np.ndarray, y: np.ndarray, footprint: np.ndarray, border: float = 0.0) -> np.ndarray:
         """Values at plane points ``x, y`` (N,) filtered over ``footprint`` (N,) m; (N, C)."""
@@ -145,9 +146,9 @@ def print_texture(paper: Paper) -> MipTexture:
             cv2.line(img, (cx - s, cy + s), (cx + s, cy - s), 255, th, cv2.LINE_AA)
         elif kind == 3:
             a = rng.uniform(0, np.pi)
-            s = size * 1.5
-            p0 = (int(cx - s * np.cos(a)), int(cy - s * np.sin(a)))
-            p1 = (int(cx + s * np.cos(a)), int(cy + s * np.sin(a)))
+            r = size * 1.5
+            p0 = (int(cx - r * np.cos(a)), int(cy - r * np.sin(a)))
+            p1 = (int(cx + r * np.cos(a)), int(cy + r * np.sin(a)))
             cv2.line(img, p0, p1, 255, th, cv2.LINE_AA)
         else:
             cv2.putText(img, chr(int(rng.integers(65, 91))), (cx, cy), cv2.FONT_HERSHEY_SIMPLEX,

@@ -94,12 +94,15 @@ def read_truth_view(root: str | Path, view_index: int) -> tuple[np.ndarray, np.n
 
     root = Path(root)
     depth = np.load(root / "truth" / f"depth_{view_index:04d}.npy")
-    mask = cv2.imread(str(root / "truth" / f"mask_{view_index:04d}.png"), cv2.IMREAD_UNCHANGED)
+    mask_path = root / "truth" / f"mask_{view_index:04d}.png"
+    mask = cv2.imread(str(mask_path), cv2.IMREAD_UNCHANGED)
+    if mask is None:
+        raise FileNotFoundError(f"no readable mask at {mask_path}")
     return depth, mask
 
 
-def hemisphere_look_at_poses(centre: Sequence[float], radius: float, n: int, min_elevation_deg: float = 35.0,
-                             max_elevation_deg: float = 85.0, seed: int | None = None,
+def hemisphere_look_at_poses(centre: Sequence[float] | np.ndarray, radius: float, n: int,
+                             min_elevation_deg: float = 35.0, max_elevation_deg: float = 85.0, seed: int | None = None,
                              jitter_m: float = 0.0) -> list[np.ndarray]:
     """``n`` camera poses (``base_T_cam``, OpenCV axes) on a hemisphere of ``radius`` (m) around
     ``centre`` (3,), all looking at it: rings from ``max`` down to ``min`` elevation, evenly spread in

@@ -114,7 +114,7 @@ def draw_truth(sim: SimConfig, camera: CameraConfig) -> SimTruth:
     offsets = rng.normal(0.0, sim.errors.joint_offset_std_rad, 6)
     nominal = from_xyz_quat(camera.tcp_T_cam)
     d = rng.normal(size=3)
-    d *= (sim.errors.hand_eye_translation_mm / 1000.0) / max(np.linalg.norm(d), 1e-12)
+    d *= (sim.errors.hand_eye_translation_mm / 1000.0) / max(float(np.linalg.norm(d)), 1e-12)
     axis = rng.normal(size=3)
     axis /= np.linalg.norm(axis)
     dR = Rotation.from_rotvec(axis * np.radians(sim.errors.hand_eye_rotation_deg)).as_matrix()

@@ -25,6 +25,7 @@ from fitngp.tui.commands import CellCommands
 from fitngp.tui.messages import CellUpdate, JobEnded
 from fitngp.tui.operator import OperatorScreen
 from fitngp.tui.results import ResultsScreen
+from fitngp.tui.widgets import CellLog
 
 log = logging.getLogger(__name__)
 
@@ -110,7 +111,7 @@ class FitngpApp(App):
         except Exception as e:  # noqa: BLE001
             log.exception("showing %r failed", message.item)
             try:
-                self.operator.query_one("CellLog").add(LogLine(f"display error: {type(e).__name__}: {e}", "error"))
+                self.operator.query_one(CellLog).add(LogLine(f"display error: {type(e).__name__}: {e}", "error"))
             except Exception:  # noqa: BLE001
                 pass
 
@@ -202,7 +203,7 @@ class FitngpApp(App):
         if isinstance(self.screen, StoppingSafely):  # ctrl+q again while waiting: close now
             self.exit()
             return
-        if isinstance(self.screen, Confirm) and getattr(self.screen, "quitting", False):
+        if isinstance(self.screen, Confirm) and self.screen.quitting:
             self.screen.dismiss(True)
             return
         if not self.job_holds_the_cell():

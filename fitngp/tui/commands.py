@@ -4,8 +4,12 @@
 from __future__ import annotations
 
 from functools import partial
+from typing import TYPE_CHECKING
 
 from textual.command import DiscoveryHit, Hit, Hits, Provider
+
+if TYPE_CHECKING:
+    from fitngp.tui.app import FitngpApp
 
 COMMANDS: tuple[tuple[str, str, str], ...] = (
     # (name in the palette, operator action, help)
@@ -23,6 +27,10 @@ COMMANDS: tuple[tuple[str, str, str], ...] = (
 
 class CellCommands(Provider):
     """The cell's commands; a command the cell refuses now says why instead of acting."""
+
+    if TYPE_CHECKING:  # the palette's app is always the FitngpApp (its cell, note, ...)
+        @property
+        def app(self) -> FitngpApp: ...
 
     def _run(self, action: str) -> None:
         app = self.app

@@ -29,6 +29,7 @@ class Confirm(ModalScreen[bool]):
         super().__init__()
         self.title_text = title
         self.question = question
+        self.quitting = False  # the quit dialog: ctrl+q again answers yes
 
     def compose(self) -> ComposeResult:
         with Vertical():

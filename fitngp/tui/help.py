@@ -3,6 +3,8 @@ for the operator screen's keys also whether each acts now, and if not, why (``Ce
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 from rich.table import Table
 from rich.text import Text
 from textual.app import ComposeResult
@@ -12,6 +14,11 @@ from textual.screen import ModalScreen
 from textual.widgets import Static
 
 from fitngp.tui.widgets import STOP_BINDING
+
+if TYPE_CHECKING:
+    from textual import getters
+
+    from fitngp.tui.app import FitngpApp
 
 KEY_HELP: tuple[tuple[str, str, str, str], ...] = (
     # (screen, key, what it does, when it acts)
@@ -43,6 +50,9 @@ OPERATOR_ACTIONS = {"c": "connect", "s": "start", "p": "pause", "r": "resume", "
 
 class HelpScreen(ModalScreen[None]):
     """The keys, what they do, in which states; ``?``, ``q``, ``b`` or enter closes it."""
+
+    if TYPE_CHECKING:  # the screen's app is always the FitngpApp (its cell, note, ...)
+        app = getters.app(FitngpApp)
 
     DEFAULT_CSS = """
     HelpScreen { align: center middle; }

@@ -8,6 +8,7 @@ this module first. Tests force ``"halfcell"`` so snapshots do not depend on the 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 from textual.app import ComposeResult
 from textual.containers import Vertical
@@ -67,7 +68,7 @@ class ImagePane(Vertical):
         from textual.css.query import NoMatches
 
         try:
-            image = self.query_one(".image")
+            image: Any = self.query_one(".image")  # textual-image's widget; its class depends on the renderer
         except NoMatches:
             self._pending = (path,)
             return

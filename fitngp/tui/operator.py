@@ -11,6 +11,7 @@ from textual.widgets import Footer, Static
 
 from fitngp.cell.machine import State, Transition
 from fitngp.cell.progress import LogLine, Progress
+from fitngp.drivers.base import Arm
 from fitngp.tui.images import ImagePane
 from fitngp.tui.widgets import (
     HELP_BINDING,
@@ -233,7 +234,9 @@ class OperatorScreen(ExplainsDisabledKeys, Screen):
             self.refresh_bindings()
 
 
-def _status(arm: object) -> str:
+def _status(arm: Arm | None) -> str:
+    if arm is None:
+        return ""
     try:
         return getattr(arm.status(), "value", "")
     except Exception:  # noqa: BLE001 - status() never raises by contract

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import math
+import tempfile
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from rich.text import Text
@@ -15,6 +17,11 @@ from textual.widgets import DataTable, Footer, Static
 
 from fitngp.tui.images import ImagePane
 from fitngp.tui.widgets import HELP_BINDING, QUIT_BINDING, STOP_BINDING
+
+if TYPE_CHECKING:
+    from textual import getters
+
+    from fitngp.tui.app import FitngpApp
 
 MARGIN_LOW = 0.02
 """Below this confidence margin the best pose barely beats the runner-up: the table says "check"."""
@@ -74,7 +81,7 @@ def status_text(obj: dict) -> Text:
     return Text("ok", style="green")
 
 
-def _float(v: object) -> float | None:
+def _float(v: Any) -> float | None:
     try:
         f = float(v)
     except (TypeError, ValueError):
@@ -119,7 +126,7 @@ def position_text(obj: dict) -> str:
     return " ".join(f"{float(v) * 1000.0 + 0.0:.1f}" for v in pos)
 
 
-def _num(v: object, fmt: str) -> str:
+def _num(v: Any, fmt: str) -> str:
     try:
         return format(float(v), fmt)
     except (TypeError, ValueError):
@@ -216,6 +223,11 @@ def run_files(run_dir: Path | None) -> Text:
 class ResultsScreen(Screen):
     """The objects of the last run, their poses (mm, degrees) and the selected one's overlay."""
 
+    if TYPE_CHECKING:  # the screen's app is always the FitngpApp (its cell, note, ...)
+        app = getters.app(FitngpApp)
+
+    _crops: tempfile.TemporaryDirectory[str] | None = None  # the selected object's overlay crops
+
     BINDINGS = [STOP_BINDING, QUIT_BINDING, HELP_BINDING, Binding("b", "back", "Back"),
                 Binding("o", "back", "Operator", show=False)]
 
@@ -289,14 +301,12 @@ class ResultsScreen(Screen):
         pane.show(crop or named)
 
     def _crop_dir(self) -> Path:
-        import tempfile
-
-        if getattr(self, "_crops", None) is None:
+        if self._crops is None:
             self._crops = tempfile.TemporaryDirectory(prefix="fitngp-overlay-")
         return Path(self._crops.name)
 
     def on_unmount(self) -> None:
-        if getattr(self, "_crops", None) is not None:
+        if self._crops is not None:
             self._crops.cleanup()
             self._crops = None
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from typing import TYPE_CHECKING
 
 from rich.text import Text
 from textual.app import ComposeResult
@@ -12,6 +13,15 @@ from textual.widgets import Label, ProgressBar, RichLog, Static
 
 from fitngp.cell.machine import Fault, State
 from fitngp.cell.progress import LogLine, Progress
+from fitngp.drivers.base import Arm, Camera, Gripper
+
+if TYPE_CHECKING:
+    from textual import getters
+    from textual.screen import Screen as _MixedInto
+
+    from fitngp.tui.app import FitngpApp
+else:
+    _MixedInto = object
 
 STOP_BINDING = Binding("space", "app.stop", "STOP", key_display="space/esc")
 """First in every screen's BINDINGS so that STOP comes first in the footer: the App's priority
@@ -22,10 +32,13 @@ HELP_BINDING = Binding("question_mark", "app.help", "Help", key_display="?")
 """Second and third on every screen, so that at 80 columns the footer keeps them (the screen's
 own keys follow; the last ones are cut first)."""
 
-class ExplainsDisabledKeys:
+class ExplainsDisabledKeys(_MixedInto):
     """Mixin for a screen: a key whose action is disabled now (``check_action`` returned None, so
     the footer shows it dimmed) says why when pressed, in a notification and in the log, instead
     of doing nothing. The screen answers :meth:`why_disabled` for its actions."""
+
+    if TYPE_CHECKING:  # a screen of the FitngpApp (its cell, note, ...)
+        app = getters.app(FitngpApp)
 
     def why_disabled(self, action: str) -> str | None:
         return None
@@ -59,7 +72,7 @@ STATE_STYLE = {
 }
 
 
-def _connected(device: object | None) -> bool | None:
+def _connected(device: Arm | Camera | Gripper | None) -> bool | None:
     if device is None:
         return None
     try:
@@ -68,7 +81,7 @@ def _connected(device: object | None) -> bool | None:
         return False
 
 
-def device_lines(arm: object | None, camera: object | None, gripper: object | None) -> Text:
+def device_lines(arm: Arm | None, camera: Camera | None, gripper: Gripper | None) -> Text:
     """One line per device: a coloured dot, its name and what it is doing."""
     out = Text()
     for name, dev in (("arm", arm), ("camera", camera), ("gripper", gripper)):
@@ -79,9 +92,9 @@ def device_lines(arm: object | None, camera: object | None, gripper: object | No
             dot, style, what = "●", "red", "disconnected"
         else:
             dot, style, what = "●", "green", "connected"
-        if name == "arm" and conn:
+        if name == "arm" and conn and arm is not None:
             try:
-                status = dev.status()
+                status = arm.status()
                 what = getattr(status, "value", str(status)).replace("_", " ")
                 if what not in ("ok", "moving"):
                     style = "red"

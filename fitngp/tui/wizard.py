@@ -113,7 +113,7 @@ class CalibrationWizard(ExplainsDisabledKeys, Screen):
             with VerticalScroll(id="wizard-body"):  # a long report scrolls (up/down, pgup/pgdn)
                 yield Static(id="wizard-help")
                 yield Static(id="wizard-summary")
-                table = DataTable(id="wizard-table", cursor_type="row", zebra_stripes=True)
+                table: DataTable[Any] = DataTable(id="wizard-table", cursor_type="row", zebra_stripes=True)
                 table.can_focus = False  # enter runs the step; the table only shows
                 yield table
             yield ImagePane("camera", renderer=self.app.image_renderer, empty="no image", id="wizard-image")

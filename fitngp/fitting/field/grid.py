@@ -33,6 +33,9 @@ class DenseGrid(nn.Module):
     Points outside the box are clamped to its faces (callers only query inside).
     """
 
+    box_min: torch.Tensor  # buffers, registered in __init__
+    box_max: torch.Tensor
+
     def __init__(self, box_min: torch.Tensor, box_max: torch.Tensor, voxel: float, channels: int,
                  init: float = 0.0, init_std: float = 0.0, device: torch.device | str = "cpu"):
         super().__init__()
@@ -105,6 +108,9 @@ class DenseGrid(nn.Module):
 
 class Texture2D(nn.Module):
     """A C-channel bilinear texture over the rectangle [x0, x1] × [y0, y1] (the table plane)."""
+
+    xy_min: torch.Tensor  # buffers, registered in __init__
+    xy_max: torch.Tensor
 
     def __init__(self, xy_min: torch.Tensor, xy_max: torch.Tensor, texel: float, channels: int = 3,
                  init: float = 0.0, device: torch.device | str = "cpu"):

@@ -61,6 +61,10 @@ class TablePyramid(nn.Module):
 class FieldModel(nn.Module):
     """Density + colour over ``[box_min, box_max]``; ``box_min[2]`` is the table plane."""
 
+    box_min: torch.Tensor  # buffers, registered in __init__
+    box_max: torch.Tensor
+    occupancy: torch.Tensor
+
     def __init__(self, box_min, box_max, voxel: float, colour_voxel_ratio: float = 2.0,
                  colour_features: int = 12, table_texel: float = 0.0005, density_scale: float = 2000.0,
                  step_ratio: float = 0.5, device: torch.device | str = "cpu", density_init: float = -4.0):

@@ -37,6 +37,9 @@ def rotvec_to_matrix(phi: torch.Tensor) -> torch.Tensor:
 class PoseCorrections(nn.Module):
     """Learnable corrections for ``n`` frames around nominal ``base_T_cam`` (N, 4, 4)."""
 
+    nominal: torch.Tensor  # buffers, registered in __init__
+    pivot: torch.Tensor
+
     def __init__(self, base_T_cam: np.ndarray, device: torch.device | str = "cpu", pivot: np.ndarray | None = None):
         super().__init__()
         T = torch.as_tensor(np.asarray(base_T_cam), dtype=torch.float32, device=device)

@@ -99,7 +99,7 @@ def perturb(poses: np.ndarray, translation_mm: float, rotation_deg: float, seed:
     out = []
     for T in poses:
         dt = rng.normal(size=3)
-        dt *= translation_mm * 1e-3 / max(np.linalg.norm(dt), 1e-9)
+        dt *= translation_mm * 1e-3 / max(float(np.linalg.norm(dt)), 1e-9)
         dr = rng.normal(size=3)
         dr *= np.radians(rotation_deg) / max(np.linalg.norm(dr), 1e-9)
         out.append(T @ make_T(Rotation.from_rotvec(dr).as_matrix(), dt))

@@ -11,7 +11,7 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -29,6 +29,7 @@ from fitngp.fitting.field.data import (
     texture_magnitude,
 )
 from fitngp.fitting.field.field import Field, read_checkpoint, resolve_device
+from fitngp.fitting.field.grid import Texture2D
 from fitngp.fitting.field.model import FieldModel, RayBundle
 from fitngp.fitting.field.poses import DEG, PoseCorrections, predict_corrections
 from fitngp.geometry import pose_error
@@ -283,7 +284,7 @@ def frame_weights(frame: torch.Tensor, texture: torch.Tensor | None, n_frames: i
 
 
 def align_poses(tr: _Trainer, iterations: int, rays_per_frame: int, lr_translation: float,
-                lr_rotation: float) -> dict[str, float]:
+                lr_rotation: float) -> dict[str, Any]:
     """One pose alignment round: the field held still, every frame's correction (and the shared
     one) is fitted to ``rays_per_frame`` of its own rays per iteration (:func:`fit_frame_poses`).
     In joint training a frame owns ~batch / frames rays of a step, too few for a clean gradient
@@ -544,7 +545,7 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
                                         "psnr_history")}, "elapsed": elapsed()}
         f.save(out_dir, {"train_state": ts})
 
-    snapshot = None
+    snapshot: dict[str, Any] | None = None
     snapshot_has_pose_steps = False
     last_eval = time.perf_counter()
     last_eval_step = tr.step
@@ -911,13 +912,13 @@ def _init_from(model: FieldModel, src: FieldModel) -> None:
         for s in range(0, pts.shape[0], 1 << 18):
             dst_grid.data.data[s:s + (1 << 18)] = src_grid(pts[s:s + (1 << 18)])
     # the local table: the global table's logits in the finest level, the coarse levels zero
-    fine = model.table.levels[-1]
+    fine = cast(Texture2D, model.table.levels[-1])  # a ModuleList of Texture2D
     X, Y = fine.shape
     step = (fine.xy_max - fine.xy_min) / (torch.tensor(fine.shape, device=model.device) - 1)
     gx = torch.arange(X, device=model.device) * step[0] + fine.xy_min[0]
     gy = torch.arange(Y, device=model.device) * step[1] + fine.xy_min[1]
     xy = torch.stack(torch.meshgrid(gx, gy, indexing="ij"), -1).reshape(-1, 2)
-    for lv in model.table.levels:
+    for lv in cast("list[Texture2D]", model.table.levels):
         lv.data.data.zero_()
     fine.data.data.copy_(src.table(xy))
     model.mlp.load_state_dict(src.mlp.state_dict())
