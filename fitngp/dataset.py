@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from fitngp.camera import Intrinsics, cam_to_gl, gl_to_cam
-from fitngp.io import atomic_write_json, read_image, write_image
+from fitngp.io import atomic_write_json, read_image, read_json, write_image
 
 
 class DatasetError(ValueError):
@@ -104,12 +104,7 @@ def load_dataset(root: str | Path) -> Dataset:
     tf = root / "transforms.json" if root.is_dir() or not root.suffix else root
     if tf.suffix == ".json":
         root = tf.parent
-    if not tf.is_file():
-        raise DatasetError(f"{tf}: not found; a dataset is a folder with transforms.json and its images")
-    try:
-        data = json.loads(tf.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as e:
-        raise DatasetError(f"{tf}:{e.lineno}: not valid JSON ({e.msg})") from None
+    data = read_json(tf, DatasetError, "not found; a dataset is a folder with transforms.json and its images")
     if not isinstance(data, dict):
         raise DatasetError(f"{tf}: the top level must be an object with 'frames'")
     frames_raw = data.get("frames")

@@ -61,6 +61,18 @@ def write_image(path: str | Path, rgb: np.ndarray) -> None:
     atomic_write_bytes(path, buf.tobytes())
 
 
+def read_json(path: str | Path, error: type[Exception], missing: str) -> Any:
+    """The JSON document at ``path``. Raises ``error`` with the path: ``missing`` when there is no
+    such file, the line and the parser's reason when it is not valid JSON."""
+    path = Path(path)
+    if not path.is_file():
+        raise error(f"{path}: {missing}")
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as e:
+        raise error(f"{path}:{e.lineno}: not valid JSON ({e.msg})") from None
+
+
 def read_image(path: str | Path) -> np.ndarray:
     """Read an image file as (H, W, 3) uint8 RGB; raise FileNotFoundError/ValueError with the path."""
     import cv2

@@ -77,27 +77,35 @@ def _base_config(config: Any, proto: Protocol) -> Any:
 def scan_scene(config: Any, proto: Protocol, scene: str, work: Path, log=print) -> Path:
     """Scan ``scene`` once on the simulated cell (78 views); returns the scan run folder."""
     from fitngp.cell.cell import Cell
-    from fitngp.cell.machine import Stage, State
+    from fitngp.cell.machine import Stage
     from fitngp.cell.runs import RunFolder
 
     root = work / f"scan_{Path(scene).stem}"   # a built-in scene's name, or a scene YAML's file name
     if root.is_dir() and RunFolder.open(root).is_done(Stage.SCAN):
         return root
     cfg = _base_config(config, proto)
-    cell = Cell.from_config(cfg, sim=True, scene=scene, runs_dir=work)
+    scan_with(Cell.from_config(cfg, sim=True, scene=scene, runs_dir=work), scene, root)
+    log(f"  scanned {scene}")
+    return root
+
+
+def scan_with(cell: Any, scene: str, root: Path) -> None:
+    """Connect ``cell`` (a simulated one), run its scan stage into a new run folder ``root``
+    (replacing one there) and close it."""
+    from fitngp.cell.machine import Stage, State
+    from fitngp.cell.runs import RunFolder
+
     try:
         cell.connect()
         if root.is_dir():
             shutil.rmtree(root)
-        run = RunFolder.create(work, cell.config, name=root.name)
+        run = RunFolder.create(root.parent, cell.config, name=root.name)
         run.mark(Stage.SCAN, "pending")
         state = _run_stages(cell, run, (Stage.SCAN,))
         if state is not State.DONE and not run.is_done(Stage.SCAN):
             raise RuntimeError(f"scan of {scene} ended in {state}")
     finally:
         cell.close()
-    log(f"  scanned {scene}")
-    return root
 
 
 def _run_stages(cell: Any, run: Any, stages: tuple) -> Any:

@@ -102,9 +102,9 @@ def render_key(config: Any, scene: str) -> str:
 
 def scan_scene(config: Any, scene: str, work: Path, log=print) -> tuple[Path, float]:
     """The scene scanned by the simulated cell (the cell's scan stage); cached: (scan run, seconds)."""
-    from fitngp.bench.paper import _run_stages
+    from fitngp.bench.paper import scan_with
     from fitngp.cell.cell import Cell
-    from fitngp.cell.machine import Stage, State
+    from fitngp.cell.machine import Stage
     from fitngp.cell.runs import RunFolder
 
     root = work / "scans" / f"{scene}-{render_key(config, scene)}"
@@ -113,17 +113,7 @@ def scan_scene(config: Any, scene: str, work: Path, log=print) -> tuple[Path, fl
         return root, float(json.loads(stamp.read_text())["seconds"])
     cell = Cell.from_config(config, sim=True, scene=str(scene_path(scene)), runs_dir=root.parent)
     t0 = time.time()
-    try:
-        cell.connect()
-        if root.is_dir():
-            shutil.rmtree(root)
-        run = RunFolder.create(root.parent, cell.config, name=root.name)
-        run.mark(Stage.SCAN, "pending")
-        state = _run_stages(cell, run, (Stage.SCAN,))
-        if state is not State.DONE and not run.is_done(Stage.SCAN):
-            raise RuntimeError(f"scan of {scene} ended in {state}")
-    finally:
-        cell.close()
+    scan_with(cell, scene, root)
     secs = time.time() - t0
     stamp.write_text(json.dumps({"seconds": round(secs, 1)}))
     log(f"  scanned {scene} in {secs:.0f} s")

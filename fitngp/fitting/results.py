@@ -17,7 +17,6 @@ camera frame, t in mm, R row-major, obj_id = catalogue index + 1.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -27,7 +26,7 @@ from fitngp.errors import InputError
 from fitngp.fitting.models import ObjectModel
 from fitngp.fitting.symmetry import Symmetry, parse_symmetry
 from fitngp.geometry import invert, make_T, to_xyz_quat
-from fitngp.io import atomic_write_json, atomic_write_text
+from fitngp.io import atomic_write_json, atomic_write_text, read_json
 
 
 @dataclass
@@ -218,13 +217,7 @@ class TruthObject:
 
 def load_truth(path: str | Path) -> tuple[list[TruthObject], dict]:
     """The objects of a truth.json (docs/dev/CONTRACTS.md) and the whole document."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{path}: truth file not found")
-    try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as e:
-        raise InputError(f"{path}:{e.lineno}: not valid JSON ({e.msg})") from None
+    doc = read_json(path, InputError, "truth file not found")
     objs = []
     for i, o in enumerate(doc.get("objects", [])):
         try:

@@ -188,6 +188,12 @@ def build_model(name: str) -> trimesh.Trimesh:
         m = _difference(m, _cylinder(2.0, -1, 10))
     else:
         raise KeyError(f"unknown suite model {name!r}; the models are {', '.join(MODELS)}")
+    return _centred(m)
+
+
+def _centred(m: trimesh.Trimesh) -> trimesh.Trimesh:
+    """``m`` moved so that its bounding box is centred on the origin, its vertices merged and its
+    normals made consistent (in place; returned)."""
     m.apply_translation(-m.bounds.mean(axis=0))
     m.merge_vertices()
     m.fix_normals()
@@ -216,10 +222,7 @@ def build_distractor(name: str) -> trimesh.Trimesh:
         m = _extrude(line.buffer(2.0), 1.2)
     else:
         raise KeyError(f"unknown distractor {name!r}; the distractors are {', '.join(DISTRACTORS)}")
-    m.apply_translation(-m.bounds.mean(axis=0))
-    m.merge_vertices()
-    m.fix_normals()
-    return m
+    return _centred(m)
 
 
 def cad_frame(name: str) -> np.ndarray:
