@@ -72,3 +72,14 @@ def test_run_help_has_a_description_defaults_and_examples():
     text = sub.format_help()
     assert "scan the table" in text and "exit codes" in text and "examples:" in text
     assert "fitngp run --resume" in text and "default: cell.runs_dir" in text and "default: field.budget_s" in text
+
+
+def test_bench_results_go_under_runs_unless_out_says_otherwise():
+    from pathlib import Path
+
+    from fitngp.cli import build_parser
+    from fitngp.cli.bench import _out
+
+    for suite in ("paper", "field", "fit", "speed", "realistic"):
+        assert _out(build_parser().parse_args(["bench", suite])) == Path("runs/bench") / suite
+    assert _out(build_parser().parse_args(["bench", "paper", "--out", "docs/bench"])) == Path("docs/bench")

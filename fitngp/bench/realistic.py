@@ -18,9 +18,9 @@ symmetric parts are scored about their own axes:
 - within 2 mm / 2° and 5 mm / 5° (absolute, base frame), median absolute and pair errors;
 - the field's steps, held-out PSNR and occupied fraction; seconds per stage.
 
-Summaries go to ``OUT`` (``docs/bench/realistic/``: ``realistic.md``, ``realistic.json``, one
-plot); renders, runs and per-scene cases to the work folder (``runs/bench_realistic/``), which a
-rerun resumes.
+Summaries go to ``OUT`` (``--out``, by default ``runs/bench/realistic/``: ``realistic.md``,
+``realistic.json``, one plot); renders, runs and per-scene cases to the work folder
+(``runs/bench_realistic/``), which a rerun resumes.
 """
 
 from __future__ import annotations

@@ -130,7 +130,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config(p)
     p.add_argument("suite", choices=("paper", "field", "fit", "speed", "realistic"))
     p.add_argument("--quick", action="store_true", help="a CI-sized smoke run")
-    p.add_argument("--out", metavar="DIR", default="docs/bench", help="where results go")
+    p.add_argument("--out", metavar="DIR", help="where results go (default: runs/bench/SUITE)")
     p.add_argument("--scenes", metavar="A,B", help="paper: scenes to run (default m8_1..m8_4)")
     p.add_argument("--seeds", metavar="N", type=int, help="paper: seeds per curve point")
     p.add_argument("--budget", metavar="SECONDS", type=float, help="paper: field budget per case")

@@ -17,7 +17,7 @@ def cmd_bench(args) -> int:
     if args.suite == "realistic":
         return _realistic(args)
     config = load_config(args.config)
-    out = Path(args.out)
+    out = _out(args)
     if args.suite == "paper":
         from fitngp.bench.paper import FULL, QUICK, SMOKE, run_paper
 
@@ -47,7 +47,8 @@ def cmd_bench(args) -> int:
     script = SCRIPTS / f"{args.suite}_bench.py"
     if not script.is_file():
         raise InputError(f"{script}: the {args.suite} benchmark script is missing from this checkout")
-    argv = [str(script)] + (["--quick"] if args.quick else []) + ["--out", str(out)]
+    target = out / "fit.json" if args.suite == "fit" else out  # fit_bench.py writes one JSON file
+    argv = [str(script)] + (["--quick"] if args.quick else []) + ["--out", str(target)]
     old = sys.argv
     try:
         sys.argv = argv
@@ -61,7 +62,7 @@ def cmd_bench(args) -> int:
 
 def _realistic(args) -> int:
     """The realistic suite: ``--config`` defaults to config/realistic/cell.yaml, ``--out`` to
-    docs/bench/realistic (summaries; renders and runs go under ``cell.runs_dir``)."""
+    runs/bench/realistic (summaries; renders and runs go under ``cell.runs_dir``)."""
     from fitngp.bench.realistic import FULL, QUICK, REALISTIC_CONFIG, SMOKE, run_realistic
     from fitngp.config import load_config
     from fitngp.sim.pbr import available
@@ -75,13 +76,17 @@ def _realistic(args) -> int:
     if config.sim.render.engine == "pbr" and not available():
         raise InputError("fitngp bench realistic renders with Mitsuba 3: pip install -e \".[pbr]\" "
                          "(or pass a --config with sim.render.engine: raycast)")
-    out = Path(args.out)
-    if out == Path("docs/bench"):
-        out = out / "realistic"
+    out = _out(args)
     md = run_realistic(config, out, suite)
     print(md.read_text())
     print(f"written: {md} (+ .json, plot)")
     return 0
+
+
+def _out(args) -> Path:
+    """``--out``, else ``runs/bench/<suite>`` (the stored results of docs/bench are written there only
+    when ``--out`` says so)."""
+    return Path(args.out) if args.out else Path("runs") / "bench" / args.suite
 
 
 def _replace(proto, **kw):
