@@ -25,7 +25,7 @@ from fitngp.options import ConfigError, YamlDoc, build, load_yaml, merge, with_o
 from fitngp.resources import config_dir, shipped
 from fitngp.sim.config import SimConfig
 
-__all__ = ["Config", "DEFAULT_CONFIG", "SECTION_TYPES", "load_config", "with_overrides"]
+__all__ = ["Config", "DEFAULT_CONFIG", "SECTION_TYPES", "check_files", "load_config", "with_overrides"]
 
 DEFAULT_CONFIG = config_dir() / "sim.yaml"
 
@@ -83,9 +83,55 @@ def _load_layers(path: Path, seen: tuple[Path, ...] = ()) -> list[YamlDoc]:
     return layers
 
 
-def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> Config:
+def _where(layers: list[YamlDoc], section: str, key: str) -> tuple[str, int | None]:
+    """The file and line that set ``section.key`` last (the top file when none did)."""
+    for doc in reversed(layers):
+        value = doc.data.get(section)
+        if isinstance(value, dict) and key in value:
+            return doc.file, doc.line((section, key))
+    return layers[-1].file, None
+
+
+def check_files(config: Config, layers: list[YamlDoc] | None = None) -> None:
+    """Refuse a config whose referenced files are not there, before any device moves: an explicit
+    ``camera.hand_eye_file``, the ``objects.catalogue`` (and its meshes), and a simulated cell's
+    ``sim.scene``. Raises ONE ConfigError (file:line where the key was set)."""
+    from fitngp.cell.hand_eye import CURRENT
+
+    layers = layers or []
+
+    def fail(section: str, key: str, message: str) -> None:
+        file, line = _where(layers, section, key) if layers else (config.source or None, None)
+        raise ConfigError(file, line, f"{section}.{key}", message)
+
+    name = str(config.camera.hand_eye_file or "").strip()
+    if name and name != CURRENT and not config.resolve(name).is_file():
+        fail("camera", "hand_eye_file", f"{name}: no such file; run fitngp calibrate, or use 'current' "
+             "(the cell's current calibration) or '' (the nominal tcp_T_cam)")
+    catalogue = config.resolve(config.objects.catalogue)
+    if not catalogue.is_file():
+        fail("objects", "catalogue", f"{config.objects.catalogue}: no such file; name an object catalogue YAML "
+             "(config/objects/ has the shipped ones)")
+    from fitngp.errors import InputError
+    from fitngp.fitting.catalogue import load_catalogue
+
+    try:
+        load_catalogue(catalogue, n_points=64)
+    except InputError as e:
+        fail("objects", "catalogue", str(e))
+    from fitngp.sim.scene import scene_names
+
+    scene = config.sim.scene
+    if scene not in scene_names() and not Path(scene).is_file():
+        fail("sim", "scene", f"{scene!r}: unknown scene; built-in scenes: {', '.join(scene_names())}, "
+                 "or a scene YAML file")
+
+
+def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None,
+                files: bool = False) -> Config:
     """Load, validate and compose a config file (default ``config/sim.yaml``). A shipped preset
-    is found by its ``config/...`` name from any folder."""
+    is found by its ``config/...`` name from any folder. ``files``: check the files it names too
+    (:func:`check_files`; ``fitngp config`` and ``fitngp run`` do)."""
     path = Path(path) if path is not None else DEFAULT_CONFIG
     if not path.exists() and path.parts and path.parts[0] == "config":
         path = shipped(path)
@@ -106,4 +152,7 @@ def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None
     for key, value in (overrides or {}).items():
         sections[key] = merge(sections.get(key, {}), value)
     built = {k: build(t, sections.get(k), None, (k,)) for k, t in SECTION_TYPES.items()}
-    return Config(**built, source=str(path))
+    config = Config(**built, source=str(path))
+    if files:
+        check_files(config, layers)
+    return config

@@ -12,6 +12,7 @@ fast.
 from __future__ import annotations
 
 import dataclasses
+import math
 import types
 import typing
 from dataclasses import MISSING, dataclass
@@ -72,17 +73,21 @@ class YamlDoc:
         return None
 
 
-def _node_lines(node: yaml.Node, prefix: tuple[str, ...], out: dict[tuple[str, ...], int]) -> None:
+def _node_lines(node: yaml.Node, prefix: tuple[str, ...], out: dict[tuple[str, ...], int],
+                file: str | Path | None = None) -> None:
     if isinstance(node, yaml.MappingNode):
         for key_node, value_node in node.value:
             key = (*prefix, str(key_node.value))
+            if key in out and str(key_node.value) != "<<":
+                raise ConfigError(file, key_node.start_mark.line + 1, ".".join(key),
+                                  f"duplicate key (first set on line {out[key]}); keep one of them")
             out[key] = key_node.start_mark.line + 1
-            _node_lines(value_node, key, out)
+            _node_lines(value_node, key, out, file)
     elif isinstance(node, yaml.SequenceNode):
         for i, item in enumerate(node.value):
             key = (*prefix, str(i))
             out[key] = item.start_mark.line + 1
-            _node_lines(item, key, out)
+            _node_lines(item, key, out, file)
 
 
 def load_yaml(path: str | Path) -> YamlDoc:
@@ -90,7 +95,14 @@ def load_yaml(path: str | Path) -> YamlDoc:
     path = Path(path)
     if not path.is_file():
         raise ConfigError(path, None, "(file)", "no such file; pass an existing YAML file with --config")
-    text = path.read_text(encoding="utf-8")
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as e:
+        line = path.read_bytes()[:e.start].count(b"\n") + 1
+        raise ConfigError(path, line, "(encoding)", f"not UTF-8 text (byte 0x{e.object[e.start]:02x}); "
+                          "save the file as UTF-8") from None
+    except OSError as e:
+        raise ConfigError(path, None, "(file)", f"cannot read it: {e.strerror}") from None
     try:
         node = yaml.compose(text, Loader=yaml.SafeLoader)
         data = yaml.safe_load(text)
@@ -101,7 +113,7 @@ def load_yaml(path: str | Path) -> YamlDoc:
         raise ConfigError(path, line, "(syntax)", f"not valid YAML: {problem}") from None
     lines: dict[tuple[str, ...], int] = {}
     if node is not None:
-        _node_lines(node, (), lines)
+        _node_lines(node, (), lines, path)
     if data is None:
         data = {}
     if not isinstance(data, dict):
@@ -200,6 +212,8 @@ def _convert(value: Any, tp: Any, path: tuple[str, ...], ctx: _Ctx, meta: dict |
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             ctx.fail(path, f"expected a number, got {value!r}")
         out = float(value)
+        if not math.isfinite(out):
+            ctx.fail(path, f"got {value!r}; a finite number is required (not .nan or .inf)")
     elif tp is str:
         if not isinstance(value, str):
             ctx.fail(path, f"expected a string, got {value!r}")

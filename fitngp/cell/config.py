@@ -7,6 +7,8 @@ from typing import Literal
 
 from fitngp.options import option
 
+STAGE_NAMES = ("calibrate", "scan", "field", "propose", "fit", "report")
+
 
 @dataclass(frozen=True)
 class CellConfig:
@@ -22,6 +24,9 @@ class CellConfig:
                                      "stages to run, in order (calibrate may be added first)")
 
     def check(self) -> None:
+        for s in self.stages:
+            if s not in STAGE_NAMES:
+                raise ValueError(f"stages: unknown stage {s!r}; allowed: {', '.join(STAGE_NAMES)}")
         for lo, hi in zip(self.workspace_min, self.workspace_max):
             if lo >= hi:
                 raise ValueError("workspace_min: each lower corner must be below workspace_max")
@@ -63,3 +68,10 @@ class ScanConfig:
         for e in self.elevations_deg:
             if not 0 < e <= 90:
                 raise ValueError("elevations_deg: each elevation must be in (0, 90] degrees")
+        total = sum(self.views_per_ring)
+        if total < self.min_views:
+            raise ValueError(f"views_per_ring: {total} views in all, fewer than min_views = {self.min_views}; "
+                             "add views or lower min_views")
+        if 0 < self.views < self.min_views:
+            raise ValueError(f"views: {self.views} is below min_views = {self.min_views}; use at least "
+                             f"{self.min_views} (0 = all) or lower min_views")

@@ -25,6 +25,20 @@ HANDLERS = {
 }
 
 
+def seconds(text: str) -> float:
+    """An argparse type: a finite number of seconds > 0 (``nan``, ``inf``, 0 and negatives are refused,
+    exit 2, instead of a field that trains 0 steps and reports "done")."""
+    import math
+
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
+    if not math.isfinite(value) or value <= 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: pass a finite number of seconds > 0")
+    return value
+
+
 def _add_config(p: argparse.ArgumentParser, top: bool = False) -> None:
     # a subcommand's --config defaults to SUPPRESS so that `fitngp --config X config` keeps X
     p.add_argument("--config", metavar="FILE", default=None if top else argparse.SUPPRESS,
@@ -71,7 +85,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="continue a run that stopped, in its folder, on its own config (default: a new run)")
     p.add_argument("--out", metavar="RUNS_DIR",
                    help="folder for run folders (default: cell.runs_dir, runs/ under the current folder)")
-    p.add_argument("--budget", metavar="SECONDS", type=float,
+    p.add_argument("--budget", metavar="SECONDS", type=seconds,
                    help="field training wall-clock cap (default: field.budget_s)")
 
     p = sub.add_parser("calibrate", help="camera intrinsics and eye-in-hand calibration (wizard)")
@@ -104,7 +118,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config(r)
     r.add_argument("dataset", metavar="DATASET")
     r.add_argument("--out", metavar="DIR", required=True)
-    r.add_argument("--budget", metavar="SECONDS", type=float, help="wall-clock budget (default: field.budget_s)")
+    r.add_argument("--budget", metavar="SECONDS", type=seconds, help="wall-clock budget (default: field.budget_s)")
     r.add_argument("--resume", action="store_true", help="continue from the checkpoint in --out")
     r = fs.add_parser("render", help="render colour and depth from a trained field")
     _add_config(r)
@@ -124,7 +138,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", metavar="DIR", required=True)
     p.add_argument("--field", metavar="DIR", help="use this trained field instead of training one")
     p.add_argument("--truth", metavar="TRUTH.json", help="ground truth: print the errors")
-    p.add_argument("--budget", metavar="SECONDS", type=float, help="field training budget")
+    p.add_argument("--budget", metavar="SECONDS", type=seconds, help="field training budget")
 
     p = sub.add_parser("bench", help="benchmarks: the paper's tables, speed")
     _add_config(p)
@@ -133,7 +147,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", metavar="DIR", default="docs/bench", help="where results go")
     p.add_argument("--scenes", metavar="A,B", help="paper: scenes to run (default m8_1..m8_4)")
     p.add_argument("--seeds", metavar="N", type=int, help="paper: seeds per curve point")
-    p.add_argument("--budget", metavar="SECONDS", type=float, help="paper: field budget per case")
+    p.add_argument("--budget", metavar="SECONDS", type=seconds, help="paper: field budget per case")
     p.add_argument("--no-curves", action="store_true", help="paper: only the main table and ablations")
     p.add_argument("--refit", action="store_true",
                    help="paper: propose and fit every case again on its stored field (after a change to the fit)")

@@ -7,7 +7,7 @@ from fitngp.options import describe
 
 
 def cmd_config(args) -> int:
-    cfg = load_config(args.config)
+    cfg = load_config(args.config, files=True)
     if args.show:
         for name, cls in SECTION_TYPES.items():
             print(f"{name}:  # {cls.__doc__.strip().splitlines()[0]}")

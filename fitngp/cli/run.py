@@ -18,14 +18,14 @@ def _load(args):
     if resume is not None:
         run = RunFolder.open(resume)
         # the run's own config, unless the user names another one
-        config = load_config(args.config or run.config_path)
+        config = load_config(args.config or run.config_path, files=True)
         if config.arm.driver == "sim" or args.sim:
             # an injected sim fault is the rehearsal the operator just went through: do not replay it
             config = with_overrides(config, sim={"faults": {"protective_stop_at_view": -1, "disconnect_at_view": -1,
                                                             "stall_at_view": -1, "camera_timeout_at_view": -1}})
     else:
-        config = load_config(args.config)
-    if args.budget:
+        config = load_config(args.config, files=True)
+    if args.budget is not None:
         config = with_overrides(config, field={"budget_s": float(args.budget)})
     if args.out:
         config = with_overrides(config, cell={"runs_dir": str(args.out)})

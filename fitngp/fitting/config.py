@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 
 from fitngp.options import option
+
+_DEVICE = re.compile(r"auto|cpu|cuda(:\d+)?")
 
 
 @dataclass(frozen=True)
@@ -107,6 +110,24 @@ class FieldConfig:
     max_local_fields: int = option(12, "at most this many local fields", ge=0)
     max_local_box: float = option(0.09, "clusters whose local box would exceed this side, m, keep the global field",
                                   gt=0)
+
+    def check(self) -> None:
+        if not _DEVICE.fullmatch(self.device):
+            raise ValueError(f"device: got {self.device!r}; allowed: auto, cpu, cuda, cuda:N (N = a GPU index)")
+        if not self.voxel_schedule:
+            raise ValueError("voxel_schedule: needs at least one voxel size, m")
+        for v in self.voxel_schedule:
+            if v <= 0:
+                raise ValueError(f"voxel_schedule: every voxel size must be > 0 m, got {v!r}")
+        if len(self.schedule_at) != len(self.voxel_schedule):
+            raise ValueError(f"schedule_at: needs one fraction per voxel_schedule entry ({len(self.voxel_schedule)}), "
+                             f"got {len(self.schedule_at)}")
+        for a, b in zip(self.schedule_at, self.schedule_at[1:]):
+            if b < a:
+                raise ValueError("schedule_at: the fractions must not decrease")
+        for a in self.schedule_at:
+            if not 0 <= a < 1:
+                raise ValueError(f"schedule_at: each fraction must be in [0, 1), got {a!r}")
 
 
 @dataclass(frozen=True)
@@ -212,6 +233,10 @@ class FitConfig:
     search_height_m: float = option(0.08, "height of the proposal search box above the table, m", gt=0)
     table_from_density: bool = option(True, "estimate the table plane from the density (near cell.table_z)")
     overlay_views: int = option(4, "captured views to draw the fitted silhouettes on (0 = none)", ge=0)
+
+    def check(self) -> None:
+        if not _DEVICE.fullmatch(self.device):
+            raise ValueError(f"device: got {self.device!r}; allowed: auto, cpu, cuda, cuda:N (N = a GPU index)")
 
 
 
