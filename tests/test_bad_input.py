@@ -1,11 +1,18 @@
 """Bad input is refused before anything moves (issue #25): one line naming the file, the line and
 the key where a file is at fault, exit 2, no traceback, no run folder."""
 
+import json
+import os
+import socket
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
 
+from fitngp.cell.runs import LOCK_FILE, RunsLock
 from fitngp.cli import main
+from fitngp.errors import InputError
 
 
 def write(tmp_path: Path, text: str, name: str = "cell.yaml") -> Path:
@@ -113,3 +120,110 @@ def test_a_missing_catalogue_stops_fitngp_run_before_the_scan(tmp_path, capsys):
                   f"{p}:2: objects.catalogue:", "no such file")
     assert not out.exists()
 
+
+# --- tracebacks become one line -------------------------------------------------------------
+
+
+def test_a_corrupt_run_json_with_resume_is_one_line(tmp_path, capsys):
+    run = tmp_path / "runs" / "20261218-100000"
+    run.mkdir(parents=True)
+    (run / "run.json").write_text('{"stages": {"scan": {"status": "do')
+    (run / "config.yaml").write_text("arm:\n  driver: sim\n")
+    before = sorted(p.name for p in run.iterdir())
+    check_refused(capsys, ["run", "--headless", "--sim", "--resume", str(run)], f"{run / 'run.json'}:",
+                  "corrupt run record")
+    assert sorted(p.name for p in run.iterdir()) == before  # nothing written, nothing lost
+    assert (run / "run.json").read_text() == '{"stages": {"scan": {"status": "do'
+
+
+def test_out_naming_a_file_is_one_line(tmp_path, capsys):
+    f = tmp_path / "runs"
+    f.write_text("not a folder")
+    check_refused(capsys, ["run", "--headless", "--sim", "--out", str(f)], f"--out {f}:", "is a file")
+    check_refused(capsys, ["run", "--headless", "--sim", "--out", str(f / "sub")], f"--out {f / 'sub'}:",
+                  "cannot make the folder")
+    assert f.read_text() == "not a folder"
+
+
+@pytest.mark.skipif(os.name != "posix" or os.geteuid() == 0, reason="root writes into read-only folders")
+def test_a_read_only_out_is_one_line(tmp_path, capsys):
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o500)
+    try:
+        check_refused(capsys, ["run", "--headless", "--sim", "--out", str(ro)], f"--out {ro}:", "not writable")
+    finally:
+        ro.chmod(0o700)
+
+
+# --- one job at a time in a runs folder -----------------------------------------------------
+
+
+def _dead_pid() -> int:
+    p = subprocess.Popen([sys.executable, "-c", "pass"])
+    p.wait()
+    return p.pid
+
+
+def test_a_second_job_in_the_same_runs_folder_is_refused(tmp_path, capsys, monkeypatch):
+    import fitngp.cli.run as run_cli
+
+    out = tmp_path / "runs"
+    seen = {}
+
+    def first_job(cell, resume_dir=None):
+        # while the first job runs, a second one (here: the same command again) is refused
+        seen["lock"] = json.loads((out / LOCK_FILE).read_text())
+        seen["second"] = main(["run", "--headless", "--sim", "--out", str(out)])
+        seen["err"] = capsys.readouterr().err
+        return 0
+
+    monkeypatch.setattr(run_cli, "run_headless", first_job)
+    assert main(["run", "--headless", "--sim", "--out", str(out)]) == 0
+    assert seen["lock"]["pid"] == os.getpid() and seen["lock"]["host"] == socket.gethostname()
+    assert seen["second"] == 2
+    assert "another job is running here" in seen["err"] and f"pid {os.getpid()}" in seen["err"]
+    assert len(seen["err"].strip().splitlines()) == 1
+    assert not (out / LOCK_FILE).exists()  # released when the job ends
+
+
+def test_a_job_held_by_another_live_process_is_refused(tmp_path, capsys):
+    out = tmp_path / "runs"
+    out.mkdir()
+    holder = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        (out / LOCK_FILE).write_text(json.dumps({"pid": holder.pid, "host": socket.gethostname()}))
+        check_refused(capsys, ["run", "--headless", "--sim", "--out", str(out)], f"pid {holder.pid}",
+                      "another job is running here")
+        assert [p.name for p in out.iterdir()] == [LOCK_FILE]  # no run folder made
+        assert json.loads((out / LOCK_FILE).read_text())["pid"] == holder.pid  # the holder keeps it
+    finally:
+        holder.kill()
+        holder.wait()
+
+
+def test_a_stale_lock_of_a_dead_process_is_taken_over(tmp_path, capsys, monkeypatch):
+    import fitngp.cli.run as run_cli
+
+    out = tmp_path / "runs"
+    out.mkdir()
+    dead = _dead_pid()
+    (out / LOCK_FILE).write_text(json.dumps({"pid": dead, "host": socket.gethostname()}))
+    monkeypatch.setattr(run_cli, "run_headless", lambda cell, resume_dir=None: 0)
+    assert main(["run", "--headless", "--sim", "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert f"took over {out / LOCK_FILE} left by pid {dead}" in err
+    assert not (out / LOCK_FILE).exists()
+
+
+def test_the_runs_lock_itself(tmp_path):
+    lock = RunsLock(tmp_path).acquire()
+    assert lock.took_over is None
+    with pytest.raises(InputError, match="another job is running here"):
+        RunsLock(tmp_path).acquire()
+    lock.release()
+    again = RunsLock(tmp_path).acquire()  # free again
+    (tmp_path / LOCK_FILE).write_text("{garbage")  # a lock nobody can read is no one's
+    assert RunsLock(tmp_path).acquire().took_over == {}
+    again.release()
+    assert not list(tmp_path.glob("*.tmp"))

@@ -22,6 +22,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import socket
 import threading
 import time
 from pathlib import Path
@@ -55,6 +56,20 @@ def config_to_dict(config: Any) -> dict[str, Any]:
     return d
 
 
+def _read_meta(path: Path) -> dict[str, Any]:
+    """``run.json``; a corrupt one is an InputError (exit 2) that says what to do, not a traceback."""
+    from fitngp.errors import InputError
+
+    try:
+        meta = json.loads(path.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise InputError(f"{path}: corrupt run record ({e}); this run cannot be resumed: start a new run "
+                         "(its scan/ is a dataset: fitngp field train / fitngp fit can still use it)") from None
+    if not isinstance(meta, dict) or not isinstance(meta.get("stages", {}), dict):
+        raise InputError(f"{path}: corrupt run record (not a mapping with 'stages'); start a new run")
+    return meta
+
+
 class RunFolder:
     """One run's folder and its bookkeeping (``run.json``). Thread-safe."""
 
@@ -64,7 +79,7 @@ class RunFolder:
         self._log_lock = threading.Lock()
         self.meta: dict[str, Any] = {}
         if (self.root / RUN_FILE).is_file():
-            self.meta = json.loads((self.root / RUN_FILE).read_text(encoding="utf-8"))
+            self.meta = _read_meta(self.root / RUN_FILE)
         self.meta.setdefault("stages", {})
 
     # --- creating and opening ---------------------------------------------------------------
@@ -236,3 +251,74 @@ def latest_run(runs_dir: str | Path, *, finished: bool) -> RunFolder | None:
         if not finished:
             return None if done or not run.meta.get("stages") else run
     return None
+
+
+LOCK_FILE = ".fitngp.lock"
+"""In a runs folder while a job runs there: the owner's pid and host (JSON)."""
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process
+        return True
+    return True
+
+
+class RunsLock:
+    """One job at a time in a runs folder: ``acquire`` creates ``LOCK_FILE`` (pid, host) atomically
+    or raises InputError naming the job that holds it; a lock left by a process that is gone (on
+    this host) is taken over. ``release`` removes it if it is still ours."""
+
+    def __init__(self, folder: str | Path):
+        self.path = Path(folder) / LOCK_FILE
+        self.owner = {"pid": os.getpid(), "host": socket.gethostname()}
+        self.took_over: dict[str, Any] | None = None
+
+    def _holder(self) -> dict[str, Any] | None:
+        try:
+            data = json.loads(self.path.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            return None
+        except (OSError, ValueError):
+            return {}
+        return data if isinstance(data, dict) else {}
+
+    def acquire(self) -> RunsLock:
+        from fitngp.errors import InputError
+
+        tmp = self.path.with_name(f"{LOCK_FILE}.{os.getpid()}.tmp")
+        tmp.write_text(json.dumps({**self.owner, "since": time.time()}), encoding="utf-8")
+        try:
+            for _ in range(5):
+                try:
+                    os.link(tmp, self.path)  # atomic: fails when the lock exists, never half-written
+                    return self
+                except FileExistsError:
+                    pass
+                holder = self._holder()
+                if holder is None:
+                    continue  # released in between: try again
+                pid, host = holder.get("pid"), holder.get("host")
+                if isinstance(pid, int) and host and (host != self.owner["host"] or _alive(pid)):
+                    where = "" if host == self.owner["host"] else f" on {host}"
+                    raise InputError(f"{self.path.parent}: another job is running here (pid {pid}{where}, "
+                                     f"{self.path}); wait for it to end, or use another --out")
+                # a dead owner on this host (or an unreadable lock): take it over
+                stale = self.path.with_name(f"{LOCK_FILE}.stale.{os.getpid()}")
+                try:
+                    os.replace(self.path, stale)
+                    stale.unlink()
+                except FileNotFoundError:
+                    pass
+                self.took_over = holder
+            raise InputError(f"{self.path}: could not take the runs folder's lock; remove it if no job runs")
+        finally:
+            tmp.unlink(missing_ok=True)
+
+    def release(self) -> None:
+        holder = self._holder() or {}
+        if holder.get("pid") == self.owner["pid"] and holder.get("host") == self.owner["host"]:
+            self.path.unlink(missing_ok=True)
