@@ -92,6 +92,23 @@ def _where(layers: list[YamlDoc], section: str, key: str) -> tuple[str, int | No
     return layers[-1].file, None
 
 
+def _check_across(config: Config, layers: list[YamlDoc]) -> None:
+    """Checks that need two sections: an injected sim fault at a view the scan never reaches."""
+    n_views = config.scan.views or sum(config.scan.views_per_ring)
+    for name in ("protective_stop_at_view", "disconnect_at_view", "stall_at_view", "camera_timeout_at_view"):
+        at = getattr(config.sim.faults, name)
+        if at > n_views:
+            file, line = layers[-1].file, None
+            for doc in reversed(layers):
+                faults = (doc.data.get("sim") or {}).get("faults") if isinstance(doc.data.get("sim"), dict) else None
+                if isinstance(faults, dict) and name in faults:
+                    file, line = doc.file, doc.line(("sim", "faults", name))
+                    break
+            raise ConfigError(file, line, f"sim.faults.{name}",
+                              f"{at} never comes: the scan has {n_views} views (scan.views, scan.views_per_ring); "
+                              f"use 0..{n_views}, or -1 for no fault")
+
+
 def check_files(config: Config, layers: list[YamlDoc] | None = None) -> None:
     """Refuse a config whose referenced files are not there, before any device moves: an explicit
     ``camera.hand_eye_file``, the ``objects.catalogue`` (and its meshes), and a simulated cell's
@@ -153,6 +170,7 @@ def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None
         sections[key] = merge(sections.get(key, {}), value)
     built = {k: build(t, sections.get(k), None, (k,)) for k, t in SECTION_TYPES.items()}
     config = Config(**built, source=str(path))
+    _check_across(config, layers)
     if files:
         check_files(config, layers)
     return config

@@ -126,6 +126,10 @@ def load_dataset(root: str | Path) -> Dataset:
             M = np.vstack([M, [0, 0, 0, 1]])
         if M.shape != (4, 4) or not np.all(np.isfinite(M)):
             raise DatasetError(f"{where}.transform_matrix: expected a finite 4×4 matrix")
+        sv = np.linalg.svd(M[:3, :3], compute_uv=False)
+        if np.abs(sv - 1).max() > 1e-3 or np.linalg.det(M[:3, :3]) < 0:
+            raise DatasetError(f"{where}.transform_matrix: its 3×3 part is not a rotation (singular values "
+                               f"{', '.join(f'{v:.3g}' for v in sv)}); each frame needs a camera-to-world pose")
         fp = str(fr["file_path"])
         img = root / fp
         if not img.is_file():

@@ -227,3 +227,34 @@ def test_the_runs_lock_itself(tmp_path):
     assert RunsLock(tmp_path).acquire().took_over == {}
     again.release()
     assert not list(tmp_path.glob("*.tmp"))
+
+
+@pytest.mark.parametrize("fault", ["protective_stop", "disconnect", "stall", "camera_timeout"])
+def test_a_fault_at_a_view_that_never_comes_is_refused(tmp_path, capsys, fault):
+    p = write(tmp_path, f"scan:\n  views: 30\nsim:\n  faults:\n    {fault}_at_view: 63\n")
+    check_refused(capsys, ["config", "--config", str(p)], f"{p}:5: sim.faults.{fault}_at_view:", "never comes")
+    p = write(tmp_path, f"scan:\n  views: 30\nsim:\n  faults:\n    {fault}_at_view: 15\n")
+    assert main(["config", "--config", str(p)]) == 0
+
+
+def test_a_resume_may_not_change_the_scene(tmp_path, capsys):
+    from fitngp.cell.runs import RunFolder
+    from fitngp.config import load_config
+
+    run = RunFolder.create(tmp_path / "runs", load_config(), name="r1")
+    before = run.config_path.read_text()
+    check_refused(capsys, ["run", "--headless", "--sim", "--resume", str(run.root), "--scene", "m8_2"],
+                  f"--resume {run.root} --scene m8_2:", "keeps its scene")
+    assert run.config_path.read_text() == before and not (run.root / "scan").exists()
+
+
+def test_a_transform_that_is_no_rotation_is_refused_when_the_dataset_loads(tmp_path):
+    from fitngp.dataset import DatasetError, load_dataset
+
+    (tmp_path / "a.png").write_bytes(b"")
+    (tmp_path / "transforms.json").write_text(json.dumps({
+        "fl_x": 100, "fl_y": 100, "cx": 32, "cy": 24, "w": 64, "h": 48,
+        "frames": [{"file_path": "a.png", "transform_matrix": [[0, 0, 0, 0], [0, 0, 0, 0], [0, 0, 0, 0.3],
+                                                              [0, 0, 0, 1]]}]}))
+    with pytest.raises(DatasetError, match=r"frames\[0\].transform_matrix: its 3×3 part is not a rotation"):
+        load_dataset(tmp_path)

@@ -19,6 +19,11 @@ def _load(args):
         run = RunFolder.open(resume)
         # the run's own config, unless the user names another one
         config = load_config(args.config or run.config_path, files=True)
+        if args.scene and args.scene != config.sim.scene:
+            from fitngp.errors import InputError
+
+            raise InputError(f"--resume {resume} --scene {args.scene}: the run scanned scene {config.sim.scene!r}; "
+                             "a resume keeps its scene (leave out --scene, or start a new run)")
         if config.arm.driver == "sim" or args.sim:
             # an injected sim fault is the rehearsal the operator just went through: do not replay it
             config = with_overrides(config, sim={"faults": {"protective_stop_at_view": -1, "disconnect_at_view": -1,
