@@ -258,3 +258,21 @@ def test_a_transform_that_is_no_rotation_is_refused_when_the_dataset_loads(tmp_p
                                                               [0, 0, 0, 1]]}]}))
     with pytest.raises(DatasetError, match=r"frames\[0\].transform_matrix: its 3×3 part is not a rotation"):
         load_dataset(tmp_path)
+
+
+def test_sim_render_out_naming_a_file_is_one_line(tmp_path, capsys):
+    f = tmp_path / "ds"
+    f.write_text("not a folder")
+    check_refused(capsys, ["sim", "render", "--views", "3", "--out", str(f)], f"--out {f}:", "is a file")
+    assert f.read_text() == "not a folder"
+
+
+def test_out_folder_helper(tmp_path):
+    from fitngp.cli import out_folder
+
+    assert out_folder(tmp_path / "a" / "b").is_dir()
+    (tmp_path / "f").write_text("x")
+    with pytest.raises(InputError, match="is a file"):
+        out_folder(tmp_path / "f", "--out")
+    with pytest.raises(InputError, match="cannot make the folder"):
+        out_folder(tmp_path / "f" / "sub", "--out")

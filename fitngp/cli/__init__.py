@@ -39,6 +39,26 @@ def seconds(text: str) -> float:
     return value
 
 
+def out_folder(path, flag: str = "--out"):
+    """``path`` as a folder to write into, made if need be: a file there, a folder that cannot be
+    made or one that is not writable is bad input (InputError, exit 2) before any work starts."""
+    import os
+    from pathlib import Path
+
+    from fitngp.errors import InputError
+
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise InputError(f"{flag} {path}: is a file, not a folder; name a folder")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise InputError(f"{flag} {path}: cannot make the folder ({e.strerror}); name a writable folder") from None
+    if not os.access(path, os.W_OK | os.X_OK):
+        raise InputError(f"{flag} {path}: not writable; name a folder you can write to")
+    return path
+
+
 def _add_config(p: argparse.ArgumentParser, top: bool = False) -> None:
     # a subcommand's --config defaults to SUPPRESS so that `fitngp --config X config` keeps X
     p.add_argument("--config", metavar="FILE", default=None if top else argparse.SUPPRESS,

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fitngp.cli import out_folder
 from fitngp.config import load_config
 from fitngp.dataset import load_dataset
 from fitngp.errors import InputError
@@ -42,7 +43,7 @@ def _train(args) -> int:
     if fcfg.table_z == 0.0 and cfg.cell.table_z != 0.0:
         fcfg = replace(fcfg, table_z=cfg.cell.table_z)
     dataset = load_dataset(args.dataset)
-    out = Path(args.out)
+    out = out_folder(args.out)
     if args.resume and not (out / "field.pt").is_file():
         raise InputError(f"--resume: {out / 'field.pt'} does not exist")
     stop = {"flag": False}

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fitngp.cli import out_folder
 from fitngp.config import load_config
 from fitngp.dataset import load_dataset
 from fitngp.errors import InputError
@@ -45,12 +46,12 @@ def _field(args, cfg, dataset, out: Path):
 def cmd_fit(args) -> int:
     cfg = load_config(args.config)
     fc = cfg.fit
-    out = Path(args.out)
     dataset = load_dataset(args.dataset)
     cat_path = Path(args.objects) if args.objects else cfg.resolve(cfg.objects.catalogue)
     if not cat_path.is_file():
         raise InputError(f"{cat_path}: object catalogue not found (--objects or objects.catalogue)")
     catalogue = load_catalogue(cat_path, fc.surface_points, fc.seed)
+    out = out_folder(args.out)
     models = {m.name: m for m in catalogue.models}
     truth = load_truth(args.truth) if args.truth else None
     t0 = time.perf_counter()

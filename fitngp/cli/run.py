@@ -10,6 +10,7 @@ from pathlib import Path
 from fitngp.cell.cell import Cell
 from fitngp.cell.headless import run_headless
 from fitngp.cell.runs import RunFolder, RunsLock
+from fitngp.cli import out_folder
 from fitngp.config import load_config, with_overrides
 
 
@@ -52,32 +53,15 @@ def _check_scene(args, config) -> None:
                          "or pass a scene YAML file (fitngp sim scenes lists them)")
 
 
-def _runs_dir(runs_dir: Path, flag: str) -> Path:
-    """The runs folder, made if need be; one that cannot be a writable folder is bad input (exit 2)."""
-    import os
-
-    from fitngp.errors import InputError
-
-    if runs_dir.exists() and not runs_dir.is_dir():
-        raise InputError(f"{flag} {runs_dir}: is a file, not a folder; name a folder for the run folders")
-    try:
-        runs_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise InputError(f"{flag} {runs_dir}: cannot make the folder ({e.strerror}); name a writable folder") from None
-    if not os.access(runs_dir, os.W_OK | os.X_OK):
-        raise InputError(f"{flag} {runs_dir}: not writable; name a folder you can write to")
-    return runs_dir
-
-
 def cmd_run(args) -> int:
     import sys
 
     config, resume = _load(args)
     _check_scene(args, config)
     if resume is None:
-        runs_dir = _runs_dir(Path(config.cell.runs_dir), "--out" if args.out else "cell.runs_dir")
+        runs_dir = out_folder(Path(config.cell.runs_dir), "--out" if args.out else "cell.runs_dir")
     else:
-        runs_dir = _runs_dir(resume.parent, "--resume")
+        runs_dir = out_folder(resume.parent, "--resume")
     lock = RunsLock(runs_dir).acquire()
     if lock.took_over is not None:
         print(f"note: took over {lock.path} left by pid {lock.took_over.get('pid', '?')}, which is gone",

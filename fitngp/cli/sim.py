@@ -21,6 +21,7 @@ import numpy as np
 
 from fitngp.cell.drivers import build_drivers
 from fitngp.cell.scan import plan_scan, run_scan
+from fitngp.cli import out_folder
 from fitngp.config import load_config, with_overrides
 from fitngp.errors import InputError
 from fitngp.sim.parts import write_meshes
@@ -91,7 +92,7 @@ def _render(args) -> int:
     if scan:
         changes["scan"] = scan
     config = with_overrides(config, **changes)
-    out = Path(args.out)
+    out = out_folder(args.out)
     arm, camera, _gripper = build_drivers(config)
     world = arm.world
     t0 = time.perf_counter()
