@@ -9,7 +9,8 @@ from pathlib import Path
 
 from fitngp.cell.cell import Cell
 from fitngp.cell.headless import run_headless
-from fitngp.cell.runs import RunFolder
+from fitngp.cell.runs import RunFolder, RunsLock
+from fitngp.cli import out_folder
 from fitngp.config import load_config, with_overrides
 
 
@@ -18,14 +19,19 @@ def _load(args):
     if resume is not None:
         run = RunFolder.open(resume)
         # the run's own config, unless the user names another one
-        config = load_config(args.config or run.config_path)
+        config = load_config(args.config or run.config_path, files=True)
+        if args.scene and args.scene != config.sim.scene:
+            from fitngp.errors import InputError
+
+            raise InputError(f"--resume {resume} --scene {args.scene}: the run scanned scene {config.sim.scene!r}; "
+                             "a resume keeps its scene (leave out --scene, or start a new run)")
         if config.arm.driver == "sim" or args.sim:
             # an injected sim fault is the rehearsal the operator just went through: do not replay it
             config = with_overrides(config, sim={"faults": {"protective_stop_at_view": -1, "disconnect_at_view": -1,
                                                             "stall_at_view": -1, "camera_timeout_at_view": -1}})
     else:
-        config = load_config(args.config)
-    if args.budget:
+        config = load_config(args.config, files=True)
+    if args.budget is not None:
         config = with_overrides(config, field={"budget_s": float(args.budget)})
     if args.out:
         config = with_overrides(config, cell={"runs_dir": str(args.out)})
@@ -48,16 +54,28 @@ def _check_scene(args, config) -> None:
 
 
 def cmd_run(args) -> int:
+    import sys
+
     config, resume = _load(args)
     _check_scene(args, config)
-    runs_dir = Path(config.cell.runs_dir) if resume is None else resume.parent
-    cell = Cell.from_config(config, sim=bool(args.sim), scene=args.scene, runs_dir=runs_dir)
-    if not args.headless:
-        from fitngp.tui.app import run_app
+    if resume is None:
+        runs_dir = out_folder(Path(config.cell.runs_dir), "--out" if args.out else "cell.runs_dir")
+    else:
+        runs_dir = out_folder(resume.parent, "--resume")
+    lock = RunsLock(runs_dir).acquire()
+    if lock.took_over is not None:
+        print(f"note: took over {lock.path} left by pid {lock.took_over.get('pid', '?')}, which is gone",
+              file=sys.stderr)
+    try:
+        cell = Cell.from_config(config, sim=bool(args.sim), scene=args.scene, runs_dir=runs_dir)
+        if not args.headless:
+            from fitngp.tui.app import run_app
 
-        try:
-            return int(run_app(config, cell, resume_dir=resume) or 0)
-        finally:
-            cell.close()
+            try:
+                return int(run_app(config, cell, resume_dir=resume) or 0)
+            finally:
+                cell.close()
 
-    return run_headless(cell, resume_dir=resume)
+        return run_headless(cell, resume_dir=resume)
+    finally:
+        lock.release()
