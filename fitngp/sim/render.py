@@ -474,8 +474,8 @@ class Renderer:
         """Mean linear colour (len(px), 3) of S×S subsamples in each of the pixels ``px``."""
         W = K.width
         offs = (np.arange(S) + 0.5) / S - 0.5
-        oy, ox = np.meshgrid(offs, offs, indexing="ij")
-        ox, oy = ox.ravel(), oy.ravel()
+        gy, gx = np.meshgrid(offs, offs, indexing="ij")
+        ox, oy = gx.ravel(), gy.ravel()
         S2 = S * S
         u = (px % W)[:, None] + ox[None, :]
         v = (px // W)[:, None] + oy[None, :]
