@@ -29,6 +29,14 @@ async def wait_for(pilot, condition, timeout=30.0, what=""):
         await pilot.pause(0.01)
 
 
+async def connect_and_start(pilot, cell, until: State = State.SCANNING) -> None:
+    """The operator's c then s, waiting for READY and then for ``until``."""
+    await pilot.press("c")
+    await wait_for(pilot, lambda: cell.state is State.READY, what="ready")
+    await pilot.press("s")
+    await wait_for(pilot, lambda: cell.state is until, what=until.value)
+
+
 def log_text(app) -> str:
     return "\n".join(str(line) for line in app.operator.query_one("CellLog").lines)
 
@@ -40,10 +48,7 @@ def test_k_during_a_scan_is_refused_with_the_reason_and_the_arm_only_scans(tmp_p
     async def main():
         app = make_app(cell.config, cell, image_renderer="halfcell", calibration_flow=lambda c: flow)
         async with app.run_test(size=(120, 40)) as pilot:
-            await pilot.press("c")
-            await wait_for(pilot, lambda: cell.state is State.READY, what="ready")
-            await pilot.press("s")
-            await wait_for(pilot, lambda: cell.state is State.SCANNING, what="scanning")
+            await connect_and_start(pilot, cell)
             assert app.operator.check_action("calibrate", ()) is None  # shown disabled in the footer
             await pilot.press("k")
             await pilot.pause(0.05)
@@ -216,10 +221,7 @@ def test_a_quality_gate_failure_shows_a_banner_with_the_gate_and_what_to_try(tmp
     async def main():
         app = make_app(cell.config, cell, image_renderer="halfcell")
         async with app.run_test(size=(120, 40)) as pilot:
-            await pilot.press("c")
-            await wait_for(pilot, lambda: cell.state is State.READY, what="ready")
-            await pilot.press("s")
-            await wait_for(pilot, lambda: cell.state is State.FAULT, what="the gate's failure")
+            await connect_and_start(pilot, cell, until=State.FAULT)
             await pilot.pause(0.1)
             banner = str(app.operator.query_one(FaultBanner).render())
             assert "fit.gate_min_objects" in banner and "check the catalogue" in banner
@@ -236,10 +238,7 @@ def test_every_other_cell_command_during_a_scan_is_refused_with_its_reason(tmp_p
     async def main():
         app = make_app(cell.config, cell, image_renderer="halfcell")
         async with app.run_test(size=(120, 40)) as pilot:
-            await pilot.press("c")
-            await wait_for(pilot, lambda: cell.state is State.READY, what="ready")
-            await pilot.press("s")
-            await wait_for(pilot, lambda: cell.state is State.SCANNING, what="scanning")
+            await connect_and_start(pilot, cell)
             run_dir, steps = cell.run_dir, cell.arm.steps
             await pilot.press(key)
             await pilot.pause(0.05)

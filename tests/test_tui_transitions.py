@@ -28,8 +28,7 @@ def gated_cell(tmp_path):
 
     def field(ctx) -> bool:
         entered.set()
-        while not gate.wait(0.01):
-            pass
+        gate.wait()
         return not ctx.should_stop()
 
     cell.pipeline.stages[Stage.FIELD] = field

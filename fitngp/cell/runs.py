@@ -19,6 +19,7 @@ line at a time and flushed, so a crash loses at most a partial last line, which 
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
@@ -293,11 +294,9 @@ class RunsLock:
         tmp.write_text(json.dumps({**self.owner, "since": time.time()}), encoding="utf-8")
         try:
             for _ in range(5):
-                try:
+                with contextlib.suppress(FileExistsError):
                     os.link(tmp, self.path)  # atomic: fails when the lock exists, never half-written
                     return self
-                except FileExistsError:
-                    pass
                 holder = self._holder()
                 if holder is None:
                     continue  # released in between: try again
@@ -308,11 +307,9 @@ class RunsLock:
                                      f"{self.path}); wait for it to end, or use another --out")
                 # a dead owner on this host (or an unreadable lock): take it over
                 stale = self.path.with_name(f"{LOCK_FILE}.stale.{os.getpid()}")
-                try:
+                with contextlib.suppress(FileNotFoundError):  # another process took it first
                     os.replace(self.path, stale)
                     stale.unlink()
-                except FileNotFoundError:
-                    pass
                 self.took_over = holder
             raise InputError(f"{self.path}: could not take the runs folder's lock; remove it if no job runs")
         finally:

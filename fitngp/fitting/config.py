@@ -87,8 +87,6 @@ class FieldConfig:
         20, "with per-frame refinement, Adam iterations that align each held-out view's pose before its PSNR is "
             "measured (its own error is random: neighbours cannot predict it)", ge=0)
     pose_accumulate: int = option(1, "training steps whose pose gradients add up before one pose update", ge=1)
-    pose_pivot: bool = option(False, "per-frame rotations turn the camera about the point it looks at (the field "
-                                     "box's centre depth), not about its centre: decouples them from translation")
     lambda_pose_prior: float = option(0.0, "weight of a Gaussian prior on the corrections (sigma = clamp / 3)",
                                       ge=0)
     rollback_psnr_drop: float = option(0.5, "roll back pose refinement when held-out PSNR drops this much, dB",

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
 import tempfile
 from pathlib import Path
@@ -243,10 +244,8 @@ class ResultsScreen(Screen):
     def on_mount(self) -> None:
         from textual.css.query import NoMatches
 
-        try:
+        with contextlib.suppress(NoMatches):  # the app closed while this screen was being mounted
             self.refresh_results()
-        except NoMatches:  # the app closed while this screen was being mounted: nothing to show
-            pass
 
     def refresh_results(self) -> None:
         cell = self.app.cell

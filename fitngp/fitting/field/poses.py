@@ -37,25 +37,13 @@ def rotvec_to_matrix(phi: torch.Tensor) -> torch.Tensor:
 class PoseCorrections(nn.Module):
     """Learnable corrections for ``n`` frames around nominal ``base_T_cam`` (N, 4, 4)."""
 
-    nominal: torch.Tensor  # buffers, registered in __init__
-    pivot: torch.Tensor
+    nominal: torch.Tensor  # a buffer, registered in __init__
 
-    def __init__(self, base_T_cam: np.ndarray, device: torch.device | str = "cpu", pivot: np.ndarray | None = None):
+    def __init__(self, base_T_cam: np.ndarray, device: torch.device | str = "cpu"):
         super().__init__()
         T = torch.as_tensor(np.asarray(base_T_cam), dtype=torch.float32, device=device)
         self.register_buffer("nominal", T.clone())
         n = T.shape[0]
-        # per-frame rotations turn each camera about this base-frame point (the workspace it looks
-        # at) instead of about its own centre: then a frame's translation moves the image of the
-        # workspace and its rotation mostly the perspective, two nearly independent directions for
-        # the optimiser, where about the centre a turn and a sideways shift move the image alike
-        self.pivot_world = None if pivot is None else np.asarray(pivot, float).reshape(3)
-        if pivot is None:
-            p = torch.zeros(n, 3, device=device)
-        else:
-            pw = torch.as_tensor(self.pivot_world, dtype=torch.float32, device=device)
-            p = ((pw - T[:, :3, 3])[:, None, :] @ T[:, :3, :3])[:, 0, :]  # R0ᵀ (pivot − centre)
-        self.register_buffer("pivot", p)
         self.rho = nn.Parameter(torch.zeros(n, 3, device=device))
         self.phi = nn.Parameter(torch.zeros(n, 3, device=device))
         self.rho_shared = nn.Parameter(torch.zeros(1, 3, device=device))
@@ -74,8 +62,7 @@ class PoseCorrections(nn.Module):
         Rs = rotvec_to_matrix(self.phi_shared)
         Ri = rotvec_to_matrix(self.phi)
         R = Rs @ Ri
-        ti = self.rho + self.pivot - (Ri @ self.pivot[:, :, None])[:, :, 0]
-        t = self.rho_shared + (Rs @ ti[:, :, None])[:, :, 0]
+        t = self.rho_shared + (Rs @ self.rho[:, :, None])[:, :, 0]
         return R, t
 
     def rotation_translation(self) -> tuple[torch.Tensor, torch.Tensor]:

@@ -226,17 +226,23 @@ class _Trainer:
 def fit_frame_poses(model: FieldModel, poses: PoseCorrections, frame: torch.Tensor, dirs_cam: torch.Tensor,
                     rgb: torch.Tensor, weight: torch.Tensor, iterations: int, n_rays: int, lr_translation: float,
                     lr_rotation: float, generator: torch.Generator, shared: bool = True,
-                    limits: tuple[float, float] | None = None, appearance: bool = False) -> tuple[float, float]:
-    """Fit the per-frame corrections of ``poses`` (and, with ``shared``, the shared one) to the
-    rays ``frame`` / ``dirs_cam`` / ``rgb`` (float in [0, 1]) with the field held still: each
-    iteration draws ``n_rays`` rays with probability ``weight`` (Adam, learning rates decaying to
-    a tenth). Returns the photometric error of a fixed check set of rays before and after."""
+                    limits: tuple[float, float] | None = None, appearance: bool = False,
+                    pose: bool = True) -> tuple[float, float]:
+    """Fit the per-frame corrections of ``poses`` (and, with ``shared``, the shared one; with
+    ``appearance``, each image's exposure; ``pose=False``: the exposure alone) to the rays
+    ``frame`` / ``dirs_cam`` / ``rgb`` (float in [0, 1]) with the field held still: each iteration
+    draws ``n_rays`` rays with probability ``weight`` (Adam; the pose learning rates decay to a
+    tenth). Returns the photometric error of a fixed check set of rays before and after."""
     m = model
-    params = [poses.rho, poses.phi] + ([poses.rho_shared, poses.phi_shared] if shared else [])
-    groups = [{"params": params[0::2], "lr": lr_translation}, {"params": params[1::2], "lr": lr_rotation}]
+    groups: list[dict[str, Any]] = []
+    if pose:
+        groups += [{"params": [poses.rho] + ([poses.rho_shared] if shared else []), "lr": lr_translation,
+                    "lr0": lr_translation},
+                   {"params": [poses.phi] + ([poses.phi_shared] if shared else []), "lr": lr_rotation,
+                    "lr0": lr_rotation}]
     if appearance:  # a held-out image's exposure is its own, as its pose error is
         groups.append({"params": [poses.gain, poses.bias], "lr": 1e-2})
-        params = params + [poses.gain, poses.bias]
+    params = [p for g in groups for p in g["params"]]
     opt = _adam(groups)
     grids = [p for p in m.parameters() if p.requires_grad]
     for p in grids:
@@ -257,8 +263,9 @@ def fit_frame_poses(model: FieldModel, poses: PoseCorrections, frame: torch.Tens
                 before = float(loss_on(check))
             for k in range(iterations):
                 scale = 0.1 ** (k / max(iterations - 1, 1))
-                opt.param_groups[0]["lr"] = lr_translation * scale
-                opt.param_groups[1]["lr"] = lr_rotation * scale
+                for g in opt.param_groups:
+                    if "lr0" in g:
+                        g["lr"] = g["lr0"] * scale
                 idx = torch.multinomial(weight, n_rays, replacement=True, generator=generator)
                 opt.zero_grad(set_to_none=True)
                 loss_on(idx).backward()
@@ -410,14 +417,15 @@ class _HoldOut:
         nom = poses.nominal.cpu().numpy()
         rho, phi = predict_corrections(nom[train_frames, :3, 3], poses.rho[train_frames].cpu().numpy(),
                                        poses.phi[train_frames].cpu().numpy(), nom[self.frames, :3, 3])
-        tmp = PoseCorrections(nom[self.frames], device=model.device, pivot=poses.pivot_world)
+        tmp = PoseCorrections(nom[self.frames], device=model.device)
         tmp.rho.data.copy_(torch.from_numpy(rho).float())
         tmp.phi.data.copy_(torch.from_numpy(phi).float())
         tmp.rho_shared.data.copy_(poses.rho_shared)
         tmp.phi_shared.data.copy_(poses.phi_shared)
         iters, per_frame, lr_t, lr_r = self.align
-        if self.appearance and iters == 0:
-            iters, lr_t, lr_r = 20, 1e-12, 1e-12  # the exposure alone: the poses stay as predicted
+        align_pose = iters > 0
+        if self.appearance and not align_pose:
+            iters = 20  # the exposure alone: the poses stay as predicted
         if iters > 0:
             # test-time alignment: a held-out frame's own error is random, so a correction
             # predicted from its neighbours cannot find it; without this the held-out PSNR falls
@@ -427,7 +435,8 @@ class _HoldOut:
                     getattr(tmp, k).data.copy_(v)
             g = torch.Generator(device=model.device).manual_seed(len(self.frames))
             fit_frame_poses(model, tmp, self.frame, self.dirs, self.rgb, self.weight, iters,
-                            per_frame * len(self.frames), lr_t, lr_r, g, shared=False, appearance=self.appearance)
+                            per_frame * len(self.frames), lr_t, lr_r, g, shared=False, appearance=self.appearance,
+                            pose=align_pose)
             self.own = {k: getattr(tmp, k).detach().clone() for k in ("rho", "phi", "gain", "bias")}
         R, t = tmp.rotation_translation()
         sel = torch.arange(self.frame.shape[0], device=model.device) if full else self.subset
@@ -509,7 +518,7 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
 
     model = FieldModel(box_min, box_max, cfg.voxel_schedule[0], cfg.colour_voxel_ratio, cfg.colour_features,
                        cfg.table_texel, cfg.density_scale, cfg.step_ratio, device=dev)
-    poses = PoseCorrections(nominal, device=dev, pivot=(box_min + box_max) / 2 if cfg.pose_pivot else None)
+    poses = PoseCorrections(nominal, device=dev)
     local_frac = cfg.local_budget_fraction if cfg.local_fields else 0.0
     global_budget = cfg.budget_s * (1.0 - local_frac)
     tr = _Trainer(model, rays, poses, cfg, tuple(cfg.voxel_schedule), tuple(cfg.schedule_at), cfg.refine_poses,
@@ -606,39 +615,39 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
             last_eval_step = tr.step
             psnr = hold.psnr(model, poses, train_frames) if hold.frames else _psnr(float(np.mean(tr.losses[-50:])))
             state["psnr_history"].append([round(elapsed(), 2), tr.step, psnr])
-            settling = tr.step < grace_until and not spike  # no baseline, no rollback: the new grid learns
+            settling = tr.step < grace_until and not spike
             best = state["best_psnr"]
             saturated = tr.refine and poses.saturation(cfg.max_pose_translation,
                                                        cfg.max_pose_rotation_deg * DEG) > 0.5
-            if settling:
-                pass
-            elif (snapshot is not None and snapshot_has_pose_steps
-                    and (saturated or spike or (best is not None and psnr < best - cfg.rollback_psnr_drop))):
-                # guardrail: pose refinement made the held-out views worse → restore and slow down
-                model.load_grid_state(snapshot["model"])
-                _set_poses(poses, snapshot["poses"])
-                tr.level = snapshot["level"]
-                tr.opt = _make_optimiser(model, cfg)
-                tr.occupied = model.update_occupancy(cfg.occupancy_threshold)
-                state["rollbacks"] += 1
-                tr.pose_lr_scale *= 0.1
-                state["pose_lr_scale"] = tr.pose_lr_scale
-                if state["rollbacks"] >= 2:
-                    tr.refine = False
-                    state["refine"] = False
-                tr.pose_opt = tr._pose_opt()
-                state["events"].append({"step": tr.step, "event": "pose_rollback", "psnr": psnr, "best_psnr": best,
-                                        "loss_spike": bool(spike), "clamp_saturated": bool(saturated),
-                                        "pose_refinement_on": tr.refine})
-                loss_ema = None
-                snapshot_has_pose_steps = False
-                psnr = best if best is not None else psnr
-            elif best is None and snapshot is not None and snapshot_has_pose_steps:
-                state["best_psnr"] = psnr  # first check at a new resolution: baseline only
-            elif best is None or psnr >= best:
-                state["best_psnr"] = psnr
-                snapshot = {"model": copy.deepcopy(model.grid_state()), "poses": _get_poses(poses), "level": tr.level}
-                snapshot_has_pose_steps = False
+            if not settling:  # after a resolution change: no baseline and no rollback while the new grid learns
+                if (snapshot is not None and snapshot_has_pose_steps
+                        and (saturated or spike or (best is not None and psnr < best - cfg.rollback_psnr_drop))):
+                    # guardrail: pose refinement made the held-out views worse → restore and slow down
+                    model.load_grid_state(snapshot["model"])
+                    _set_poses(poses, snapshot["poses"])
+                    tr.level = snapshot["level"]
+                    tr.opt = _make_optimiser(model, cfg)
+                    tr.occupied = model.update_occupancy(cfg.occupancy_threshold)
+                    state["rollbacks"] += 1
+                    tr.pose_lr_scale *= 0.1
+                    state["pose_lr_scale"] = tr.pose_lr_scale
+                    if state["rollbacks"] >= 2:
+                        tr.refine = False
+                        state["refine"] = False
+                    tr.pose_opt = tr._pose_opt()
+                    state["events"].append({"step": tr.step, "event": "pose_rollback", "psnr": psnr, "best_psnr": best,
+                                            "loss_spike": bool(spike), "clamp_saturated": bool(saturated),
+                                            "pose_refinement_on": tr.refine})
+                    loss_ema = None
+                    snapshot_has_pose_steps = False
+                    psnr = best if best is not None else psnr
+                elif best is None and snapshot is not None and snapshot_has_pose_steps:
+                    state["best_psnr"] = psnr  # first check at a new resolution: baseline only
+                elif best is None or psnr >= best:
+                    state["best_psnr"] = psnr
+                    snapshot = {"model": copy.deepcopy(model.grid_state()), "poses": _get_poses(poses),
+                                "level": tr.level}
+                    snapshot_has_pose_steps = False
             if progress is not None:
                 progress(FieldProgress("global", tr.step, cfg.max_steps, loss, psnr, elapsed(), tr.samples_per_ray,
                                        tr.occupied))
