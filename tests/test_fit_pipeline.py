@@ -184,3 +184,84 @@ def test_an_unknown_object_is_reported_not_forced():
     buried = make_T(np.eye(3), [0.45, 0.0, 0.005])
     assert fitness_direct(ideal, nut, buried, FitConfig(use_normal_samples=False))[0] > 0.99
     assert fitness_direct(ideal, nut, buried, cfg)[0] < 0.9
+
+
+def test_cli_fit_searches_where_the_cameras_look_with_no_config(table, tmp_path, monkeypatch, capsys):
+    """A dataset from elsewhere: its table 0.9 m from the cell's scan centre, no --config. The
+    search box comes from the data (the cameras' look point), so its objects are found."""
+    cat, objs, _, _, _, _ = table
+    from fitngp.cli import fit as fit_command
+    from fitngp.cli import main
+
+    shift = np.array([-0.75, 0.5, 0.0])
+    moved = [(m, make_T(T[:3, :3], T[:3, 3] + shift)) for m, T in objs]
+    ds = tmp_path / "elsewhere"
+    w = DatasetWriter(ds, K)
+    for i, eye in enumerate([[0.45, 0.0, 0.16], [0.55, 0.05, 0.14], [0.35, -0.05, 0.14]]):
+        c = look_at(np.array(eye) + shift, np.array([0.45, 0.0, 0.0]) + shift, (1.0, 0.0, 0.0))
+        w.add(np.full((K.height, K.width, 3), 90, np.uint8), c, i)
+    truth = {"scene": "t", "table_z": 0.0, "objects": [
+        {"name": f"o{k}", "model": m.name, "base_T_obj": T.tolist(), "symmetry": m.symmetry.name}
+        for k, (m, T) in enumerate(moved)]}
+    (ds / "truth.json").write_text(json.dumps(truth))
+    ideal = IdealDensity([m.mesh for m, _ in moved], [T for _, T in moved])
+    monkeypatch.setattr(fit_command, "_field", lambda args, cfg, dataset, out: ideal)
+    out = tmp_path / "out"
+    rc = main(["fit", str(ds), "--objects", str(ROOT / "config" / "objects" / "m8.yaml"), "--out", str(out),
+               "--field", "unused", "--truth", str(ds / "truth.json")])
+    assert rc == 0
+    printed = capsys.readouterr().out
+    assert "truth: 3/3 found, 0 wrong model, 0 phantoms" in printed
+    box = json.loads((out / "fit_report.json").read_text())["search_box"]
+    assert box[0][0] < -0.3 < box[1][0] and box[0][1] < 0.5 < box[1][1]
+
+
+def test_fit_steps_argument_is_checked(capsys):
+    from fitngp.cli import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["fit", "x", "--out", "y", "--steps", "0"])
+    assert e.value.code == 2 and "--steps" in capsys.readouterr().err
+
+
+@pytest.mark.slow  # two whole fits (~1 min on 2 cores)
+def test_a_catalogue_in_arbitrary_cad_frames_fits_the_same_poses(table, tmp_path):
+    """The same meshes exported in other frames (origin 30-50 mm off the part, the symmetry axis
+    along the file's x, given as `axis`) fit to the same poses, reported in those files' frames."""
+    from fitngp.fitting.fitness import beta_length
+    from fitngp.fitting.proposals import propose_from_density
+
+    cat, objs, _, _, _, ideal = table
+    cfg = FitConfig()
+    props, _ = propose_from_density(ideal, np.array([0.38, -0.07, 0.0]), np.array([0.52, 0.07, 0.03]), 0.0,
+                                    voxel=cfg.proposal_voxel_m, beta_len=beta_length(cfg))
+    assert len(props) == 3
+    entries, G = [], {}
+    for k, m in enumerate(cat.models):
+        # the file's frame: the model's axis (z) along the file's x, the origin well off the part
+        R = Rotation.from_euler("yx", [90, 25 * k], degrees=True).as_matrix()
+        G[m.name] = make_T(R, [0.03 + 0.01 * k, -0.04, 0.05])
+        mesh = m.mesh.copy().apply_transform(G[m.name]).apply_scale(1000.0)
+        mesh.export(tmp_path / f"{m.name}.ply")
+        axis = G[m.name][:3, 2].round(12).tolist()
+        entries.append(f"  - name: {m.name}\n    mesh: {m.name}.ply\n    units: mm\n"
+                       f"    symmetry: {m.symmetry.name}\n    axis: {axis}\n")
+    (tmp_path / "cad.yaml").write_text("objects:\n" + "".join(entries))
+    cad = load_catalogue(tmp_path / "cad.yaml")
+    assert all(abs(np.linalg.norm(trimesh.load(tmp_path / f"{m.name}.ply").bounds.mean(0))) > 25 for m in cat.models)
+    canon = fit_objects(ideal, cat, props, cfg)
+    moved = fit_objects(ideal, cad, props, cfg)
+    write_poses_json(tmp_path / "poses.json", moved, {m.name: m for m in cad.models})
+    reported = json.loads((tmp_path / "poses.json").read_text())["objects"]
+    assert sorted(r.model for r in moved) == sorted(r.model for r in canon) == sorted(m.name for m, _ in objs)
+    for m, T_true in objs:
+        a = min(canon, key=lambda r: np.linalg.norm(r.base_T_obj[:3, 3] - T_true[:3, 3]))
+        b_file = np.asarray(min(reported, key=lambda o: np.linalg.norm(
+            (np.asarray(o["base_T_file"]) @ G[o["model"]])[:3, 3] - T_true[:3, 3]))["base_T_file"])
+        # the pose of the CAD file, carried back into the shipped mesh's frame, is the canonical fit's
+        b = b_file @ G[m.name]
+        assert np.linalg.norm(b[:3, 3] - a.base_T_obj[:3, 3]) < 1e-4
+        assert m.symmetry.rotation_error_deg(b[:3, :3], a.base_T_obj[:3, :3]) < 0.5
+        # and both are the truth
+        assert np.linalg.norm(b[:3, 3] - T_true[:3, 3]) < 3e-4
+        assert m.symmetry.rotation_error_deg(b[:3, :3], T_true[:3, :3]) < 1.5

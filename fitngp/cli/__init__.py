@@ -25,6 +25,17 @@ HANDLERS = {
 }
 
 
+def steps(text: str) -> int:
+    """An argparse type: a whole number of steps ≥ 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number of steps") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: pass a number of steps ≥ 1")
+    return value
+
+
 def seconds(text: str) -> float:
     """An argparse type: a finite number of seconds > 0 (``nan``, ``inf``, 0 and negatives are refused,
     exit 2, instead of a field that trains 0 steps and reports "done")."""
@@ -158,7 +169,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", metavar="DIR", required=True)
     p.add_argument("--field", metavar="DIR", help="use this trained field instead of training one")
     p.add_argument("--truth", metavar="TRUTH.json", help="ground truth: print the errors")
-    p.add_argument("--budget", metavar="SECONDS", type=seconds, help="field training budget")
+    p.add_argument("--budget", metavar="SECONDS", type=seconds, help="field training wall-clock cap")
+    p.add_argument("--steps", metavar="N", type=steps, help="field training step budget (default: field.max_steps)")
 
     p = sub.add_parser("bench", help="benchmarks: the paper's tables, speed")
     _add_config(p)

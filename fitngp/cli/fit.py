@@ -23,6 +23,7 @@ from fitngp.dataset import load_dataset
 from fitngp.errors import InputError
 from fitngp.fitting.catalogue import load_catalogue
 from fitngp.fitting.field import load_field, train_field
+from fitngp.fitting.field.data import scan_centre
 from fitngp.fitting.overlay import write_overlays
 from fitngp.fitting.results import load_truth, write_bop_csv, write_poses_json
 from fitngp.fitting.spin_views import PosedViews
@@ -30,16 +31,48 @@ from fitngp.fitting.workflow import fit, overlay_views, propose, reference_view,
 from fitngp.io import atomic_write_json
 
 
+def dataset_table_z(dataset, cfg) -> float:
+    """The table plane of a dataset: its own (``transforms.json``'s ``fitngp.table_z``, written by
+    the cell) when it says, else the configuration's (``field.table_z``, else ``cell.table_z``)."""
+    z = dataset.meta.get("table_z")
+    if isinstance(z, (int, float)) and np.isfinite(z):
+        return float(z)
+    return float(cfg.field.table_z if cfg.field.table_z != 0.0 else cfg.cell.table_z)
+
+
+def look_centre(field, dataset, table_z: float) -> np.ndarray:
+    """Where to search for objects: the centre of the field's box (a trained field's box is
+    around the point the cameras look at), else that point from the dataset's camera poses —
+    never the cell configuration's scan centre, which a dataset from elsewhere knows nothing of."""
+    box = getattr(field, "box", None)
+    if box is not None:
+        c = 0.5 * (np.asarray(box[0], float) + np.asarray(box[1], float))
+        c[2] = table_z
+        return c
+    return scan_centre(dataset.poses(), table_z)
+
+
 def _field(args, cfg, dataset, out: Path):
-    """The density field: loaded from --field, or trained into OUT/field."""
+    """The density field: loaded from --field, or trained into OUT/field (progress on stderr)."""
 
     if args.field:
         print(f"field: loading {args.field}", file=sys.stderr)
         return load_field(args.field)
-    fcfg = cfg.field if args.budget is None else replace(cfg.field, budget_s=float(args.budget))
-    print(f"field: training on {len(dataset)} views ({fcfg.budget_s:.0f} s budget) into {out / 'field'}",
-          file=sys.stderr)
-    field, _ = train_field(dataset, fcfg, out / "field")
+    fcfg = replace(cfg.field, table_z=dataset_table_z(dataset, cfg))
+    if args.budget is not None:
+        fcfg = replace(fcfg, budget_s=float(args.budget))
+    if getattr(args, "steps", None) is not None:
+        fcfg = replace(fcfg, max_steps=int(args.steps))
+    print(f"field: training on {len(dataset)} views ({fcfg.max_steps} steps, cap {fcfg.budget_s:.0f} s) "
+          f"into {out / 'field'}", file=sys.stderr)
+
+    def progress(e) -> None:
+        ps = f"{e.psnr:5.2f} dB" if e.psnr is not None else "   -    "
+        print(f"\rfield: {e.phase:8s} step {e.step:5d}/{fcfg.max_steps}  PSNR {ps}  occupied "
+              f"{100 * e.occupied:5.1f}%  [{e.elapsed:5.0f} s]", end="", file=sys.stderr, flush=True)
+
+    field, _ = train_field(dataset, fcfg, out / "field", progress=progress)
+    print(file=sys.stderr)
     return field
 
 
@@ -61,7 +94,8 @@ def cmd_fit(args) -> int:
     def progress(stage: str, frac: float) -> None:
         print(f"\r{stage}: {100 * frac:5.1f}%", end="", file=sys.stderr, flush=True)
 
-    found = propose(field, fc, cfg.scan.centre, cfg.cell.table_z)
+    table_z = dataset_table_z(dataset, cfg)
+    found = propose(field, fc, look_centre(field, dataset, table_z), table_z)
     print(f"proposals: {len(found.proposals)} clusters above the table at z = {found.table_z * 1000:.1f} mm "
           f"({len(found.specks)} specks ignored)", file=sys.stderr)
     if not found.proposals:
