@@ -40,7 +40,7 @@ def dataset_table_z(dataset, cfg) -> float:
     return float(cfg.field.table_z if cfg.field.table_z != 0.0 else cfg.cell.table_z)
 
 
-def look_centre(field, dataset, table_z: float) -> np.ndarray:
+def look_centre(field, dataset, table_z: float) -> list[float]:
     """Where to search for objects: the centre of the field's box (a trained field's box is
     around the point the cameras look at), else that point from the dataset's camera poses —
     never the cell configuration's scan centre, which a dataset from elsewhere knows nothing of."""
@@ -48,8 +48,8 @@ def look_centre(field, dataset, table_z: float) -> np.ndarray:
     if box is not None:
         c = 0.5 * (np.asarray(box[0], float) + np.asarray(box[1], float))
         c[2] = table_z
-        return c
-    return scan_centre(dataset.poses(), table_z)
+        return c.tolist()
+    return scan_centre(dataset.poses(), table_z).tolist()
 
 
 def _field(args, cfg, dataset, out: Path):
