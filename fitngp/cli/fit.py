@@ -68,7 +68,8 @@ def _field(args, cfg, dataset, out: Path):
 
     def progress(e) -> None:
         ps = f"{e.psnr:5.2f} dB" if e.psnr is not None else "   -    "
-        print(f"\rfield: {e.phase:8s} step {e.step:5d}/{fcfg.max_steps}  PSNR {ps}  occupied "
+        of = fcfg.max_steps if e.phase == "global" else fcfg.local_steps
+        print(f"\rfield: {e.phase:8s} step {e.step:5d}/{of}  PSNR {ps}  occupied "
               f"{100 * e.occupied:5.1f}%  [{e.elapsed:5.0f} s]", end="", file=sys.stderr, flush=True)
 
     field, _ = train_field(dataset, fcfg, out / "field", progress=progress)
