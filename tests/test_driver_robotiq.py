@@ -72,12 +72,13 @@ def test_grip_sends_position_speed_force_and_waits_for_the_fingers(emu, gripper)
     write = next(r for r in emu.requests if r[1] == 0x10)
     assert write[7:13] == bytes([0x09, 0, 0, 255, 128, 64])  # rACT|rGTO, rPR, rSP, rFR
     st = gripper.status()
-    assert st.position == 255 and st.obj == 3 and not st.object_detected
-    assert gripper.opening_m(st) == pytest.approx(0.0)
+    # a real 2F-85 closes to ~228 without an object (rPR 255 is beyond its travel) and opens to ~13
+    assert st.position == emu.closed_limit == 228 and st.obj == 3 and not st.object_detected
+    closed = gripper.opening_m(st)
     gripper.open()
     st = gripper.status()
-    assert st.position == 0 and st.obj == 3
-    assert gripper.opening_m(st) == pytest.approx(0.085)
+    assert st.position == emu.open_limit == 13 and st.obj == 3
+    assert gripper.opening_m(st) > 0.075 > 0.015 > closed
 
 
 def test_grip_on_an_object_reports_contact(emu, gripper):
@@ -163,3 +164,22 @@ def test_request_frames_are_well_formed(emu, gripper):
     gripper.status()
     (req,) = emu.requests
     assert struct.unpack(">BBHH", req[:6]) == (9, 0x04, 0x07D0, 3) and crc16_modbus(req) == 0
+
+
+def test_a_socket_url_that_does_not_answer_names_the_tool_communication_interface():
+    import socket
+
+    with socket.socket() as s:  # a free port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    g = RobotiqGripper(GripperConfig(driver="robotiq", port=f"socket://127.0.0.1:{port}"))
+    with pytest.raises(GripperDisconnected, match="tool communication interface"):
+        g.connect()
+    assert not g.is_connected
+
+
+def test_urcap_driver_needs_a_host():
+    from fitngp.options import ConfigError, build
+
+    with pytest.raises(ConfigError, match="urcap_host"):
+        build(GripperConfig, {"driver": "robotiq_urcap"}, None, ("gripper",))

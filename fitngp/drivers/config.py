@@ -90,18 +90,39 @@ class CameraConfig:
                                 "(calibration.current, written by fitngp calibrate); empty: the nominal tcp_T_cam")
 
 
+# The gripper's own mass (Robotiq 2F-85 / 2F-140 instruction manual, specifications), which the
+# arm's payload must include: a payload set too low makes the controller's model wrong (protective
+# stops, following errors), and setPayload overrides what the pendant says.
+GRIPPER_MASS_KG = {"2f85": 0.925, "2f140": 1.025}
+
+
 @dataclass(frozen=True)
 class GripperConfig:
     """The gripper (optional)."""
 
-    driver: Literal["none", "sim", "robotiq"] = option("none", "gripper implementation, or 'none'")
-    port: str = option("/dev/ttyUSB0", "serial port of the USB-RS485 adapter")
+    driver: Literal["none", "sim", "robotiq", "robotiq_urcap"] = option(
+        "none", "gripper implementation: 'robotiq' (Modbus RTU on `port`), 'robotiq_urcap' (the Robotiq URCap's "
+                "socket on the controller, `urcap_host`), 'sim', or 'none'")
+    port: str = option("/dev/ttyUSB0", "Modbus RTU port (robotiq driver): a serial device (a USB-RS485 adapter, "
+                       "e.g. /dev/ttyUSB0) or a pyserial URL, e.g. socket://192.168.1.10:54321 for an e-Series "
+                       "arm's tool communication interface forwarded to a TCP port")
     baudrate: int = option(115200, "serial baud rate", choices=(9600, 19200, 38400, 57600, 115200))
     slave_id: int = option(9, "Modbus slave id (Robotiq default 9)", ge=1, le=247)
+    urcap_host: str = option("", "controller address where the Robotiq Grippers URCap listens (robotiq_urcap "
+                             "driver; usually arm.host)")
+    urcap_port: int = option(63352, "the Robotiq URCap's socket port (robotiq_urcap driver)", ge=1, le=65535)
     timeout_s: float = option(0.5, "read/write timeout, s", gt=0, le=10)
+    keepalive_s: float = option(0.25, "read the status when idle this long, s: the gripper faults (0x09) after 1 s "
+                                "without a request; 0: off", ge=0, le=0.8)
     open_before_scan: bool = option(True, "open the fingers before a scan so they stay out of view")
-    model: Literal["2f85", "2f140"] = option("2f85", "Robotiq model: sets the stroke (85 or 140 mm)")
+    model: Literal["2f85", "2f140"] = option("2f85", "Robotiq model: sets the stroke (85 or 140 mm) and the mass "
+                                             "the arm's payload must include")
     activation_timeout_s: float = option(10.0, "activation (fingers open and close once) must finish within, s",
                                          gt=0, le=60)
     move_timeout_s: float = option(5.0, "a move must stop (at position or on an object) within, s", gt=0, le=60)
     default_force: float = option(0.5, "force for open(), 0…1", ge=0, le=1)
+
+    def check(self) -> None:
+        if self.driver == "robotiq_urcap" and not self.urcap_host.strip():
+            raise ValueError("urcap_host: the robotiq_urcap driver needs the controller's address "
+                             "(usually the same as arm.host)")

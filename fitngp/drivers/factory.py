@@ -41,13 +41,18 @@ def make_camera(cfg: CameraConfig) -> Any:
 
 
 def make_gripper(cfg: GripperConfig) -> Any:
-    """A real ``Gripper`` for ``cfg.driver`` ('robotiq'), unconnected; None for 'none'.
+    """A real ``Gripper`` for ``cfg.driver`` ('robotiq': Modbus RTU; 'robotiq_urcap': the URCap's socket),
+    unconnected; None for 'none'.
     Raises InputError for 'sim'."""
     if cfg.driver == "robotiq":
         from fitngp.drivers.robotiq import RobotiqGripper
 
         return RobotiqGripper(cfg)
+    if cfg.driver == "robotiq_urcap":
+        from fitngp.drivers.robotiq_urcap import RobotiqUrcapGripper
+
+        return RobotiqUrcapGripper(cfg)
     if cfg.driver == "none":
         return None
     raise InputError(f"gripper.driver {cfg.driver!r} is not a real driver: the simulated gripper is built by the "
-                     "cell (fitngp.cell.drivers); real drivers: 'robotiq'")
+                     "cell (fitngp.cell.drivers); real drivers: 'robotiq', 'robotiq_urcap'")

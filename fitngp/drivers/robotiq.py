@@ -20,6 +20,7 @@ request both surface as :class:`GripperTimeout`; a reply whose CRC does not matc
 
 from __future__ import annotations
 
+import logging
 import struct
 import threading
 import time
@@ -53,6 +54,7 @@ FAULTS = {
     0x0E: "overcurrent triggered",
     0x0F: "automatic release completed",
 }
+log = logging.getLogger(__name__)
 STROKE_M = {"2f85": 0.085, "2f140": 0.140}
 
 
@@ -79,9 +81,9 @@ class GripperRegisterFault(GripperFault):
 
     hint = "clear the cause, then activate the gripper again"
 
-    def __init__(self, code: int, message: str | None = None):
+    def __init__(self, code: int, message: str | None = None, hint: str | None = None):
         self.code = code
-        super().__init__(message or f"gripper fault 0x{code:02X}: {FAULTS.get(code, 'unknown fault')}")
+        super().__init__(message or f"gripper fault 0x{code:02X}: {FAULTS.get(code, 'unknown fault')}", hint)
 
 
 def crc16_modbus(data: bytes) -> int:
@@ -153,27 +155,53 @@ def _to_byte(x: float, name: str) -> int:
     return int(round(x * 255))
 
 
-class RobotiqGripper:
-    """A Robotiq 2F-85 / 2F-140 on a serial port. Implements ``Gripper``.
+class RobotiqBase:
+    """What every Robotiq 2F transport shares: activation, moves, faults and the keep-alive.
 
-    ``serial_factory(port, baudrate, timeout, write_timeout)`` opens the port (pyserial by
-    default, exclusive); tests pass one for their pty. Every call blocks at most its timeout.
-    Thread-safe: one request/response exchange at a time.
+    A subclass provides the transport: ``_open()`` / ``_close_transport()``, ``status()`` (the
+    decoded status) and ``_write(action, position, speed, force)`` (the action request). Every
+    call blocks at most the configured timeouts; thread-safe (one exchange at a time).
+
+    Keep-alive: the gripper raises fault 0x09 ("no communication for at least 1 s") and stops
+    obeying until it is re-activated when nothing asks it anything for a second, which an idle
+    cell between two scans does. A daemon thread therefore reads the status whenever no exchange
+    happened for ``keepalive_s``.
     """
 
-    def __init__(self, cfg: GripperConfig, serial_factory: Callable[..., Any] | None = None):
-        self.cfg = cfg
-        self._factory = serial_factory
-        self._ser: Any = None
-        self._lock = threading.Lock()
+    transport = "Robotiq"
 
-    # --- lifecycle --------------------------------------------------------------------------
+    def __init__(self, cfg: GripperConfig):
+        cfg.check()
+        self.cfg = cfg
+        self._lock = threading.Lock()
+        self._last_exchange = 0.0
+        self._keepalive: threading.Thread | None = None
+        self._closing = threading.Event()
+        self.last_status: GripperStatus | None = None
+        """The status read last (by a call or the keep-alive)."""
+
+    # --- what a transport implements ---------------------------------------------------------
+
+    def _open(self) -> None:
+        raise NotImplementedError
+
+    def _close_transport(self) -> None:
+        raise NotImplementedError
 
     @property
     def is_connected(self) -> bool:
-        return self._ser is not None and bool(getattr(self._ser, "is_open", False))
+        raise NotImplementedError
 
-    def __enter__(self) -> RobotiqGripper:
+    def status(self) -> GripperStatus:
+        """Read and decode the status; never raises for a fault code (see ``fault``)."""
+        raise NotImplementedError
+
+    def _write(self, action: int, position: int = 0, speed: int = 0, force: int = 0) -> None:
+        raise NotImplementedError
+
+    # --- lifecycle --------------------------------------------------------------------------
+
+    def __enter__(self) -> RobotiqBase:
         self.connect()
         return self
 
@@ -181,39 +209,184 @@ class RobotiqGripper:
         self.close()
 
     def connect(self) -> None:
-        """Open the port exclusively and read the status once (the gripper answers).
-        Raises GripperDisconnected (port missing or busy) or GripperTimeout."""
+        """Open the transport, read the status once (the gripper answers), start the keep-alive.
+        Raises GripperDisconnected (port or host missing or busy) or GripperTimeout; on failure
+        everything opened is released."""
         if self.is_connected:
             return
-        import serial  # pyserial, only for this driver
-
-        cfg = self.cfg
-        try:
-            if self._factory is not None:
-                self._ser = self._factory(cfg.port, cfg.baudrate, cfg.timeout_s, cfg.timeout_s)
-            else:
-                self._ser = serial.Serial(cfg.port, cfg.baudrate, bytesize=8, parity="N", stopbits=1,
-                                          timeout=cfg.timeout_s, write_timeout=cfg.timeout_s, exclusive=True)
-        except (serial.SerialException, OSError) as e:
-            self._ser = None
-            busy = "lock" in str(e).lower() or "busy" in str(e).lower()
-            raise GripperDisconnected(
-                f"cannot open the gripper's port {cfg.port}: {e}",
-                hint="another program holds the port: close it" if busy else None) from e
+        self._open()
         try:
             self.status()
         except BaseException:
             self.close()
             raise
+        self._closing.clear()
+        if self.cfg.keepalive_s > 0:
+            self._keepalive = threading.Thread(target=self._keepalive_loop, daemon=True, name="robotiq-keepalive")
+            self._keepalive.start()
 
     def close(self) -> None:
-        """Release the port (the fingers keep their position). Safe to call twice."""
+        """Stop the keep-alive and release the transport (the fingers keep their position).
+        Safe to call twice, from any thread; never raises."""
+        self._closing.set()
+        t, self._keepalive = self._keepalive, None
+        if t is not None and t is not threading.current_thread():
+            t.join(timeout=2.0)
+        try:
+            self._close_transport()
+        except Exception as e:
+            log.debug("closing the gripper's transport: %s", e)
+
+    def _keepalive_loop(self) -> None:
+        period = self.cfg.keepalive_s
+        while not self._closing.wait(period / 2):
+            if time.monotonic() - self._last_exchange < period:
+                continue
+            try:
+                self.status()
+            except GripperDisconnected as e:
+                log.warning("gripper keep-alive: %s", e)
+                return
+            except GripperFault as e:  # the next command raises it again, with its context
+                log.debug("gripper keep-alive: %s", e)
+
+    # --- gripper ----------------------------------------------------------------------------
+
+    def _raise_fault(self, st: GripperStatus) -> None:
+        if st.fault in (0x05, 0x06, 0x07):
+            raise GripperRegisterFault(st.fault, f"the gripper is not activated (fault 0x{st.fault:02X}): "
+                                                 "call activate() first")
+        if st.fault == 0x08:
+            raise GripperRegisterFault(st.fault, "gripper fault 0x08: maximum operating temperature exceeded "
+                                                 "(≥ 85 °C)", hint="let the gripper cool down, then activate it again")
+        if st.fault:
+            raise GripperRegisterFault(st.fault)
+
+    def activate(self) -> None:
+        """Reset, then activate (the fingers close and open once to calibrate). Blocks until
+        gSTA = 3 or ``activation_timeout_s``; raises GripperFault. The reset clears a latched fault."""
+        self._write(0)  # clear rACT: a reset
+        deadline = time.monotonic() + self.cfg.activation_timeout_s
+        while self.status().sta != GSTA_RESET and time.monotonic() < deadline:
+            time.sleep(0.01)
+        self._write(rACT)
+        while True:
+            st = self.status()
+            if st.fault and st.fault not in (0x05, 0x06, 0x07):
+                raise GripperRegisterFault(st.fault)
+            if st.ready:
+                return
+            if time.monotonic() > deadline:
+                raise GripperTimeout(f"the gripper did not finish activating within "
+                                     f"{self.cfg.activation_timeout_s:g} s (gSTA {st.sta})",
+                                     hint="check that nothing blocks the fingers, then retry")
+            time.sleep(0.02)
+
+    def move(self, position: float, speed: float = 1.0, force: float = 0.5) -> GripperStatus:
+        """Go to ``position`` (0 open … 1 closed) at ``speed`` and ``force`` (0…1); block until
+        the fingers stop (at the position or on an object) or ``move_timeout_s``. Returns the
+        final status (``object_detected`` tells whether something is held).
+
+        Fault 0x09 (the gripper heard nothing for a second: the keep-alive was off or the link
+        stalled) is cleared by re-activating first, which the manual requires for it; activation
+        moves the fingers, which this command is about to do anyway. Other faults raise.
+
+        The gripper starts a motion on a rising edge of rGTO or a changed request: the same
+        request again would start nothing and its gOBJ would still describe the last motion, so
+        rGTO is cleared first (until gGTO reads 0) and only a status read after the new edge counts.
+        """
+        pr, sp, fr = _to_byte(position, "position"), _to_byte(speed, "speed"), _to_byte(force, "force")
+        st = self.status()
+        if st.fault == 0x09:
+            log.warning("gripper fault 0x09 (no communication for 1 s): re-activating it")
+            self.activate()
+            st = self.status()
+        self._raise_fault(st)
+        if not st.ready:
+            raise GripperFault("the gripper is not activated", hint="call activate() first")
+        deadline = time.monotonic() + self.cfg.move_timeout_s
+        if st.going:
+            self._write(rACT, pr, sp, fr)  # rGTO = 0: the next write is a fresh edge
+            while self.status().going:
+                if time.monotonic() > deadline:
+                    raise GripperTimeout("the gripper did not clear its go-to bit (gGTO)")
+                time.sleep(0.005)
+        self._write(rACT | rGTO, pr, sp, fr)
+        while True:
+            st = self.status()
+            self._raise_fault(st)
+            # gOBJ only describes THIS request once gGTO is set again and gPR echoes it
+            if st.going and st.position_request == pr and st.obj != GOBJ_MOVING:
+                return st
+            if time.monotonic() > deadline:
+                raise GripperTimeout(f"the fingers did not stop within {self.cfg.move_timeout_s:g} s "
+                                     f"(position {st.position}/255, request {pr})")
+            time.sleep(0.01)
+
+    def open(self) -> None:
+        """Open fully at full speed; blocks until done; raises GripperFault."""
+        self.move(0.0, speed=1.0, force=self.cfg.default_force)
+
+    def grip(self, position: float = 1.0, speed: float = 1.0, force: float = 0.5) -> None:
+        """Close to ``position`` (0 open … 1 closed) at ``speed``/``force`` (0…1); blocks until
+        the fingers stop; raises GripperFault."""
+        self.move(position, speed, force)
+
+    def opening_m(self, st: GripperStatus | None = None) -> float:
+        """Approximate finger opening, m (gPO is linear in the stroke to within a few mm; a real
+        2F-85 reads about 13 fully open and 228 fully closed, not 0 and 255)."""
+        st = st or self.status()
+        return STROKE_M[self.cfg.model] * (1.0 - st.position / 255.0)
+
+
+class RobotiqGripper(RobotiqBase):
+    """A Robotiq 2F-85 / 2F-140 over Modbus RTU. Implements ``Gripper``.
+
+    ``cfg.port`` is a serial device (``/dev/ttyUSB0``: a USB-RS485 adapter) or a pyserial URL
+    (``socket://CONTROLLER:54321``: an e-Series arm's tool communication interface forwarded to a
+    TCP port on the controller), opened with ``serial.serial_for_url`` (``serial.Serial`` refuses
+    URLs). ``serial_factory(port, baudrate, timeout, write_timeout)`` replaces the opening (tests).
+    """
+
+    transport = "Modbus RTU"
+
+    def __init__(self, cfg: GripperConfig, serial_factory: Callable[..., Any] | None = None):
+        super().__init__(cfg)
+        self._factory = serial_factory
+        self._ser: Any = None
+
+    @property
+    def is_connected(self) -> bool:
+        return self._ser is not None and bool(getattr(self._ser, "is_open", False))
+
+    def _open(self) -> None:
+        import serial  # pyserial, only for this driver
+
+        cfg = self.cfg
+        url = "://" in cfg.port
+        try:
+            if self._factory is not None:
+                self._ser = self._factory(cfg.port, cfg.baudrate, cfg.timeout_s, cfg.timeout_s)
+            else:
+                self._ser = serial.serial_for_url(cfg.port, baudrate=cfg.baudrate, bytesize=8, parity="N",
+                                                  stopbits=1, timeout=cfg.timeout_s, write_timeout=cfg.timeout_s,
+                                                  exclusive=True)
+        except (serial.SerialException, OSError, ValueError) as e:
+            self._ser = None
+            busy = "lock" in str(e).lower() or "busy" in str(e).lower()
+            if busy:
+                hint = "another program holds the port: close it"
+            elif url:
+                hint = ("check the controller's address and that the tool communication interface is enabled "
+                        "(Installation → General → Tool I/O, 115200 8N1) and forwarded to that TCP port")
+            else:
+                hint = None
+            raise GripperDisconnected(f"cannot open the gripper's port {cfg.port}: {e}", hint=hint) from e
+
+    def _close_transport(self) -> None:
         ser, self._ser = self._ser, None
         if ser is not None:
-            try:
-                ser.close()
-            except Exception:
-                pass
+            ser.close()
 
     # --- Modbus RTU -------------------------------------------------------------------------
 
@@ -239,8 +412,15 @@ class RobotiqGripper:
                 raise GripperTimeout(f"writing to the gripper on {self.cfg.port} timed out "
                                      f"after {self.cfg.timeout_s:g} s") from e
             except _link_errors(serial) as e:
-                self.close()
+                self._ser = None  # the keep-alive ends on its own (it never joins itself or this call)
+                self._closing.set()
+                try:
+                    ser.close()
+                except Exception:
+                    pass
                 raise GripperDisconnected(f"the serial link to the gripper on {self.cfg.port} is lost: {e}") from e
+            finally:
+                self._last_exchange = time.monotonic()
         expected = 5 if len(reply) >= 2 and reply[1] == (fc | 0x80) else reply_len
         if len(reply) < expected:
             raise GripperTimeout(f"no complete answer from the gripper (slave {slave}) within "
@@ -270,70 +450,11 @@ class RobotiqGripper:
         if struct.unpack(">HH", reply[2:6]) != (ACTION_REGISTER, 3):
             raise GripperFault(f"the gripper acknowledged the wrong registers: {reply.hex(' ')}")
 
-    # --- gripper ----------------------------------------------------------------------------
+    def _write(self, action: int, position: int = 0, speed: int = 0, force: int = 0) -> None:
+        self.write_action_registers(action, position, speed, force)
 
     def status(self) -> GripperStatus:
         """Read and decode the status registers; never raises for a fault code (see ``fault``)."""
-        return GripperStatus.decode(self.read_status_registers())
-
-    def _raise_fault(self, st: GripperStatus) -> None:
-        if st.fault in (0x05, 0x06, 0x07):
-            raise GripperRegisterFault(st.fault, f"the gripper is not activated (fault 0x{st.fault:02X}): "
-                                                 "call activate() first")
-        if st.fault:
-            raise GripperRegisterFault(st.fault)
-
-    def activate(self) -> None:
-        """Reset, then activate (the fingers open and close once to calibrate). Blocks until
-        gSTA = 3 or ``activation_timeout_s``; raises GripperFault."""
-        self.write_action_registers(0)  # clear rACT: a reset, also clears a latched fault
-        time.sleep(0.01)
-        self.write_action_registers(rACT)
-        deadline = time.monotonic() + self.cfg.activation_timeout_s
-        while True:
-            st = self.status()
-            if st.fault and st.fault not in (0x05, 0x06, 0x07):
-                raise GripperRegisterFault(st.fault)
-            if st.ready:
-                return
-            if time.monotonic() > deadline:
-                raise GripperTimeout(f"the gripper did not finish activating within "
-                                     f"{self.cfg.activation_timeout_s:g} s (gSTA {st.sta})",
-                                     hint="check that nothing blocks the fingers, then retry")
-            time.sleep(0.02)
-
-    def move(self, position: float, speed: float = 1.0, force: float = 0.5) -> GripperStatus:
-        """Go to ``position`` (0 open … 1 closed) at ``speed`` and ``force`` (0…1); block until
-        the fingers stop (at the position or on an object) or ``move_timeout_s``. Returns the
-        final status (``object_detected`` tells whether something is held)."""
-        pr, sp, fr = _to_byte(position, "position"), _to_byte(speed, "speed"), _to_byte(force, "force")
-        st = self.status()
-        self._raise_fault(st)
-        if not st.ready:
-            raise GripperFault("the gripper is not activated", hint="call activate() first")
-        self.write_action_registers(rACT | rGTO, pr, sp, fr)
-        deadline = time.monotonic() + self.cfg.move_timeout_s
-        while True:
-            st = self.status()
-            self._raise_fault(st)
-            # gOBJ only describes THIS request once the gripper echoes its position (gPR)
-            if st.position_request == pr and st.obj != GOBJ_MOVING:
-                return st
-            if time.monotonic() > deadline:
-                raise GripperTimeout(f"the fingers did not stop within {self.cfg.move_timeout_s:g} s "
-                                     f"(position {st.position}/255, request {pr})")
-            time.sleep(0.01)
-
-    def open(self) -> None:
-        """Open fully at full speed; blocks until done; raises GripperFault."""
-        self.move(0.0, speed=1.0, force=self.cfg.default_force)
-
-    def grip(self, position: float = 1.0, speed: float = 1.0, force: float = 0.5) -> None:
-        """Close to ``position`` (0 open … 1 closed) at ``speed``/``force`` (0…1); blocks until
-        the fingers stop; raises GripperFault."""
-        self.move(position, speed, force)
-
-    def opening_m(self, st: GripperStatus | None = None) -> float:
-        """Approximate finger opening, m (gPO is linear in the stroke to within a few mm)."""
-        st = st or self.status()
-        return STROKE_M[self.cfg.model] * (1.0 - st.position / 255.0)
+        st = GripperStatus.decode(self.read_status_registers())
+        self.last_status = st
+        return st

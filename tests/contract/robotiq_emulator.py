@@ -1,9 +1,11 @@
-"""A Robotiq 2F gripper played on the master side of a pty pair (HARDWARE.md: os.openpty,
-tty.setraw(master), the driver opens os.ttyname(slave)).
+"""A Robotiq 2F gripper played on the master side of a pty pair (os.openpty, tty.setraw on the
+master, the driver opens os.ttyname(slave)).
 
-It parses Modbus RTU frames (FC04 read input registers, FC16 write multiple registers, also
-FC03 as the real gripper accepts it), checks their CRC (a bad request gets no answer, as on a
-real slave), keeps Robotiq's register map and moves the fingers in time. ``mode`` injects
+It parses Modbus RTU frames with our own framing (FC04 read input registers, FC16 write multiple
+registers, also FC03 as the real gripper accepts it), checks their CRC (a bad request gets no
+answer, as on a real slave), and plays the gripper of :class:`GripperModel` (travel limits,
+activation stroke, the 1 s communication watchdog, faults). The independent check of the same
+driver is tests/contract/robotiq_servers.py (pymodbus's RTU server). ``mode`` injects
 faults: "silent" (answers nothing), "bad_crc" (corrupts the reply's CRC), "exception"
 (Modbus exception 2); ``fault`` sets gFLT; ``unplug()`` closes the master (a pulled cable).
 """
@@ -17,72 +19,24 @@ import threading
 import time
 import tty
 
+from contract.robotiq_model import GripperModel
 from fitngp.drivers.robotiq import crc16_modbus, with_crc
 
 
-class RobotiqEmulator:
-    def __init__(self, slave_id: int = 9, travel_s: float = 0.1, activation_s: float = 0.05):
+class RobotiqEmulator(GripperModel):
+    def __init__(self, slave_id: int = 9, travel_s: float = 0.1, activation_s: float = 0.05, **model):
+        super().__init__(travel_s=travel_s, activation_s=activation_s, **model)
         self.master, self._slave_fd = os.openpty()
         tty.setraw(self.master)
         tty.setraw(self._slave_fd)
         self.port = os.ttyname(self._slave_fd)
         self.slave_id = slave_id
-        self.travel_s = travel_s  # full stroke at full speed
-        self.activation_s = activation_s
-        self.action = bytearray(6)  # rACT/rGTO…, reserved, reserved, rPR, rSP, rFR
-        self.position = 0.0  # gPO, 0…255
-        self.obj = 0
-        self.sta = 0
-        self.fault = 0
-        self.object_at: float | None = None  # an object stops the fingers here when closing
         self.mode = "normal"
         self.requests: list[bytes] = []
-        self._activated_at: float | None = None
-        self._last = time.monotonic()
-        self._lock = threading.Lock()
         self._stop = threading.Event()
         self._unplugged = False
         self._thread = threading.Thread(target=self._run, daemon=True, name="robotiq-emulator")
         self._thread.start()
-
-    # --- the physical gripper -----------------------------------------------------------------
-
-    def _update(self) -> None:
-        now = time.monotonic()
-        dt, self._last = now - self._last, now
-        act, pr, sp = self.action[0], self.action[3], self.action[4]
-        if not act & 0x01:
-            self.sta, self._activated_at, self.obj = 0, None, 0
-            return
-        if self._activated_at is None:
-            self._activated_at = now
-            self.sta = 1
-        if self.sta == 1 and now - self._activated_at >= self.activation_s:
-            self.sta = 3
-        if self.sta != 3 or not act & 0x08:
-            return
-        rate = 255.0 / self.travel_s * (0.2 + 0.8 * sp / 255.0)
-        target = float(pr)
-        if self.object_at is not None and target > self.position and target > self.object_at:
-            target = self.object_at
-        step = rate * dt
-        if abs(target - self.position) <= step:
-            self.position = target
-            if self.object_at is not None and target == self.object_at and pr > self.object_at:
-                self.obj = 2  # stopped on contact while closing
-            else:
-                self.obj = 3
-        else:
-            self.position += step if target > self.position else -step
-            self.obj = 0
-
-    def status_bytes(self) -> bytes:
-        with self._lock:
-            self._update()
-            act = self.action[0]
-            gsta = (act & 0x01) | (act & 0x08) | (self.sta << 4) | (self.obj << 6)
-            gpr = self.action[3] if act & 0x08 else 0
-            return bytes([gsta, 0, self.fault & 0x0F, gpr, int(round(self.position)), 0x05])
 
     # --- the serial line -----------------------------------------------------------------------
 
@@ -102,11 +56,7 @@ class RobotiqEmulator:
             addr, count, nbytes = struct.unpack(">HHB", frame[2:7])
             if addr != 0x03E8 or count != 3 or nbytes != 6:
                 return with_crc(bytes([slave, fc | 0x80, 0x02]))
-            with self._lock:
-                self._update()
-                self.action[:] = frame[7:13]
-                if not self.action[0] & 0x01:
-                    self.fault = 0  # a reset clears the fault
+            self.write_action(frame[7:13])
             return with_crc(frame[:6])
         return with_crc(bytes([slave, fc | 0x80, 0x01]))
 
@@ -145,6 +95,8 @@ class RobotiqEmulator:
             self.requests.append(frame)
             if crc16_modbus(frame) != 0 or self.mode == "silent":
                 continue  # a Modbus slave does not answer a frame it cannot trust
+            if frame[0] == self.slave_id:
+                self.heard()
             reply = self._reply(frame)
             if reply is None:
                 continue
