@@ -29,10 +29,13 @@ from fitngp.drivers import ur
 from fitngp.drivers.base import (
     ArmDisconnected,
     ArmFault,
+    ArmPoweredOff,
     ArmStatus,
     JointTrajectory,
     LimitViolation,
     ProtectiveStop,
+    RegistersInUse,
+    RemoteControlRequired,
     StaleState,
 )
 from fitngp.drivers.config import ArmConfig
@@ -98,7 +101,8 @@ def _real_params(cls, name: str) -> list[tuple[str, bool]]:
 @pytest.mark.parametrize("real_mod, cls_name, fake, methods", [
     ("rtde_control", "RTDEControlInterface", FakeRTDEControlInterface,
      ["__init__", "servoJ", "servoStop", "initPeriod", "waitPeriod", "getStepTime", "setTcp", "setPayload",
-      "isJointsWithinSafetyLimits", "isProgramRunning", "reuploadScript", "isConnected", "disconnect", "stopJ"]),
+      "isJointsWithinSafetyLimits", "isProgramRunning", "reuploadScript", "isConnected", "disconnect", "stopJ",
+      "stopScript"]),
     ("rtde_receive", "RTDEReceiveInterface", FakeRTDEReceiveInterface,
      ["__init__", "getActualQ", "getActualQd", "getActualTCPPose", "getTimestamp", "isConnected",
       "isProtectiveStopped", "isEmergencyStopped", "getSafetyStatusBits", "getRobotMode", "disconnect"]),
@@ -374,10 +378,52 @@ def test_not_in_remote_control_says_so_and_releases_everything():
     c = FAKES[host] = FakeController()
     c.remote_control = False
     arm = UrArm(ArmConfig(driver="ur", host=host), sdk=fake_sdk(), probe=fake_probe())
-    with pytest.raises(ArmFault, match="remote control"):
+    with pytest.raises(RemoteControlRequired, match="local mode") as err:
         arm.connect()
+    assert "Remote Control" in err.value.hint  # what to do on the pendant
     assert "receive.disconnect" in [n for n, _ in c.log]
     assert not arm.is_connected
+
+
+def test_close_stops_the_control_script_on_the_controller(cell):
+    c, arm = cell
+    arm.close()
+    names = [n for n, _ in c.log]
+    assert "stopScript" in names and names.index("stopScript") < names.index("control.disconnect")
+    assert not c.program_running
+
+
+def test_upper_range_registers_is_passed_to_ur_rtde_as_its_flag():
+    import rtde_control
+
+    real = rtde_control.RTDEControlInterface
+    assert ur.FLAG_UPLOAD_SCRIPT == int(real.FLAG_UPLOAD_SCRIPT)
+    assert ur.FLAG_UPPER_RANGE_REGISTERS == int(real.FLAG_UPPER_RANGE_REGISTERS)
+    flags = {}
+    for upper in (False, True):
+        host = f"fake-ur-{next(_ids)}"
+        FAKES[host] = FakeController()
+        arm = UrArm(ArmConfig(driver="ur", host=host, upper_range_registers=upper), sdk=fake_sdk(),
+                    probe=fake_probe())
+        arm.connect()
+        flags[upper] = arm._ctrl.flags
+        arm.close()
+    assert flags == {False: 1, True: 1 | 8}
+
+
+@pytest.mark.parametrize("message, fault, words", [
+    ("ur_rtde: Please enable remote control on the robot!", RemoteControlRequired, "Remote Control"),
+    ("One of the RTDE input registers are already in use! Currently you must disable the EtherNet/IP adapter, "
+     "PROFINET or any MODBUS unit configured on the robot. This might change in the future.", RegistersInUse,
+     "upper_range_registers"),
+    ("ur_rtde: Failed to start control script, before timeout of 5 seconds", ArmFault, "popup"),
+])
+def test_control_setup_errors_become_typed_faults_that_say_what_to_do(message, fault, words):
+    err = ur.control_setup_fault("192.168.1.10", RuntimeError(message), robot_mode=7)
+    assert type(err) is fault and words in str(err) and "192.168.1.10" in str(err)
+    powered_off = ur.control_setup_fault("h", RuntimeError("ur_rtde: Failed to start control script, before "
+                                                           "timeout of 5 seconds"), robot_mode=3)
+    assert isinstance(powered_off, ArmPoweredOff) and "POWER_OFF" in str(powered_off) and "START" in str(powered_off)
 
 
 def test_cb3_at_500hz_is_refused_with_the_fix():

@@ -32,7 +32,15 @@ import numpy as np
 import pytest
 import rtde_receive
 
-from fitngp.drivers.base import ArmDisconnected, ArmStatus, StaleState
+from fitngp.drivers.base import (
+    ArmDisconnected,
+    ArmFault,
+    ArmPoweredOff,
+    ArmStatus,
+    RegistersInUse,
+    RemoteControlRequired,
+    StaleState,
+)
 from fitngp.drivers.rtde_wire import probe_rtde
 from fitngp.drivers.ur import RECEIVE_VARIABLES, UrReceiver
 
@@ -264,8 +272,78 @@ def test_urarm_connects_and_streams_servoj_through_real_ur_rtde(ur_cell):
     speed, acc, t, lookahead, gain = servos[0][6:11]
     assert t == pytest.approx(0.002) and (lookahead, gain) == (arm.cfg.servo_lookahead_s, arm.cfg.servo_gain)
     assert cmds[-1]["cmd"] == SERVO_STOP
-    assert not [c for c in cmds if c["cmd"] not in (SERVOJ, SERVO_STOP, SET_TCP, SET_PAYLOAD, IS_JOINTS_WITHIN, 26)]
+    # nothing else: no getStepTime (ur_rtde reads its answer from a register its script may not have written yet)
+    assert not [c for c in cmds if c["cmd"] not in (SERVOJ, SERVO_STOP, SET_TCP, SET_PAYLOAD, IS_JOINTS_WITHIN)]
     assert "unlock protective stop" not in [x.lower() for x in d["dashboard"]]
+
+
+# --- controller setup errors, through real ur_rtde at an address that is not 127.0.0.1 --------
+
+# ur_rtde skips its remote-control check for 127.0.0.1 and localhost only: at CONTROL_HOST it asks
+# the dashboard "is in remote control" as it does on a real controller
+
+
+@pytest.mark.parametrize("setup, probe, fault, says", [
+    pytest.param("remote_control off", True, RemoteControlRequired, "Please enable remote control", id="local-mode"),
+    pytest.param("fieldbus on", True, RegistersInUse, "already in use", id="registers-in-use"),
+    pytest.param("set robot_mode 3", True, ArmPoweredOff, "POWER_OFF", id="powered-off-probe"),
+    # without the probe's check ur_rtde waits 5 s for its script, which a powered-off arm never starts
+    pytest.param("set robot_mode 3", False, ArmPoweredOff, "Failed to start control script", id="powered-off-ur-rtde"),
+    pytest.param("script_starts off", True, ArmFault, "Failed to start control script", id="script-never-starts"),
+])
+def test_controller_setup_errors_are_typed_faults_that_say_what_to_do(setup, probe, fault, says):
+    from fitngp.drivers.config import ArmConfig
+    from fitngp.drivers.ur import UrArm, probe_controller
+
+    assert CONTROL_HOST != "127.0.0.1"
+    server = ControlServer()
+    arm = UrArm(ArmConfig(driver="ur", host=CONTROL_HOST), probe=probe_controller if probe else None)
+    faulthandler.dump_traceback_later(60, exit=True)
+    try:
+        server.cmd(setup)
+        with pytest.raises(ArmFault) as err:
+            arm.connect()
+        assert type(err.value) is fault, err.value
+        assert says in str(err.value) and CONTROL_HOST in str(err.value)
+        assert err.value.hint and err.value.hint in str(err.value)  # what to do on the pendant
+        assert not arm.is_connected
+        if fault is RegistersInUse:
+            assert "upper_range_registers" in err.value.hint
+    finally:
+        arm.close()
+        faulthandler.cancel_dump_traceback_later()
+        server.close()
+
+
+def test_upper_range_registers_get_past_a_fieldbus_and_stream():
+    from fitngp.drivers.config import ArmConfig
+    from fitngp.drivers.ur import UrArm
+
+    server = ControlServer()
+    arm = UrArm(ArmConfig(driver="ur", host=CONTROL_HOST, upper_range_registers=True))
+    faulthandler.dump_traceback_later(60, exit=True)
+    try:
+        server.cmd("fieldbus on")
+        arm.connect()
+        traj = wrist_move(arm.joint_positions(), 0.1)
+        arm.execute(traj)
+        np.testing.assert_allclose(arm.joint_positions(), traj.q[-1], atol=1e-9)
+        cmds = server.dump()["commands"]
+        assert cmds and {c["register"] for c in cmds} == {24}  # every command in registers 24–47
+    finally:
+        arm.close()
+        faulthandler.cancel_dump_traceback_later()
+        server.close()
+
+
+def test_close_stops_the_control_script(ur_cell):
+    server, arm = ur_cell
+    arm.execute(wrist_move(arm.joint_positions(), 0.05))
+    assert server.dump()["state"]["runtime_state"] == 2  # PLAYING: ur_rtde's script runs
+    arm.close()
+    d = server.dump()
+    assert d["commands"][-1]["cmd"] == STOP_SCRIPT
+    assert d["state"]["runtime_state"] == 1  # STOPPED: nothing of ours keeps running on the controller
 
 
 DROP_CHILD = r"""

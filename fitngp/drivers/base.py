@@ -57,6 +57,27 @@ class ArmDisconnected(ArmFault):
     hint = "check the network cable and that the robot is in remote control mode, then resume"
 
 
+class RemoteControlRequired(ArmFault):
+    """The controller is in local mode: it refuses programs and commands from the network."""
+
+    hint = ("on the teach pendant switch to Remote Control (the Local/Remote button at the top right; if it is "
+            "missing: Settings → System → Remote Control → Enable first), then connect again")
+
+
+class RegistersInUse(ArmFault):
+    """A fieldbus adapter on the controller holds the RTDE input registers ur_rtde needs."""
+
+    hint = ("on the teach pendant disable the EtherNet/IP, PROFINET and MODBUS client units (Installation → "
+            "Fieldbus), or set arm.upper_range_registers: true to use registers 24–47, then connect again")
+
+
+class ArmPoweredOff(ArmFault):
+    """The arm is not powered on with its brakes released, so no program can run."""
+
+    hint = ("on the teach pendant press the robot-mode button (bottom left), ON, then START to release the "
+            "brakes, and connect again")
+
+
 class StaleState(ArmDisconnected):
     """The controller stopped sending fresh state (timestamp frozen)."""
 

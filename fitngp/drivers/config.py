@@ -54,6 +54,9 @@ class ArmConfig:
     following_error_rad: float = option(
         0.05, "during a move the arm must stay this close to a setpoint of the last 2 lookahead times, rad",
         gt=0, le=0.5)
+    upper_range_registers: bool = option(
+        False, "ur_rtde uses RTDE registers 24–47 instead of 0–23, for a controller whose fieldbus adapter "
+               "(EtherNet/IP, PROFINET, MODBUS) holds the lower ones (ur driver)")
     isolate_process: bool = option(
         True, "run ur_rtde in a child process: its constructors hold the GIL and it can crash on a dropped "
               "connection; neither may freeze or kill the app (ur driver)")

@@ -293,9 +293,13 @@ class RtdeServer:
                     reply(CONTROL_PACKAGE_SETUP_OUTPUTS, struct.pack(">B", 1 if ok else 0) + ",".join(types).encode())
                 elif ptype == CONTROL_PACKAGE_SETUP_INPUTS:
                     names = [n for n in payload.decode().split(",") if n]
-                    types = [input_type(n) for n in names]
-                    inputs.append(list(zip(names, types)))
-                    reply(CONTROL_PACKAGE_SETUP_INPUTS, struct.pack(">B", len(inputs)) + ",".join(types).encode())
+                    taken = self.inputs_in_use(names)
+                    types = ["IN_USE" if n in taken else input_type(n) for n in names]
+                    recipe_id = 0
+                    if not taken:
+                        inputs.append(list(zip(names, types)))
+                        recipe_id = len(inputs)
+                    reply(CONTROL_PACKAGE_SETUP_INPUTS, struct.pack(">B", recipe_id) + ",".join(types).encode())
                 elif ptype == CONTROL_PACKAGE_START:
                     reply(CONTROL_PACKAGE_START, struct.pack(">B", 1 if recipe else 0))
                     if recipe and sender is None:
@@ -319,6 +323,11 @@ class RtdeServer:
         finally:
             streaming.clear()
             conn.close()
+
+    def inputs_in_use(self, names: list[str]) -> set[str]:
+        """The inputs of a requested recipe that another client (a fieldbus adapter) holds; a
+        plain server has none."""
+        return set()
 
     def on_input(self, values: dict, conn_id: int) -> None:
         """A data package the client sent on RTDE connection ``conn_id`` (1, 2, … in the order
@@ -397,7 +406,16 @@ class UrControllerServer(RtdeServer):
         self.drop_after_servo: int | None = None
         self._servos = 0
         self.state.update({"robot_status_bits": 1, "runtime_state": RUNTIME_STOPPED, "output_int_register_0": 0,
-                           "output_int_register_1": 1, "output_double_register_0": 0.002})
+                           "output_int_register_1": 1, "output_double_register_0": 0.002,
+                           "output_int_register_24": 0, "output_int_register_25": 1,
+                           "output_double_register_24": 0.002})
+        self.remote_control = True
+        """False: the pendant is in local mode (the dashboard's 'is in remote control' says false)."""
+        self.fieldbus = False
+        """True: a fieldbus adapter (EtherNet/IP, PROFINET, MODBUS) holds the input registers 0–23."""
+        self.script_starts = True
+        """False: an uploaded program never starts (a popup on the pendant); it never starts either
+        while the arm is not RUNNING (robot_mode 7)."""
         self._extra = [socket.create_server((host, port)) for port in (29999, 30001, 30002, 30003)]
         for srv in self._extra:
             srv.settimeout(0.2)
@@ -419,11 +437,20 @@ class UrControllerServer(RtdeServer):
             srv.close()
         super().close()
 
+    def inputs_in_use(self, names: list[str]) -> set[str]:
+        if not self.fieldbus:
+            return set()
+        lower = tuple(f"input_{kind}_register_{i}" for kind in ("int", "double", "bit") for i in range(24))
+        return {n for n in names if n in lower}
+
     def _program(self, running: bool) -> None:
         with self.lock:
+            if running and not (self.script_starts and self.state.get("robot_mode") == 7):
+                return
             self.state["robot_status_bits"] = 3 if running else 1  # power on | program running
             self.state["runtime_state"] = RUNTIME_PLAYING if running else RUNTIME_STOPPED
-            self.state["output_int_register_0"] = SCRIPT_RDY_FOR_CMD if running else 0
+            for off in (0, 24):  # the lower and the upper register range (ur_rtde's flag)
+                self.state[f"output_int_register_{off}"] = SCRIPT_RDY_FOR_CMD if running else 0
 
     def _accept_other(self, srv: socket.socket, handler) -> None:
         while not self._closed.is_set():
@@ -473,7 +500,9 @@ class UrControllerServer(RtdeServer):
                 with self.lock:
                     self.dashboard.append(line)
                 key = line.lower()
-                if key == "stop":
+                if key == "is in remote control":
+                    answer = "true" if self.remote_control else "false"
+                elif key == "stop":
                     self._program(False)
                     answer = "Stopped"
                 elif key == "unlock protective stop":
@@ -490,7 +519,8 @@ class UrControllerServer(RtdeServer):
             conn.close()
 
     def on_input(self, values: dict, conn_id: int) -> None:
-        cmd = values.get("input_int_register_0")
+        off = 24 if "input_int_register_24" in values else 0  # ur_rtde's upper range registers
+        cmd = values.get(f"input_int_register_{off}")
         if cmd is None:
             return
         drop = False
@@ -498,10 +528,11 @@ class UrControllerServer(RtdeServer):
             running = self.state["runtime_state"] == RUNTIME_PLAYING
             if cmd == CMD_NO_CMD:
                 if running:
-                    self.state["output_int_register_0"] = SCRIPT_RDY_FOR_CMD
+                    self.state[f"output_int_register_{off}"] = SCRIPT_RDY_FOR_CMD
                 return
-            doubles = [values[k] for k in (f"input_double_register_{i}" for i in range(48)) if k in values]
-            self.commands.append({"cmd": int(cmd), "doubles": doubles, "connection": conn_id, "t": time.monotonic()})
+            doubles = [values[k] for k in (f"input_double_register_{i}" for i in range(off, 48)) if k in values]
+            self.commands.append({"cmd": int(cmd), "doubles": doubles, "connection": conn_id, "t": time.monotonic(),
+                                  "register": off})
             if cmd == CMD_SERVOJ:
                 self.state["actual_q"] = doubles[:6]
                 self.state["target_q"] = doubles[:6]
@@ -512,7 +543,7 @@ class UrControllerServer(RtdeServer):
                 self.state["runtime_state"] = RUNTIME_STOPPED
                 return
             if cmd not in CONTINUOUS_COMMANDS:
-                self.state["output_int_register_0"] = SCRIPT_DONE_WITH_CMD
+                self.state[f"output_int_register_{off}"] = SCRIPT_DONE_WITH_CMD
         if drop:
             self.drop_after_servo = None
             threading.Thread(target=self.drop, daemon=True).start()
@@ -521,7 +552,7 @@ class UrControllerServer(RtdeServer):
 def main(argv: list[str] | None = None) -> int:
     """Run an RtdeServer (``--control``: a UrControllerServer); print ``listening HOST PORT`` and
     obey stdin lines: ``set NAME v1,v2,...`` (or one number), ``stall``, ``resume``, ``drop``,
-    ``drop_after_servo N``, ``dump`` (prints a JSON line), ``quit``. Answers ``ok CMD``."""
+    ``drop_after_servo N``, ``remote_control on|off``, ``fieldbus on|off``, ``script_starts on|off``, ``dump`` (prints a JSON line), ``quit``. Answers ``ok CMD``."""
     p = argparse.ArgumentParser(prog="python -m fitngp.drivers.rtde_wire", description=main.__doc__)
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=30004)
@@ -547,6 +578,8 @@ def main(argv: list[str] | None = None) -> int:
                 server.drop()
             elif cmd == "drop_after_servo" and isinstance(server, UrControllerServer):
                 server.drop_after(int(rest[0]))
+            elif cmd in ("remote_control", "fieldbus", "script_starts") and isinstance(server, UrControllerServer):
+                setattr(server, cmd, rest[0] == "on")
             elif cmd == "dump":  # one JSON line: the state and what the server received
                 with server.lock:
                     print(json.dumps({"state": server.state, "commands": getattr(server, "commands", []),

@@ -49,12 +49,15 @@ import numpy as np
 from fitngp.drivers.base import (
     ArmDisconnected,
     ArmFault,
+    ArmPoweredOff,
     ArmStatus,
     EmergencyStop,
     JointState,
     JointTrajectory,
     LimitViolation,
     ProtectiveStop,
+    RegistersInUse,
+    RemoteControlRequired,
     StaleState,
 )
 from fitngp.drivers.config import ArmConfig
@@ -86,6 +89,14 @@ SERVO_UNUSED_SPEED = 0.5
 SERVO_UNUSED_ACCELERATION = 0.5
 SERVO_STOP_DECELERATION = 10.0  # ur_rtde's default for servoStop
 SCRIPT_START_TIMEOUT_S = 5.0  # as ur_rtde's own waitForProgramRunning
+# RTDEControlInterface's flags (rtde_control.RTDEControlInterface.FLAG_*; tests check these values)
+FLAG_UPLOAD_SCRIPT = 1
+FLAG_UPPER_RANGE_REGISTERS = 8
+# A servoJ send normally takes well under a millisecond. ur_rtde's reconnect inside a send re-uploads
+# and restarts the control script: hundreds of ms on the loopback controller (its program starts
+# 0.2 s after the upload), seconds on a real one. 100 ms sits far from both, and far above what a
+# loaded 2-core machine adds to a send (21 ms seen in CI).
+MAX_SEND_S = 0.1
 
 
 @dataclass(frozen=True)
@@ -93,7 +104,8 @@ class UrSdk:
     """How the driver builds ur_rtde's three interfaces. Tests pass fakes with the same signatures."""
 
     receive: Callable[[str, float, list[str]], Any]
-    control: Callable[[str, float], Any]
+    control: Callable[[str, float, int], Any]
+    """(host, frequency, flags) → RTDEControlInterface"""
     dashboard: Callable[[str, int], Any]
 
 
@@ -107,7 +119,7 @@ def ur_rtde_sdk() -> UrSdk:
         raise ArmFault(f"ur_rtde is not installed ({e})", hint="pip install ur-rtde") from e
     return UrSdk(
         receive=lambda host, f, variables: rtde_receive.RTDEReceiveInterface(host, f, variables),
-        control=lambda host, f: rtde_control.RTDEControlInterface(host, f),
+        control=lambda host, f, flags: rtde_control.RTDEControlInterface(host, f, flags),
         dashboard=lambda host, port: dashboard_client.DashboardClient(host, port),
     )
 
@@ -117,7 +129,8 @@ def probe_controller(host: str, timeout: float, dashboard_port: int = 29999) -> 
 
     Walks the RTDE receive handshake up to one data package (:func:`probe_rtde`) and opens the
     script and dashboard ports, each bounded by ``timeout``. Returns the controller version.
-    Raises ArmDisconnected naming what did not answer.
+    Raises ArmDisconnected naming what did not answer, ArmPoweredOff for an arm that is not
+    powered on with its brakes released (ur_rtde would wait 5 s for its script, then fail).
     """
     try:
         result = probe_rtde(host, RTDE_PORT, timeout, variables=("timestamp", "robot_mode"))
@@ -130,7 +143,37 @@ def probe_controller(host: str, timeout: float, dashboard_port: int = 29999) -> 
         except OSError as e:
             raise ArmDisconnected(f"the UR controller at {host} does not answer on its {what} port {port}: {e}",
                                   hint="is the robot in remote control mode, with the ports not blocked?") from e
+    mode = int(result.sample.get("robot_mode", ROBOT_MODE_RUNNING))
+    if mode != ROBOT_MODE_RUNNING:
+        raise ArmPoweredOff(f"the UR arm at {host} is in robot mode {mode} ({ROBOT_MODES.get(mode, '?')}), "
+                            "not RUNNING: no program can run on it")
     return result.controller_version
+
+
+def control_setup_fault(host: str, e: BaseException, robot_mode: int | None) -> ArmFault:
+    """ur_rtde's RTDEControlInterface constructor failed: name the controller setup that made it fail.
+
+    * "Please enable remote control on the robot!": the pendant is in local mode (ur_rtde asks the
+      dashboard, except for 127.0.0.1 and localhost);
+    * "One of the RTDE input registers are already in use!": a fieldbus adapter holds them;
+    * "Failed to start control script, before timeout of 5 seconds": the arm is powered off or its
+      brakes are on (``robot_mode``), or a popup or another program keeps the script from starting.
+    """
+    msg = str(e)
+    said = f"ur_rtde said: {msg.strip()}"
+    if "remote control" in msg.lower():
+        return RemoteControlRequired(f"the UR controller at {host} is in local mode ({said})")
+    if "in use" in msg.lower():
+        return RegistersInUse(f"the RTDE input registers of the UR controller at {host} are taken ({said})")
+    if "failed to start control script" in msg.lower() or "not running" in msg.lower():
+        if robot_mode is not None and robot_mode != ROBOT_MODE_RUNNING:
+            return ArmPoweredOff(f"the UR arm at {host} is in robot mode {robot_mode} "
+                                 f"({ROBOT_MODES.get(robot_mode, '?')}): ur_rtde's control script cannot start ({said})")
+        return ArmFault(f"ur_rtde's control script did not start on {host} ({said})",
+                        hint="look at the teach pendant: close any popup, clear a protective stop, stop any program "
+                             "that is running, check it is in Remote Control; then connect again")
+    return ArmFault(f"ur_rtde could not start its control script on {host}: {msg}",
+                    hint="is the robot in remote control mode (pendant, top right) and powered on?")
 
 
 def _call(what: str, fn: Callable, *args: Any) -> Any:
@@ -372,19 +415,19 @@ class UrArm:
             self.receiver.wait_fresh(max(cfg.connect_timeout_s, 5 * cfg.stale_after_s))
             self._dash = _call("DashboardClient", sdk.dashboard, cfg.host, cfg.dashboard_port)
             _call("DashboardClient.connect", self._dash.connect, int(cfg.connect_timeout_s * 1000))
+            flags = FLAG_UPLOAD_SCRIPT | (FLAG_UPPER_RANGE_REGISTERS if cfg.upper_range_registers else 0)
             try:
-                self._ctrl = sdk.control(cfg.host, cfg.frequency_hz)
+                self._ctrl = sdk.control(cfg.host, cfg.frequency_hz, flags)
             except RuntimeError as e:
-                raise ArmFault(f"ur_rtde could not start its control script on {cfg.host}: {e}",
-                               hint="is the robot in remote control mode (pendant, top right) and powered on?") from e
-            # a servoJ send normally takes < 1 ms; a reconnect inside it re-uploads and restarts the
-            # control script (100s of ms on a controller): 10 steps is far from both
-            self.control = NoReplayControl(self._ctrl, max_send_s=max(0.02, 10 * self.step_s))
-            step = float(_call("getStepTime", self._ctrl.getStepTime))
-            if step > 0 and abs(step - self.step_s) > 1e-4:
-                raise ArmFault(f"the controller's step time is {step * 1000:g} ms but frequency_hz "
-                               f"{cfg.frequency_hz:g} means {self.step_s * 1000:g} ms",
-                               hint=f"set arm.frequency_hz: {1.0 / step:g}")
+                try:
+                    mode: int | None = int(self._rcv.getRobotMode())
+                except Exception:
+                    mode = None
+                raise control_setup_fault(cfg.host, e, mode) from e
+            # The step time is not asked of the controller: ur_rtde's getStepTime() reads an output
+            # register that its script may not have written yet (a race); the probe's controller
+            # version already refused 500 Hz on a CB3.
+            self.control = NoReplayControl(self._ctrl, max_send_s=MAX_SEND_S)
             if not _call("setTcp", self._ctrl.setTcp, list(map(float, cfg.tcp_offset))):
                 raise ArmFault("the controller refused setTcp", hint="is the control script running? check the pendant")
             if not _call("setPayload", self._ctrl.setPayload, float(cfg.payload_kg), list(map(float, cfg.payload_cog))):
@@ -405,6 +448,7 @@ class UrArm:
         try:
             if self.control is not None:
                 self.control.servo_stop()
+            self._stop_script()
             for name in ("_ctrl", "_rcv", "_dash"):
                 obj = getattr(self, name)
                 setattr(self, name, None)
@@ -417,6 +461,16 @@ class UrArm:
             self.receiver = None
         finally:
             self._cmd_lock.release()
+
+    def _stop_script(self) -> None:
+        """End ur_rtde's control script on the controller, so no program of ours keeps running there
+        after we leave. Only on a live connection (ur_rtde would block in its own reconnect)."""
+        ctrl = self._ctrl
+        try:
+            if ctrl is not None and ctrl.isConnected():
+                ctrl.stopScript()
+        except Exception as e:
+            log.warning("stopScript failed: %s", e)
 
     # --- state ------------------------------------------------------------------------------
 
@@ -535,6 +589,13 @@ class UrArm:
             self._executing.set()
             try:
                 self._stream(setpoints, receiver, control)
+            except ArmDisconnected as e:
+                if isinstance(e, StaleState):  # a stall: the connection itself is still there
+                    raise
+                # latch it: ur_rtde's threads may reconnect by themselves a moment later, and a
+                # status() read then must still say DISCONNECTED until the operator's connect()
+                control.lost = control.lost or f"the connection dropped during a move ({e})"
+                raise
             finally:
                 self._executing.clear()
                 control.servo_stop()

@@ -146,6 +146,7 @@ class FakeRTDEControlInterface:
         if not self.c.remote_control:
             raise RuntimeError("ur_rtde: Please enable remote control on the robot!")
         self.c.record("control.__init__", hostname, frequency)
+        self.flags = flags
 
     # ur_rtde's sendCommand: refused on safety stop / script not running; replay after a drop
     def _send(self, name: str, *args) -> bool:
@@ -233,6 +234,10 @@ class FakeRTDEControlInterface:
     def isConnected(self) -> bool:
         return self.c.connected
 
+    def stopScript(self) -> None:
+        self.c.record("stopScript")
+        self.c.program_running = False
+
     def disconnect(self) -> None:
         self.c.record("control.disconnect")
 
@@ -273,7 +278,7 @@ def fake_sdk():
     from fitngp.drivers.ur import UrSdk
 
     return UrSdk(receive=lambda host, f, v: FakeRTDEReceiveInterface(host, f, v),
-                 control=lambda host, f: FakeRTDEControlInterface(host, f),
+                 control=lambda host, f, flags: FakeRTDEControlInterface(host, f, flags),
                  dashboard=lambda host, port: FakeDashboardClient(host, port))
 
 
@@ -296,5 +301,5 @@ def fake_sdk_autocreate():
         return host
 
     return UrSdk(receive=lambda host, f, v: FakeRTDEReceiveInterface(ensure(host), f, v),
-                 control=lambda host, f: FakeRTDEControlInterface(ensure(host), f),
+                 control=lambda host, f, flags: FakeRTDEControlInterface(ensure(host), f, flags),
                  dashboard=lambda host, port: FakeDashboardClient(ensure(host), port))
