@@ -324,10 +324,10 @@ class RtdeServer:
             streaming.clear()
             conn.close()
 
-    def inputs_in_use(self, names: list[str]) -> set[str]:
+    def inputs_in_use(self, names: list[str]) -> frozenset[str]:
         """The inputs of a requested recipe that another client (a fieldbus adapter) holds; a
         plain server has none."""
-        return set()
+        return frozenset()
 
     def on_input(self, values: dict, conn_id: int) -> None:
         """A data package the client sent on RTDE connection ``conn_id`` (1, 2, … in the order
@@ -437,11 +437,11 @@ class UrControllerServer(RtdeServer):
             srv.close()
         super().close()
 
-    def inputs_in_use(self, names: list[str]) -> set[str]:
+    def inputs_in_use(self, names: list[str]) -> frozenset[str]:
         if not self.fieldbus:
-            return set()
+            return frozenset()
         lower = tuple(f"input_{kind}_register_{i}" for kind in ("int", "double", "bit") for i in range(24))
-        return {n for n in names if n in lower}
+        return frozenset(n for n in names if n in lower)
 
     def _program(self, running: bool) -> None:
         with self.lock:
@@ -552,7 +552,8 @@ class UrControllerServer(RtdeServer):
 def main(argv: list[str] | None = None) -> int:
     """Run an RtdeServer (``--control``: a UrControllerServer); print ``listening HOST PORT`` and
     obey stdin lines: ``set NAME v1,v2,...`` (or one number), ``stall``, ``resume``, ``drop``,
-    ``drop_after_servo N``, ``remote_control on|off``, ``fieldbus on|off``, ``script_starts on|off``, ``dump`` (prints a JSON line), ``quit``. Answers ``ok CMD``."""
+    ``drop_after_servo N``, ``remote_control on|off``, ``fieldbus on|off``, ``script_starts on|off``,
+    ``dump`` (prints a JSON line), ``quit``. Answers ``ok CMD``."""
     p = argparse.ArgumentParser(prog="python -m fitngp.drivers.rtde_wire", description=main.__doc__)
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=30004)

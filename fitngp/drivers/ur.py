@@ -168,7 +168,8 @@ def control_setup_fault(host: str, e: BaseException, robot_mode: int | None) -> 
     if "failed to start control script" in msg.lower() or "not running" in msg.lower():
         if robot_mode is not None and robot_mode != ROBOT_MODE_RUNNING:
             return ArmPoweredOff(f"the UR arm at {host} is in robot mode {robot_mode} "
-                                 f"({ROBOT_MODES.get(robot_mode, '?')}): ur_rtde's control script cannot start ({said})")
+                                 f"({ROBOT_MODES.get(robot_mode, '?')}): ur_rtde's control script cannot start "
+                                 f"({said})")
         return ArmFault(f"ur_rtde's control script did not start on {host} ({said})",
                         hint="look at the teach pendant: close any popup, clear a protective stop, stop any program "
                              "that is running, check it is in Remote Control; then connect again")
