@@ -188,3 +188,81 @@ def test_configured_lens_position_overrides_the_calibration():
         assert board.pipelines[0].nodes[0].initialControl.getLensPosition() == 90 == cam.lens_position
     finally:
         cam.close()
+
+
+# --- sensor modes, busy, re-enumeration (first contact with a real OAK) ------------------------
+
+
+def test_the_fake_sensor_refuses_a_resolution_that_is_not_one_of_its_modes():
+    """As depthai does: Camera.build(sensorResolution=...) must be exactly a mode of the sensor."""
+    d = fake_dai(Board())
+    device = d.Device(d.Device.getAllAvailableDevices()[0])
+    node = d.Pipeline(device).create(d.node.Camera)
+    with pytest.raises(RuntimeError, match="no sensor config"):
+        node.build(CAM_A, sensorResolution=(1280, 720))
+    node.build(CAM_A, sensorResolution=(1920, 1080))
+
+
+@pytest.mark.parametrize("calib_size, fps, mode", [
+    ((3840, 2160), 30.0, (3840, 2160)),  # a mode itself
+    ((1280, 720), 30.0, (1920, 1080)),  # 16:9, not a mode: the nearest 16:9 mode
+    ((800, 600), 30.0, (1352, 1012)),  # 4:3: the binned 4:3 mode
+    ((3840, 2160), 60.0, (1920, 1080)),  # 4K runs at most 42 fps: the 16:9 mode that runs 60
+])
+def test_the_sensor_runs_the_nearest_of_its_own_modes_and_says_which(calib_size, fps, mode, caplog):
+    board = Board(calib_size=calib_size)
+    cam = OakCamera(cfg(fps=fps, exposure_us=8000, white_balance_k=5000), dai=fake_dai(board))
+    with caplog.at_level("INFO", logger="fitngp.drivers.oak"):
+        cam.connect()
+    try:
+        assert cam.sensor_mode == mode == board.pipelines[0].nodes[0].sensor_resolution
+        if mode != calib_size:
+            assert f"sensor mode {mode[0]}×{mode[1]}" in caplog.text
+        K, W, H = board.calib.getDefaultIntrinsics(CAM_A)  # same aspect ratio: the calibration's K carries over
+        assert cam.intrinsics().fx == pytest.approx(output_intrinsics(K, (W, H), (640, 480), "crop", (0.0,) * 5).fx)
+    finally:
+        cam.close()
+
+
+def test_a_calibration_no_sensor_mode_matches_is_refused_with_the_modes():
+    board = Board(calib_size=(1000, 1000))
+    cam = OakCamera(cfg(white_balance_k=5000), dai=fake_dai(board))
+    with pytest.raises(CameraFault, match="4056×3040") as err:
+        cam.connect()
+    assert "recalibrate" in str(err.value)
+    assert board.closed == board.opened == 1  # released
+
+
+def test_busy_is_not_missing_and_is_said_at_once():
+    board = Board()
+    board.busy = True  # another program booted it: not in getAllAvailableDevices
+    d = fake_dai(board)
+    assert d.Device.getAllAvailableDevices() == []
+    t0 = time.monotonic()
+    with pytest.raises(CameraDisconnected, match="busy: opened by another program") as err:
+        OakCamera(cfg(device_id=board.device_id), dai=d).connect()
+    assert "not found" not in str(err.value) and time.monotonic() - t0 < 0.5
+
+
+def test_connect_after_close_waits_for_the_camera_to_re_enumerate():
+    board = Board(reenumerate_s=0.6)
+    cam = OakCamera(cfg(white_balance_k=5000), dai=fake_dai(board))
+    cam.connect()
+    cam.close()
+    t0 = time.monotonic()
+    cam.connect()  # the camera is away for 0.6 s: waited for, not "plug it in"
+    try:
+        assert time.monotonic() - t0 >= 0.5 and cam.is_connected and board.opened == 2
+    finally:
+        cam.close()
+
+
+def test_a_camera_that_does_not_come_back_is_reported_after_the_timeout():
+    board = Board(reenumerate_s=30.0)
+    cam = OakCamera(cfg(white_balance_k=5000, reenumerate_timeout_s=0.4), dai=fake_dai(board))
+    cam.connect()
+    cam.close()
+    t0 = time.monotonic()
+    with pytest.raises(CameraDisconnected, match="did not re-enumerate within 0.4 s"):
+        cam.connect()
+    assert 0.3 < time.monotonic() - t0 < 1.5

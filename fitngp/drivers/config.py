@@ -89,6 +89,9 @@ class CameraConfig:
     tcp_T_cam: tuple[float, float, float, float, float, float, float] = option(
         (0.0, -0.06, 0.04, 0.0, 0.0, 0.0, 1.0),
         "nominal hand-eye: camera pose in the TCP frame [x y z qx qy qz qw], m (replaced by calibration)")
+    reenumerate_timeout_s: float = option(
+        10.0, "after close() an OAK reboots and re-enumerates (USB: a few s, PoE: longer): the next connect waits "
+              "this long for it, s", ge=0, le=120)
     hand_eye_file: str = option("current", "calibrated hand-eye YAML; 'current': the cell's current calibration "
                                 "(calibration.current, written by fitngp calibrate); empty: the nominal tcp_T_cam")
 

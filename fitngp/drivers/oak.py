@@ -2,13 +2,18 @@
 
 What this driver does, and why (HARDWARE.md, checked on depthai 3.12):
 
-* Finding a device never blocks: ``dai.Device.getAllAvailableDevices()`` lists USB and network
+* Finding a device never blocks: ``dai.Device.getAllConnectedDevices()`` lists USB and network
   devices in well under a second, while ``dai.Device()`` / ``dai.Pipeline()`` with no device
   raise only after ~11 s. A missing or busy device is a :class:`CameraDisconnected` that says
   what was found.
 * Fixed geometry: the sensor runs at the resolution its calibration was made at
   (``getDefaultIntrinsics``), pinned with ``build(socket, sensorResolution=...)`` so that the
-  node cannot pick a differently cropped sensor mode, and the output is ``width``×``height``
+  node cannot pick a differently cropped sensor mode. depthai refuses a ``sensorResolution``
+  that is not exactly one of the sensor's modes (``getConnectedCameraFeatures()[i].configs``),
+  and a calibration is often stored at a size that is not one (e.g. 1920×1080 on a 4056×3040
+  sensor), so :func:`pick_sensor_mode` takes the nearest mode of the same aspect ratio (a pure
+  scale of the calibrated frame, so K carries over) and the driver logs which; a sensor with no
+  such mode is refused with its list. The output is ``width``×``height``
   with the configured resize mode. The intrinsics are the calibration's, transformed by that
   same resize (crop: uniform scale + centred crop; stretch: per-axis scale), pixel-centre
   convention; distortion is the calibration's (OpenCV order, see :func:`opencv_distortion`).
@@ -19,6 +24,11 @@ What this driver does, and why (HARDWARE.md, checked on depthai 3.12):
   ``maxSize=1, blocking=False`` queue and returns the first whose exposure STARTED
   (``getTimestamp(dai.CameraExposureOffset.START)``, on ``time.monotonic()``'s clock) after the
   requested time — after the arm settled, not a frame exposed while it moved.
+* Busy is not missing: a camera another program has booted is absent from
+  ``getAllAvailableDevices()`` but listed by ``getAllConnectedDevices()`` as booted, and is
+  reported as busy. After :meth:`OakCamera.close` the camera reboots and re-enumerates (a couple
+  of seconds over USB, longer over PoE), so the next ``connect()`` waits up to
+  ``reenumerate_timeout_s`` for it instead of calling it unplugged.
 * Device loss (unplugged, crashed: X_LINK_ERROR) surfaces as RuntimeError, a closed queue
   (``MessageQueue.QueueException``) or a stopped pipeline; all become CameraDisconnected.
   depthai's automatic reconnection is turned off so a loss is never hidden mid-scan.
@@ -41,6 +51,8 @@ from fitngp.drivers.config import CameraConfig
 
 log = logging.getLogger(__name__)
 
+BOOTED_STATES = {"X_LINK_BOOTED", "X_LINK_FLASH_BOOTED", "X_LINK_BOOTED_NON_EXCLUSIVE", "X_LINK_GATE_BOOTED"}
+"""XLinkDeviceState names of a device some program has booted (opened)."""
 AWB_WARMUP_FRAMES = 10  # auto white balance converges within a few frames; then it is locked
 
 
@@ -85,6 +97,28 @@ def output_intrinsics(K: list[list[float]], calib_size: tuple[int, int], out_siz
                       width=w, height=h, dist=dist)
 
 
+def pick_sensor_mode(modes: list[tuple[int, int, float, float]], calib_size: tuple[int, int],
+                     fps: float) -> tuple[int, int]:
+    """The sensor mode ``(w, h)`` to run for a calibration made at ``calib_size``.
+
+    ``modes``: the sensor's own ``(width, height, min_fps, max_fps)``. The calibration's size if
+    it is a mode; else the nearest mode (by area) of the same aspect ratio that runs at ``fps``:
+    the same field of view scaled, so the calibration's K carries over. Raises CameraFault listing
+    the modes when none has that aspect ratio (another one would crop the field of view).
+    """
+    W, H = calib_size
+    usable = [(w, h) for w, h, lo, hi in modes if lo - 1e-6 <= fps <= hi + 1e-6] or [(w, h) for w, h, *_ in modes]
+    if (W, H) in usable:
+        return (W, H)
+    same = [(w, h) for w, h in usable if abs(w / h - W / H) < 0.01 * W / H]
+    if not same:
+        listed = ", ".join(f"{w}×{h} ({lo:g}–{hi:g} fps)" for w, h, lo, hi in modes)
+        raise CameraFault(f"the calibration was made at {W}×{H}, and no mode of this sensor has that aspect ratio "
+                          f"(its modes: {listed})",
+                          hint="recalibrate the camera's intrinsics at one of those modes")
+    return min(same, key=lambda m: (abs(np.log(m[0] * m[1] / (W * H))), -m[0]))
+
+
 def lock_controls(ctrl: Any, dai: Any, lens_position: int, exposure_us: int, iso: int,
                   white_balance_k: int) -> Any:
     """Apply the scan's locked settings to a ``dai.CameraControl``; returns it."""
@@ -110,6 +144,9 @@ class OakCamera:
         self._locked_since = 0.0
         self.lens_position: int | None = None
         self.device_id = ""
+        self.sensor_mode: tuple[int, int] | None = None
+        """The sensor resolution the pipeline runs (one of the sensor's own modes)."""
+        self._closed_at: float | None = None  # when this driver last closed the device (it re-enumerates)
         self.frame_intrinsics: np.ndarray | None = None
         """K reported by the first frame's own transformation (a cross-check), if any."""
 
@@ -131,9 +168,13 @@ class OakCamera:
         self.close()
 
     @staticmethod
-    def find_devices(dai: Any) -> list[Any]:
-        """Every OAK visible over USB or the network; does not block (≈0.5 s on this machine)."""
-        return list(dai.Device.getAllAvailableDevices())
+    def find_devices(dai: Any) -> tuple[list[Any], list[Any]]:
+        """(available, booted): every OAK visible over USB or the network, split into those that
+        can be opened and those another program has booted (``getAllAvailableDevices`` leaves the
+        latter out). One search, ≈0.5 s here; does not block."""
+        infos = list(dai.Device.getAllConnectedDevices())
+        booted = [i for i in infos if str(getattr(i, "state", "")).split(".")[-1] in BOOTED_STATES]
+        return [i for i in infos if i not in booted], booted
 
     def connect(self) -> None:
         """Find the device, start a fixed-resolution pipeline with locked focus, exposure and
@@ -148,22 +189,7 @@ class OakCamera:
             raise CameraFault(f"exposure {cfg.exposure_us} µs does not fit a frame at {cfg.fps:g} fps",
                               hint="lower camera.exposure_us or camera.fps")
         dai = self._dai or _import_depthai()
-        t0 = time.monotonic()
-        infos = self.find_devices(dai)
-        ids = [i.getDeviceId() for i in infos]
-        if cfg.device_id:
-            info = next((i for i in infos if cfg.device_id in (i.getDeviceId(), i.name)), None)
-            if info is None:
-                raise CameraDisconnected(
-                    f"OAK {cfg.device_id} not found (searched {time.monotonic() - t0:.1f} s; found {ids or 'none'})",
-                    hint="plug the camera in, or fix camera.device_id (empty takes the first one found)")
-        elif not infos:
-            raise CameraDisconnected(f"no OAK camera found over USB or the network "
-                                     f"(searched {time.monotonic() - t0:.1f} s)",
-                                     hint="plug the camera in (USB3 cable), check `lsusb | grep 03e7` "
-                                          "and the udev rule for Luxonis devices")
-        else:
-            info = infos[0]
+        info = self._find(dai)
         self.device_id = info.getDeviceId()
         try:
             self._device = dai.Device(info)
@@ -177,6 +203,58 @@ class OakCamera:
         except BaseException:
             self.close()
             raise
+
+    def _matches(self, info: Any) -> bool:
+        return not self.cfg.device_id or self.cfg.device_id in (info.getDeviceId(), info.name)
+
+    def _find(self, dai: Any) -> Any:
+        """The device to open. Right after this driver closed it, wait up to
+        ``reenumerate_timeout_s`` while it reboots; otherwise answer at once. Raises
+        CameraDisconnected: busy (booted by another program) or not found."""
+        cfg = self.cfg
+        t0 = time.monotonic()
+        wait = self._closed_at is not None and t0 - self._closed_at < cfg.reenumerate_timeout_s
+        deadline = (self._closed_at or t0) + cfg.reenumerate_timeout_s if wait else t0
+        while True:
+            infos, booted = self.find_devices(dai)
+            info = next((i for i in infos if self._matches(i)), None)
+            if info is not None:
+                if wait and time.monotonic() - t0 > 0.1:
+                    log.info("OAK %s re-enumerated %.1f s after close", info.getDeviceId(), time.monotonic() - t0)
+                return info
+            if time.monotonic() >= deadline:
+                break
+            time.sleep(0.1)
+        searched = time.monotonic() - t0
+        booted = [i for i in booted if self._matches(i)]
+        if booted:
+            raise CameraDisconnected(
+                f"OAK {booted[0].getDeviceId()} is busy: opened by another program",
+                hint="close the other program that uses it (another fitngp, a depthai viewer or script), then retry")
+        ids = [i.getDeviceId() for i in infos]
+        if wait:
+            raise CameraDisconnected(
+                f"OAK {cfg.device_id or self.device_id} did not re-enumerate within {cfg.reenumerate_timeout_s:g} s "
+                f"of close (found {ids or 'none'})",
+                hint="a PoE camera can take longer: raise camera.reenumerate_timeout_s; else check its cable")
+        if cfg.device_id:
+            raise CameraDisconnected(
+                f"OAK {cfg.device_id} not found (searched {searched:.1f} s; found {ids or 'none'})",
+                hint="plug the camera in, or fix camera.device_id (empty takes the first one found); if another "
+                     "program just closed it, it re-enumerates for a few seconds: retry")
+        raise CameraDisconnected(f"no OAK camera found over USB or the network (searched {searched:.1f} s)",
+                                 hint="plug the camera in (USB3 cable), check `lsusb | grep 03e7` "
+                                      "and the udev rule for Luxonis devices")
+
+    def _sensor_modes(self, socket: Any) -> list[tuple[int, int, float, float]]:
+        """The sensor's own modes on ``socket``: (width, height, min fps, max fps)."""
+        features = list(self._device.getConnectedCameraFeatures())
+        feature = next((f for f in features if f.socket == socket), None)
+        if feature is None:
+            raise CameraFault(f"OAK {self.device_id} has no camera on {self.cfg.socket} "
+                              f"(it has {[str(f.socket).split('.')[-1] for f in features]})",
+                              hint="set camera.socket to one of those")
+        return [(int(c.width), int(c.height), float(c.minFps), float(c.maxFps)) for c in feature.configs]
 
     def _start_pipeline(self, dai: Any) -> None:
         cfg = self.cfg
@@ -203,10 +281,16 @@ class OakCamera:
         self._intrinsics = output_intrinsics(K, (calib_w, calib_h), (cfg.width, cfg.height), cfg.resize_mode,
                                              opencv_distortion(coeffs))
         resize = dai.ImgResizeMode.CROP if cfg.resize_mode == "crop" else dai.ImgResizeMode.STRETCH
+        modes = self._sensor_modes(socket)
+        sensor = pick_sensor_mode(modes, (calib_w, calib_h), float(cfg.fps)) if modes else (calib_w, calib_h)
+        self.sensor_mode = sensor
+        if sensor != (calib_w, calib_h):
+            log.info("OAK %s: sensor mode %d×%d (the calibration's %d×%d is not one of its modes; same aspect "
+                     "ratio, so its intrinsics carry over)", self.device_id, *sensor, calib_w, calib_h)
         try:
             pipeline = dai.Pipeline(self._device)
             # the sensor at its calibration resolution: another sensor mode may crop differently
-            cam = pipeline.create(dai.node.Camera).build(socket, sensorResolution=(calib_w, calib_h),
+            cam = pipeline.create(dai.node.Camera).build(socket, sensorResolution=sensor,
                                                          sensorFps=float(cfg.fps))
             lock_controls(cam.initialControl, dai, self.lens_position, cfg.exposure_us, cfg.iso, cfg.white_balance_k)
             out = cam.requestOutput((cfg.width, cfg.height), dai.ImgFrame.Type.RGB888i, resize, float(cfg.fps))
@@ -216,7 +300,7 @@ class OakCamera:
             self._pipeline = pipeline
             pipeline.start()
         except RuntimeError as e:
-            raise CameraFault(f"OAK {self.device_id} refused the pipeline ({cfg.socket} at {calib_w}×{calib_h}, "
+            raise CameraFault(f"OAK {self.device_id} refused the pipeline ({cfg.socket} at {sensor[0]}×{sensor[1]}, "
                               f"{cfg.fps:g} fps → {cfg.width}×{cfg.height}): {e}",
                               hint="check camera.socket, camera.fps and the output size") from e
 
@@ -251,6 +335,8 @@ class OakCamera:
         """Stop the pipeline and release the device. Safe to call twice; never raises."""
         pipeline, device = self._pipeline, self._device
         self._pipeline = self._device = self._queue = self._control_queue = None
+        if device is not None:
+            self._closed_at = time.monotonic()  # it reboots and re-enumerates now
         for what, fn in (("pipeline.stop", getattr(pipeline, "stop", None)),
                          ("device.close", getattr(device, "close", None))):
             if fn is not None:

@@ -4,7 +4,10 @@ queues are real ``dai.MessageQueue`` objects (timeouts, closing), controls real
 ``dai.CameraControl``, calibration a real ``dai.CalibrationHandler``. Only the device, the
 pipeline and the Camera node (which need hardware) are faked, with depthai 3's signatures.
 
-A :class:`Board` is one plugged-in camera: its calibration, whether it is busy, and ``unplug()``.
+A :class:`Board` is one plugged-in camera: its calibration, its sensor's modes (``build`` refuses
+any other ``sensorResolution``, as depthai does), whether another program has booted it (then it
+is missing from ``getAllAvailableDevices`` and listed booted by ``getAllConnectedDevices``), how
+long it takes to re-enumerate after a close, and ``unplug()``.
 The Camera node streams frames at the requested fps with the exposure of its initial control;
 each frame's timestamp is the END of exposure (as on the device), so START = end − exposure.
 """
@@ -19,10 +22,17 @@ from types import SimpleNamespace
 import depthai as dai
 import numpy as np
 
+IMX378_MODES = ((4056, 3040, 1.0, 30.0), (3840, 2160, 1.0, 42.0), (1920, 1080, 1.0, 60.0), (1352, 1012, 1.0, 52.0))
+"""The colour sensor of most OAKs (width, height, min fps, max fps)."""
+
 
 class Board:
-    def __init__(self, device_id: str = "18443010D1A2B3C4D5", calib_size=(3840, 2160), lens_position: int = 132):
+    def __init__(self, device_id: str = "18443010D1A2B3C4D5", calib_size=(3840, 2160), lens_position: int = 132,
+                 sensor_modes=IMX378_MODES, reenumerate_s: float = 0.0):
         self.device_id = device_id
+        self.sensor_modes = tuple(sensor_modes)
+        self.reenumerate_s = reenumerate_s
+        self.absent_until = 0.0  # re-enumerating after a close until then
         self.calib = dai.CalibrationHandler()
         w, h = calib_size
         sock = dai.CameraBoardSocket.CAM_A
@@ -38,12 +48,27 @@ class Board:
     def unplug(self) -> None:
         self.lost.set()
 
+    def visible(self) -> bool:
+        return not self.lost.is_set() and time.monotonic() >= self.absent_until
+
+    def features(self) -> list[dai.CameraFeatures]:
+        f = dai.CameraFeatures()
+        f.socket = dai.CameraBoardSocket.CAM_A
+        f.width, f.height = self.sensor_modes[0][:2]
+        configs = []
+        for w, h, lo, hi in self.sensor_modes:
+            c = dai.CameraSensorConfig()
+            c.width, c.height, c.minFps, c.maxFps = w, h, lo, hi
+            configs.append(c)
+        f.configs = configs
+        return [f]
+
 
 class _Info:
     def __init__(self, board: Board):
         self.board = board
         self.name = "1.1.3"
-        self.state = dai.XLinkDeviceState.X_LINK_UNBOOTED
+        self.state = dai.XLinkDeviceState.X_LINK_BOOTED if board.busy else dai.XLinkDeviceState.X_LINK_UNBOOTED
 
     def getDeviceId(self) -> str:
         return self.board.device_id
@@ -79,6 +104,10 @@ class _CameraNode:
         self.sensor_fps = None
 
     def build(self, boardSocket=None, sensorResolution=None, sensorFps=None) -> _CameraNode:
+        modes = [(w, h) for w, h, *_ in self.pipeline.device.board.sensor_modes]
+        if sensorResolution is not None and tuple(sensorResolution) not in modes:
+            # depthai throws for a resolution that is not exactly a mode of the sensor
+            raise RuntimeError(f"Camera: no sensor config for resolution {tuple(sensorResolution)}")
         self.socket, self.sensor_resolution, self.sensor_fps = boardSocket, sensorResolution, sensorFps
         return self
 
@@ -165,7 +194,14 @@ class _Device:
 
     @classmethod
     def getAllAvailableDevices(cls) -> list[_Info]:
-        return [_Info(b) for b in cls.boards if not b.lost.is_set()]
+        return [_Info(b) for b in cls.boards if b.visible() and not b.busy]
+
+    @classmethod
+    def getAllConnectedDevices(cls) -> list[_Info]:
+        return [_Info(b) for b in cls.boards if b.visible()]
+
+    def getConnectedCameraFeatures(self) -> list[dai.CameraFeatures]:
+        return self.board.features()
 
     def readCalibration(self) -> dai.CalibrationHandler:
         return self.board.calib
@@ -179,6 +215,7 @@ class _Device:
     def close(self) -> None:
         self._closed = True
         self.board.closed += 1
+        self.board.absent_until = time.monotonic() + self.board.reenumerate_s  # it reboots
 
 
 def fake_dai(*boards: Board) -> SimpleNamespace:
