@@ -277,6 +277,24 @@ def test_stall_during_move_stops_streaming(cell):
     assert c.log[-1][0] == "servoStop"
 
 
+def test_a_move_that_ends_disconnected_stays_disconnected_until_connect(cell):
+    """ur_rtde reconnects by itself in the background: the status must not turn OK behind the
+    cell's back between the fault and the operator's resume (the flaky drop test's race)."""
+    c, arm = cell
+    c.on_servo = lambda n: c.stall() if n == 10 else None
+    with pytest.raises(StaleState):
+        arm.execute(ramp(HOME, np.array([0.3, 0, 0, 0, 0, 0]), 1.0))
+    c.on_servo = None
+    with c.lock:
+        c.frozen_ts = None  # the stream is back (ur_rtde reconnected by itself)
+    time.sleep(0.05)
+    assert arm.status() is ArmStatus.DISCONNECTED and "during a move" in arm.status_reason
+    with pytest.raises(ArmDisconnected, match="lost earlier"):
+        arm.execute(ramp(arm.joint_positions(), np.full(6, 0.01), 0.2))
+    arm.connect()  # the operator's resume
+    assert arm.status() is ArmStatus.OK
+
+
 def test_dropped_receive_keeps_last_values_but_driver_refuses(cell):
     c, arm = cell
     c.drop()

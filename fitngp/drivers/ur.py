@@ -591,11 +591,10 @@ class UrArm:
             try:
                 self._stream(setpoints, receiver, control)
             except ArmDisconnected as e:
-                if isinstance(e, StaleState):  # a stall: the connection itself is still there
-                    raise
-                # latch it: ur_rtde's threads may reconnect by themselves a moment later, and a
-                # status() read then must still say DISCONNECTED until the operator's connect()
-                control.lost = control.lost or f"the connection dropped during a move ({e})"
+                # latch it (StaleState too: after a drop ur_rtde's receive side may first look
+                # stalled): its threads may reconnect by themselves a moment later, and status()
+                # must still say DISCONNECTED, and nothing more be sent, until the operator's connect()
+                control.lost = control.lost or f"the connection failed during a move ({e})"
                 raise
             finally:
                 self._executing.clear()
