@@ -14,8 +14,8 @@ arm:
   stale_after_s: 0.1            # 50 controller steps at 500 Hz without a new timestamp = stale
   frequency_hz: 500             # 125 for a CB3
   tcp_offset: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]   # the flange is the TCP; the hand-eye holds the camera
-  payload_kg: 0.35              # EDIT: camera + mount (+ gripper: 2F-85 is 0.9 kg)
-  payload_cog: [0.0, 0.0, 0.03] # EDIT: from the flange, m
+  payload_kg: 1.25              # EDIT: the whole tool: 2F-85 (0.925 kg) + camera + mount; refused below the gripper alone
+  payload_cog: [0.0, 0.0, 0.055] # EDIT: the tool's centre of gravity from the flange, m (the pendant's payload estimation can measure both)
   servo_lookahead_s: 0.1
   servo_gain: 300
   following_error_rad: 0.05     # a move stops when the arm is not following its setpoints
@@ -36,7 +36,9 @@ camera:
 gripper:
   driver: robotiq
   model: 2f85
-  port: /dev/ttyUSB0            # EDIT: the USB-RS485 adapter (a udev symlink is steadier)
+  port: /dev/ttyUSB0            # EDIT: the USB-RS485 adapter (a udev symlink is steadier), or on the wrist of an
+                                # e-Series arm: socket://192.168.1.10:54321 (tool communication interface forwarded
+                                # to TCP), or driver: robotiq_urcap with urcap_host: 192.168.1.10 (the Robotiq URCap)
   baudrate: 115200
   slave_id: 9
   timeout_s: 0.5

@@ -93,7 +93,21 @@ def _where(layers: list[YamlDoc], section: str, key: str) -> tuple[str, int | No
 
 
 def _check_across(config: Config, layers: list[YamlDoc]) -> None:
-    """Checks that need two sections: an injected sim fault at a view the scan never reaches."""
+    """Checks that need two sections: a real arm's payload lighter than its gripper alone, an
+    injected sim fault at a view the scan never reaches."""
+    from fitngp.drivers.config import GRIPPER_MASS_KG
+
+    arm, gripper = config.arm, config.gripper
+    if arm.driver == "ur" and gripper.driver in ("robotiq", "robotiq_urcap"):
+        mass = GRIPPER_MASS_KG[gripper.model]
+        if arm.payload_kg < mass:
+            file, line = _where(layers, "arm", "payload_kg")
+            raise ConfigError(file, line, "arm.payload_kg",
+                              f"{arm.payload_kg:g} kg is less than the Robotiq {gripper.model} gripper alone "
+                              f"({mass:g} kg): set the whole tool's mass (gripper + camera + mount, about "
+                              f"{mass + 0.3:.2f} kg) and its centre of gravity in arm.payload_cog; the driver's "
+                              "setPayload overrides the pendant's payload, and one set too low means protective "
+                              "stops and following errors")
     n_views = config.scan.views or sum(config.scan.views_per_ring)
     for name in ("protective_stop_at_view", "disconnect_at_view", "stall_at_view", "camera_timeout_at_view"):
         at = getattr(config.sim.faults, name)

@@ -78,3 +78,26 @@ def test_with_overrides_validates():
     assert with_overrides(cfg, scan={"radius": 0.25}).scan.radius == 0.25
     with pytest.raises(ConfigError):
         with_overrides(cfg, scan={"radius": -1.0})
+
+
+def test_a_payload_lighter_than_the_gripper_is_refused_where_it_was_set(tmp_path):
+    """setPayload overrides the pendant: 0.35 kg with a 2F-85 (0.925 kg) would mean protective stops."""
+    ur_oak = DEFAULT_CONFIG.parent / "ur_oak.yaml"
+    assert load_config(ur_oak).arm.payload_kg >= 0.925  # the shipped real cell
+    p = write(tmp_path, f"extends: {ur_oak}\narm:\n  payload_kg: 0.35\n")
+    with pytest.raises(ConfigError) as e:
+        load_config(p)
+    assert (e.value.file, e.value.line, e.value.key) == (str(p), 3, "arm.payload_kg")
+    assert "2f85" in e.value.reason and "0.925" in e.value.reason and "payload_cog" in e.value.reason
+    q = write(tmp_path, f"extends: {ur_oak}\narm:\n  payload_kg: 0.35\ngripper:\n  driver: none\n", "nogrip.yaml")
+    assert load_config(q).arm.payload_kg == 0.35  # a camera alone may weigh that
+
+
+@pytest.mark.parametrize("text, key", [
+    ("gripper:\n  driver: robotiq_urcap\n", "gripper.urcap_host"),
+    ("gripper:\n  keepalive_s: 1.5\n", "gripper.keepalive_s"),
+])
+def test_gripper_transport_settings_are_checked(tmp_path, text, key):
+    with pytest.raises(ConfigError) as e:
+        load_config(write(tmp_path, text))
+    assert e.value.key == key

@@ -28,6 +28,10 @@ def test_builds_each_real_driver_unconnected():
     assert isinstance(cam, OakCamera) and not cam.is_connected
     assert isinstance(grip, RobotiqGripper) and not grip.is_connected
     assert make_gripper(GripperConfig(driver="none")) is None
+    from fitngp.drivers.robotiq_urcap import RobotiqUrcapGripper
+
+    urcap = make_gripper(GripperConfig(driver="robotiq_urcap", urcap_host="10.0.0.5"))
+    assert isinstance(urcap, RobotiqUrcapGripper) and not urcap.is_connected
 
 
 @pytest.mark.parametrize("call", [lambda: make_arm(ArmConfig(driver="sim")),

@@ -168,7 +168,6 @@ class RobotiqBase:
     happened for ``keepalive_s``.
     """
 
-    transport = "Robotiq"
 
     def __init__(self, cfg: GripperConfig):
         cfg.check()
@@ -177,8 +176,6 @@ class RobotiqBase:
         self._last_exchange = 0.0
         self._keepalive: threading.Thread | None = None
         self._closing = threading.Event()
-        self.last_status: GripperStatus | None = None
-        """The status read last (by a call or the keep-alive)."""
 
     # --- what a transport implements ---------------------------------------------------------
 
@@ -348,7 +345,6 @@ class RobotiqGripper(RobotiqBase):
     URLs). ``serial_factory(port, baudrate, timeout, write_timeout)`` replaces the opening (tests).
     """
 
-    transport = "Modbus RTU"
 
     def __init__(self, cfg: GripperConfig, serial_factory: Callable[..., Any] | None = None):
         super().__init__(cfg)
@@ -455,6 +451,4 @@ class RobotiqGripper(RobotiqBase):
 
     def status(self) -> GripperStatus:
         """Read and decode the status registers; never raises for a fault code (see ``fault``)."""
-        st = GripperStatus.decode(self.read_status_registers())
-        self.last_status = st
-        return st
+        return GripperStatus.decode(self.read_status_registers())

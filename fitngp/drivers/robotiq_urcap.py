@@ -35,7 +35,6 @@ URCAP_STATUS_VARIABLES = ("ACT", "GTO", "STA", "OBJ", "FLT", "PRE", "POS")
 class RobotiqUrcapGripper(RobotiqBase):
     """A Robotiq 2F gripper behind the Robotiq URCap's socket. Implements ``Gripper``."""
 
-    transport = "Robotiq URCap socket"
 
     def __init__(self, cfg: GripperConfig):
         super().__init__(cfg)
@@ -122,5 +121,4 @@ class RobotiqUrcapGripper(RobotiqBase):
         v = {name: self._get(name) for name in URCAP_STATUS_VARIABLES}
         st = GripperStatus(activated=bool(v["ACT"]), going=bool(v["GTO"]), sta=v["STA"], obj=v["OBJ"],
                            fault=v["FLT"] & 0x0F, position_request=v["PRE"], position=v["POS"], current_ma=0.0)
-        self.last_status = st
         return st
