@@ -32,8 +32,9 @@ def emu():
 
 
 def make(emu: RobotiqEmulator, **kw) -> RobotiqGripper:
+    # no keep-alive here: these tests count the frames on the line (tests/contract covers the keep-alive)
     cfg = GripperConfig(driver="robotiq", port=emu.port, timeout_s=kw.pop("timeout_s", 0.2),
-                        move_timeout_s=1.0, activation_timeout_s=1.0, **kw)
+                        move_timeout_s=1.0, activation_timeout_s=1.0, keepalive_s=kw.pop("keepalive_s", 0), **kw)
     return RobotiqGripper(cfg)
 
 
