@@ -38,9 +38,10 @@ class ArmConfig:
         "0.3 m above the scan centre (0.45, 0, 0) looking down; every scan's IK chain starts here)")
     tcp_offset: tuple[float, float, float, float, float, float] = option(
         (0.0, 0.0, 0.0, 0.0, 0.0, 0.0), "TCP offset set on the controller [x y z rx ry rz], m and axis-angle")
-    payload_kg: float = option(0.3, "payload mass (camera + mount), kg", ge=0, le=5)
+    payload_kg: float = option(0.3, "mass of the whole tool on the flange (camera + mount + gripper), kg; "
+                               "the ur driver's setPayload overrides the pendant's", ge=0, le=5)
     payload_cog: tuple[float, float, float] = option(
-        (0.0, 0.0, 0.03), "payload centre of gravity from the tool flange [x y z], m (ur driver)")
+        (0.0, 0.0, 0.03), "the whole tool's centre of gravity from the flange [x y z], m (ur driver)")
     dashboard_port: int = option(29999, "dashboard server port (ur driver)", ge=1, le=65535)
     servo_lookahead_s: float = option(0.1, "servoJ lookahead time: smooths tracking, adds lag, s (ur driver)",
                                       ge=0.03, le=0.2)
