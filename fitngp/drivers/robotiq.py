@@ -1,4 +1,8 @@
-"""Robotiq 2F-85 / 2F-140 adaptive gripper over Modbus RTU (USB–RS485), with pyserial.
+"""Robotiq 2F-85 / 2F-140 adaptive gripper over Modbus RTU, with pyserial: on a USB–RS485
+adapter (``/dev/ttyUSB0``) or, on the wrist of an e-Series arm, through the controller's tool
+communication interface forwarded to a TCP port (``socket://CONTROLLER:54321``, opened with
+``serial_for_url``). :class:`RobotiqBase` holds what every transport shares (activation, moves,
+faults, the keep-alive); ``robotiq_urcap.py`` is the other transport, the Robotiq URCap's socket.
 
 Register map (Robotiq 2F-85 & 2F-140 instruction manual, "Control"):
 
