@@ -12,11 +12,15 @@ customer's cell has, each against a gripper that is not the driver's own idea of
 
 Behind each is the same physical gripper (tests/contract/robotiq_model.py): travel limits
 13 / 228, an activation stroke, the 1 s communication watchdog (fault 0x09), motions that start
-only on a new request. Tests that need the gripper's physics are skipped for the simulated one.
+only on a new request. The tests that need that model run on the Robotiq transports only.
+
+On hardware: ``FITNGP_ROBOTIQ=/dev/ttyUSB0`` (or ``socket://CONTROLLER:54321``, or
+``urcap://CONTROLLER``) runs the protocol tests on a real gripper — its fingers MOVE: keep clear.
 """
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -50,10 +54,23 @@ def _cfg(**kw) -> GripperConfig:
     return GripperConfig(**base)
 
 
+ROBOTIQ_HW = os.environ.get("FITNGP_ROBOTIQ", "")
+
+
 def _sim(**_) -> Rig:
     from fitngp.cell.drivers import SimGripper
 
     return Rig(SimGripper())
+
+
+def _hardware(**_) -> Rig:
+    from fitngp.drivers.factory import make_gripper
+
+    if ROBOTIQ_HW.startswith("urcap://"):
+        cfg = GripperConfig(driver="robotiq_urcap", urcap_host=ROBOTIQ_HW[len("urcap://"):])
+    else:
+        cfg = GripperConfig(driver="robotiq", port=ROBOTIQ_HW)
+    return Rig(make_gripper(cfg))
 
 
 def _emulator(model_kw: dict, **kw) -> Rig:
@@ -108,7 +125,7 @@ def make_rig():
     rigs: list[Rig] = []
 
     def make(factory, model_kw: dict | None = None, **kw) -> Rig:
-        rig = factory(dict(model_kw or {}), **kw) if factory is not _sim else _sim()
+        rig = factory() if factory in (_sim, _hardware) else factory(dict(model_kw or {}), **kw)
         rigs.append(rig)
         rig.gripper.connect()
         return rig
@@ -117,7 +134,10 @@ def make_rig():
         rig.close()
 
 
-@pytest.fixture(params=[pytest.param(_sim, id="sim"), *ROBOTIQ])
+@pytest.fixture(params=[pytest.param(_sim, id="sim"), *ROBOTIQ, pytest.param(_hardware, id="robotiq-hardware", marks=[
+    pytest.mark.hardware,
+    pytest.mark.skipif(not ROBOTIQ_HW, reason="set FITNGP_ROBOTIQ=<port, socket:// URL or urcap://host> to run "
+                                              "on a real gripper")])])
 def rig(request, make_rig) -> Rig:
     return make_rig(request.param)
 
