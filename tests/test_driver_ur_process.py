@@ -122,3 +122,22 @@ def test_real_ur_rtde_drop_mid_stream_is_a_clean_fault_in_the_app(tmp_path):
     finally:
         a.close()
         server.close()
+
+
+def test_a_setup_fault_crosses_the_process_boundary_with_its_class_and_hint():
+    """Real ur_rtde in the child, the loopback controller in local mode: the app gets the typed
+    fault that says what to do on the pendant."""
+    from test_driver_ur_loopback import CONTROL_HOST, ControlServer
+
+    from fitngp.drivers.base import RemoteControlRequired
+
+    server = ControlServer()
+    a = UrArmProcess(ArmConfig(driver="ur", host=CONTROL_HOST))
+    try:
+        server.cmd("remote_control off")
+        with pytest.raises(RemoteControlRequired, match="Please enable remote control") as err:
+            a.connect()
+        assert err.value.hint == RemoteControlRequired.hint
+    finally:
+        a.close()
+        server.close()
