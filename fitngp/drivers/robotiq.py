@@ -215,6 +215,7 @@ class RobotiqBase:
         everything opened is released."""
         if self.is_connected:
             return
+        self.close()  # a link lost earlier: its keep-alive ends before a new one starts
         self._open()
         try:
             self.status()
