@@ -100,6 +100,24 @@ def test_a_dead_child_is_disconnected_and_a_new_connect_starts_another():
     assert a.status() is ArmStatus.DISCONNECTED
 
 
+def test_a_child_that_dies_between_the_check_and_the_send_is_disconnected(monkeypatch):
+    """ur_rtde can crash the child a moment after it answered (seen in the 50-run drop loop):
+    a send on its broken pipe is ArmDisconnected, and close() still never raises."""
+    a = UrArmProcess(ArmConfig(driver="ur", host="child-fake-ur-3"), use_probe=False, extra_sys_path=[TESTS],
+                     sdk_path="contract.fake_ur_rtde:fake_sdk_autocreate")
+    a.connect()
+    a._proc.kill()
+    a._proc.join(2.0)
+    monkeypatch.setattr(a, "_alive", lambda: True)  # it looked alive a moment ago
+    with pytest.raises(ArmDisconnected, match="process died"):
+        a.joint_positions()
+    with pytest.raises(ArmDisconnected, match="process died"):
+        a.recover()
+    a.close()  # never raises
+    monkeypatch.undo()
+    assert a.status() is ArmStatus.DISCONNECTED
+
+
 def test_real_ur_rtde_drop_mid_stream_is_a_clean_fault_in_the_app(tmp_path):
     """Against the loopback UR controller: ur_rtde in the child may crash on the drop; the app
     gets ArmDisconnected either way and reconnects with a fresh child."""

@@ -193,7 +193,7 @@ class UrArmProcess:
             if not self._alive():
                 raise self._died() if self._proc is not None else ArmDisconnected("the arm is not connected",
                                                                                   hint="connect first")
-            self._cmd.send((name, args))
+            self._send(self._cmd, (name, args))
             return self._wait(self._cmd, timeout, name)
 
     def _ask(self, name: str) -> Any:
@@ -203,10 +203,20 @@ class UrArmProcess:
             if not self._alive():
                 raise self._died() if self._proc is not None else ArmDisconnected("the arm is not connected",
                                                                                   hint="connect first")
-            self._query.send(name)
+            self._send(self._query, name)
             return self._wait(self._query, QUERY_TIMEOUT_S * 4, name)
         finally:
             self._query_lock.release()
+
+    def _send(self, conn: Any, message: Any) -> None:
+        """Send to the child; a child that died since it was last seen alive (ur_rtde crashing
+        on a drop) is ArmDisconnected, never a BrokenPipeError."""
+        try:
+            conn.send(message)
+        except (OSError, EOFError) as e:
+            if self._proc is not None:
+                self._proc.join(timeout=1.0)  # let it finish dying, so the exit code is known
+            raise self._died() from e
 
     def _kill(self) -> None:
         proc = self._proc
@@ -243,7 +253,7 @@ class UrArmProcess:
         try:
             if self._alive():
                 self._call("close", timeout=10.0)
-        except DriverFault as e:
+        except Exception as e:  # close never raises; a child that died meanwhile is gone anyway
             log.warning("close: %s", e)
         finally:
             if self._proc is not None:
