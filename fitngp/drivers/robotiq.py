@@ -419,7 +419,9 @@ class RobotiqGripper(RobotiqBase):
                     ser.close()
                 except Exception:
                     pass
-                raise GripperDisconnected(f"the serial link to the gripper on {self.cfg.port} is lost: {e}") from e
+                hint = ("check the network and that the controller still forwards its tool communication interface, "
+                        "then reconnect") if "://" in self.cfg.port else None
+                raise GripperDisconnected(f"the link to the gripper on {self.cfg.port} is lost: {e}", hint=hint) from e
             finally:
                 self._last_exchange = time.monotonic()
         expected = 5 if len(reply) >= 2 and reply[1] == (fc | 0x80) else reply_len

@@ -261,8 +261,10 @@ def test_a_pulled_link_is_disconnected(robotiq):
         pytest.skip("a pty pair has no cable to pull here (the emulator's unplug covers it)")
     robotiq.gripper.activate()
     robotiq.drop()
-    with pytest.raises(GripperDisconnected):
+    with pytest.raises(GripperDisconnected) as err:
         for _ in range(3):  # a socket may take one exchange to notice
             robotiq.gripper.status()
             time.sleep(0.05)
     assert not robotiq.gripper.is_connected
+    if "://" in str(getattr(robotiq.gripper.cfg, "port", "")) or robotiq.urcap:
+        assert "network" in err.value.hint  # not "plug the USB adapter back in"
