@@ -259,7 +259,9 @@ def test_urarm_connects_and_streams_servoj_through_real_ur_rtde(ur_cell):
     assert arm.status() is ArmStatus.OK
     traj = wrist_move(arm.joint_positions(), 0.2)
     arm.execute(traj)
-    np.testing.assert_allclose(arm.joint_positions(), traj.q[-1], atol=1e-9)  # read back through rtde_receive
+    # read back through rtde_receive: done means within the goal tolerance (the receive side may be a
+    # package behind the last setpoint on a loaded machine); every setpoint is checked exactly below
+    np.testing.assert_allclose(arm.joint_positions(), traj.q[-1], atol=arm.cfg.goal_tolerance_rad)
     d = server.dump()
     cmds = d["commands"]
     assert d["scripts"] >= 1 and set(d["script_ports"]) == {30003}  # ur_rtde uploaded its control script
@@ -327,9 +329,12 @@ def test_upper_range_registers_get_past_a_fieldbus_and_stream():
         arm.connect()
         traj = wrist_move(arm.joint_positions(), 0.1)
         arm.execute(traj)
-        np.testing.assert_allclose(arm.joint_positions(), traj.q[-1], atol=1e-9)
+        # done means within the goal tolerance; the receive side may be one package behind the last setpoint
+        np.testing.assert_allclose(arm.joint_positions(), traj.q[-1], atol=arm.cfg.goal_tolerance_rad)
         cmds = server.dump()["commands"]
         assert cmds and {c["register"] for c in cmds} == {24}  # every command in registers 24–47
+        servos = [c["doubles"][:6] for c in cmds if c["cmd"] == SERVOJ]
+        np.testing.assert_allclose(servos[-1], traj.q[-1], atol=1e-12)  # the goal, read from the upper doubles
     finally:
         arm.close()
         faulthandler.cancel_dump_traceback_later()
