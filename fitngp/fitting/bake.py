@@ -37,29 +37,12 @@ def bake_density(field: DensityField, box_min: np.ndarray, box_max: np.ndarray, 
     return out.reshape(shape), box_min
 
 
-def solid_gain(sigma: torch.Tensor, beta_len: float, reference: float, max_gain: float) -> float:
-    """How much to lengthen β_len in one proposal's box so that its densest matter (the 99th
-    percentile of σ over the box) reads occupancy ``reference``: 1 where the field is already that
-    solid (our renders' fields), up to ``max_gain`` for a soft one (metal and noisy images)."""
-    if reference <= 0 or sigma.numel() == 0:
-        return 1.0
-    flat = sigma.flatten()
-    top = float(torch.quantile(flat[:: max(1, flat.numel() // 1_000_000)].float(), 0.99))
-    if top <= 0:
-        return 1.0
-    need = -float(np.log1p(-reference)) / beta_len
-    return float(np.clip(need / top, 1.0, max_gain))
-
-
 def bake_occupancy_boxes(field: DensityField, box_mins: np.ndarray, box_maxs: np.ndarray, voxel: float,
                          beta_len: float, device: torch.device | None = None,
-                         floor_z: float | None = None, reference: float = 0.0,
-                         max_gain: float = 1.0) -> OccupancyGrids:
+                         floor_z: float | None = None) -> OccupancyGrids:
     """Occupancy grids over the boxes [box_mins[p], box_maxs[p]] (P, 3), in one coefficient table.
 
     ``floor_z``: the table plane plus a margin; surface points below it are ignored by the fit.
-    ``reference`` > 0: each box's occupancy length is scaled by :func:`solid_gain` (at most
-    ``max_gain``), so that a soft field's parts read as solid as a sharp field's.
     """
     box_mins = np.asarray(box_mins, float).reshape(-1, 3)
     box_maxs = np.asarray(box_maxs, float).reshape(-1, 3)
@@ -67,8 +50,7 @@ def bake_occupancy_boxes(field: DensityField, box_mins: np.ndarray, box_maxs: np
     nodes = []
     for lo, hi in zip(box_mins, box_maxs):
         sigma, _ = bake_density(field, lo, hi, voxel)
-        gain = solid_gain(sigma, beta_len, reference, max_gain)
-        nodes.append(occupancy(sigma, beta_len * gain).to(dev))
+        nodes.append(occupancy(sigma, beta_len).to(dev))
     fz = None if floor_z is None else torch.full((len(box_mins),), float(floor_z), device=dev)
     return OccupancyGrids.from_nodes(nodes, torch.as_tensor(box_mins, dtype=torch.float32, device=dev), voxel, fz)
 

@@ -202,10 +202,6 @@ class FitConfig:
     prune: bool = option(True, "fast fit: prune hypotheses (and hopeless models) after each coarse stage")
     keep_min: int = option(8, "never prune a group below this many hypotheses", ge=1)
     chunk_points: int = option(2_000_000, "point lookups per evaluation chunk (memory bound)", ge=10_000)
-    solid_reference: float = option(
-        0.0, "occupancy the densest matter of each proposal's box is scaled up to before the fit (a soft "
-             "field, e.g. of metal parts on noisy images, reads as solid as a sharp one; 0: off)", ge=0, lt=1)
-    solid_max_gain: float = option(6.0, "at most this × the occupancy length in that scaling", ge=1)
     min_fitness: float = option(0.3, "a cluster whose best fitness is below this is reported, not fitted",
                                 ge=-1, le=1)
     max_volume_ratio: float = option(2.5, "a density cluster more than this × the volume of the models fitted in "

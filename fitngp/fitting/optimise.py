@@ -331,8 +331,7 @@ def fit_objects(density_field, catalogue, proposals: list, config: FitConfig | N
     lo, hi = proposal_boxes(centres, extents, max(m.radius for m in models),
                             cfg.delta_s + cfg.delta_n + cfg.box_slack_m,
                             None if table_z is None else table_z - cfg.voxel_m * 2)
-    grids = bake_occupancy_boxes(density_field, lo, hi, cfg.voxel_m, beta_length(cfg), device=dev, floor_z=floor,
-                                 reference=cfg.solid_reference, max_gain=cfg.solid_max_gain)
+    grids = bake_occupancy_boxes(density_field, lo, hi, cfg.voxel_m, beta_length(cfg), device=dev, floor_z=floor)
     t_bake = time.perf_counter()
     R_h = torch.as_tensor(rotation_hypotheses(cfg.hypotheses), dtype=torch.float32, device=dev)
     Rs, ts, ms, gs, grs = [], [], [], [], []
@@ -500,8 +499,7 @@ def _polish(density_field, res: Optimised, batch: Batch, lo: np.ndarray, hi: np.
             rows.extend(r[np.argsort(-res.fitness[r])[:cfg.polish_keep]].tolist())
         rows_a = np.asarray(rows)
         fine = bake_occupancy_boxes(density_field, lo[p:p + 1], hi[p:p + 1], cfg.polish_voxel_m, beta_length(cfg),
-                                    device=dev, floor_z=floor, reference=cfg.solid_reference,
-                                    max_gain=cfg.solid_max_gain)
+                                    device=dev, floor_z=floor)
         ids = torch.as_tensor(res.ids[rows_a], device=dev)
         sub = Batch(torch.as_tensor(res.R[rows_a], dtype=torch.float32, device=dev),
                     torch.as_tensor(res.t[rows_a], dtype=torch.float32, device=dev),
