@@ -2,7 +2,8 @@
 
 The field's budget is a step count, so a busy machine gets the same field later, not a worse
 one; if the wall-clock cap (``field.budget_s``) ends training first, the step gate fails the
-job loudly. Either outcome is correct; "done" with a wrong or empty result is not. This script
+job loudly (the run ends in the cell's ``fault`` state, exit 1, with the gate's message). Either
+outcome is correct; "done" with a wrong or empty result is not. This script
 runs ``fitngp run --headless --sim`` (the operator's job, the simulated cell) beside a burner
 and prints which it was.
 
@@ -86,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"| {a.burners} | {meta.get('state')} | {proc.returncode} | {within}/{len(poses)} | {field.get('steps')} | "
           f"{field.get('stopped_by')} | {wall:.0f} | {gate or '-'} |")
     ok = (meta.get("state") == "done" and proc.returncode == 0 and within == len(poses) == 5) or \
-         (meta.get("state") == "failed" and proc.returncode == 1 and bool(gate))
+         (meta.get("state") in ("failed", "fault") and proc.returncode == 1 and bool(gate))
     print("as promised" if ok else f"NOT as promised: see {run}")
     return 0 if ok else 1
 
