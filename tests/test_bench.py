@@ -2,7 +2,6 @@
 are written, and a rerun resumes from the stored cases instead of recomputing them."""
 
 import json
-import math
 
 import pytest
 
@@ -159,22 +158,3 @@ def test_curve_subsets_are_the_protocols_draws_and_respect_their_angle():
     angle = {v: np.degrees(np.arccos(np.clip(dirs[v] @ ref, -1, 1))) for v in views}
     assert all(angle[v] <= 30 for v in keep) and all(angle[v] > 30 for v in set(views) - set(keep))
     assert coverage_views(views, dirs, 180.0, 4) == views
-
-
-def test_speed_table_reads_the_fit_reports_stage_seconds():
-    from fitngp.bench.speed import fit_seconds, speed_rows
-
-    # the shapes a real job writes: run.json's stage seconds, field/report.json, fit_report.json
-    stages = {"scan": 33.36, "field": 181.97, "propose": 3.1, "fit": 58.39}
-    field = {"device": "cpu", "steps": 522, "held_out_psnr": 27.78, "rays_per_s": 22277.5,
-             "samples_per_s": 126670.4, "samples_per_ray": 2.43}
-    fit = {"proposals": 5, "results": 5, "seconds": {"bake": 1.1, "optimise": 17.44, "polish": 7.67,
-                                                     "spin": 31.58, "total": 57.8}}
-    rows = {r[0]: r for r in speed_rows(stages, field, fit, 95.0, 78, (640, 480), 280.0)}
-    fit_row = rows["fit (all objects, one batch) + report"]
-    assert fit_row[1] == "58.4 s"
-    assert "57.8 s fitting = 11.6 s/object" in fit_row[2] and "spin 31.6 s" in fit_row[2]
-    assert rows["field: rays/s"][1] == "22278"
-    assert rows["whole job (wall)"][1] == "280.0 s"
-    assert fit_seconds({"seconds": 12.5}) == 12.5
-    assert math.isnan(fit_seconds({}))

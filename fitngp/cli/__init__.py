@@ -167,14 +167,29 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", metavar="DIR", help="where results go (default: runs/bench/SUITE)")
     p.add_argument("--scenes", metavar="A,B", help="paper: scenes to run (default m8_1..m8_4)")
     p.add_argument("--seeds", metavar="N", type=int, help="paper: seeds per curve point")
-    p.add_argument("--budget", metavar="SECONDS", type=seconds, help="paper: field budget per case")
+    p.add_argument("--budget", metavar="SECONDS", type=seconds,
+                   help="paper: field budget per case; realistic, speed: the field's wall-clock cap "
+                        "(their budget is steps)")
+    p.add_argument("--steps", metavar="N", type=int,
+                   help="paper: a step budget of N field steps per case, --budget its wall-clock cap (the same "
+                        "case on any machine; default: the protocol's wall-clock budget)")
     p.add_argument("--no-curves", action="store_true", help="paper: only the main table and ablations")
     p.add_argument("--refit", action="store_true",
                    help="paper: propose and fit every case again on its stored field (after a change to the fit)")
     p.add_argument("--jobs", metavar="N", type=int, default=1,
-                   help="paper: run N cases at once in worker processes (each with cores/N threads)")
+                   help="paper, realistic: run N cases at once in worker processes (each with cores/N threads)")
+    p.add_argument("--ray", metavar="ADDRESS",
+                   help="paper, realistic: run each case as a Ray task on this cluster (host:port, or 'local' to "
+                        "start one here); needs the cluster extra (pip install -e \".[cluster]\")")
     p.add_argument("--report", action="store_true",
                    help="paper: run nothing; write the report from the cases stored so far")
+    p.add_argument("--device", metavar="D[,D]",
+                   help="speed: cpu, cuda, cuda:N or a comma list (default: cpu, and cuda when torch sees a GPU)")
+    p.add_argument("--scan", metavar="DIR",
+                   help="speed: time the field and the fit on this stored scan (DIR/scan of an earlier run) "
+                        "instead of scanning the simulated cell")
+    p.add_argument("--baseline", metavar="SPEED.json",
+                   help="speed: put the devices of this stored run (another machine) beside the new ones")
     p.add_argument("--smoke", action="store_true", help=argparse.SUPPRESS)
 
     p = sub.add_parser("config", help="check a config file, or show every key with its default")

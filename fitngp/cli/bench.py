@@ -30,18 +30,24 @@ def cmd_bench(args) -> int:
             proto = _replace(proto, budget_s=float(args.budget))
         if args.no_curves:
             proto = _replace(proto, views_curve=(), coverage_curve=())
-        jobs = int(args.jobs)
-        if jobs < 1:
-            raise InputError(f"--jobs {jobs}: the number of cases run at once must be at least 1")
-        md = run_paper(config, out, proto, refit=bool(args.refit), jobs=jobs,
-                       report_only=bool(args.report))
+        if getattr(args, "steps", None):
+            proto = _replace(proto, max_steps=int(args.steps))
+        md = run_paper(config, out, proto, refit=bool(args.refit), jobs=_jobs(args),
+                       report_only=bool(args.report), ray=getattr(args, "ray", None))
         print(md.read_text())
         print(f"written: {md} (+ .json, plots)")
         return 0
     if args.suite == "speed":
-        from fitngp.bench.speed import run_speed
+        from fitngp.bench.speed import resolve_devices, run_speed
 
-        md = run_speed(config, out, quick=args.quick)
+        for name in ("scan", "baseline"):
+            path = getattr(args, name, None)
+            if path and not Path(path).exists():
+                raise InputError(f"--{name} {path}: no such file or folder")
+        md = run_speed(config, out, quick=args.quick, devices=resolve_devices(getattr(args, "device", None)),
+                       scan=Path(args.scan) if getattr(args, "scan", None) else None,
+                       baseline=Path(args.baseline) if getattr(args, "baseline", None) else None,
+                       cap_s=float(args.budget) if args.budget else None)
         print(md.read_text())
         return 0
     script = SCRIPTS / f"{args.suite}_bench.py"
@@ -77,10 +83,19 @@ def _realistic(args) -> int:
         raise InputError("fitngp bench realistic renders with Mitsuba 3: pip install -e \".[pbr]\" "
                          "(or pass a --config with sim.render.engine: raycast)")
     out = _out(args)
-    md = run_realistic(config, out, suite)
+    md = run_realistic(config, out, suite, jobs=_jobs(args), ray=getattr(args, "ray", None))
     print(md.read_text())
     print(f"written: {md} (+ .json, plot)")
     return 0
+
+
+def _jobs(args) -> int:
+    jobs = int(getattr(args, "jobs", 1))
+    if jobs < 1:
+        raise InputError(f"--jobs {jobs}: the number of cases run at once must be at least 1")
+    if jobs > 1 and getattr(args, "ray", None):
+        raise InputError("--jobs and --ray: choose one (--ray runs as many cases at once as the cluster has CPUs)")
+    return jobs
 
 
 def _out(args) -> Path:

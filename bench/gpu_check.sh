@@ -1,0 +1,146 @@
+#!/usr/bin/env bash
+# The GPU check: the default job's field, proposals and fit on CUDA, timed stage by stage, printed
+# as one table (`fitngp bench speed --device cuda`) beside the stored CPU figures of
+# docs/bench/speed/speed.json. Made for a bare GPU machine with no network: a fresh copy of this
+# working tree, a python3 that may or may not have torch with CUDA, no venv, fitngp not installed.
+#
+#   bash bench/gpu_check.sh                 # CUDA; exits 4 (and runs nothing) where torch sees no GPU
+#   bash bench/gpu_check.sh --device cpu --config tests/data/speed_tiny.yaml   # the same path on CPU (the test)
+#
+# Options: --device D (cuda), --config FILE (config/sim.yaml), --scan DIR (a stored scan: DIR/scan of an
+# earlier `fitngp bench speed --out DIR`; default .gpu_check/scan when there), --cap S (the field's
+# wall-clock cap, 150 s), --limit S (the whole benchmark's, 285 s), --work DIR (where runs go,
+# ${TMPDIR:-/tmp}/fitngp-gpu-check), --baseline FILE (docs/bench/speed/speed.json; "none": no column).
+#
+# What it needs and where it comes from (each is checked and reported before anything runs):
+# - torch, numpy, scipy, opencv, scikit-image, yaml, rich, matplotlib: the machine's python3.
+# - trimesh and embreex (the fit's meshes and ray casts): where python3 lacks them, wheels in .whl/
+#   (see docs/bench/README.md, "The GPU check"), installed with pip --no-index into $WORK/site.
+# - fitngp itself: this tree, on PYTHONPATH (nothing is installed; the .venv is used where it exists).
+# - the arm simulator (pinocchio, ruckig, manifold3d, shapely, mapbox_earcut): only to scan here.
+#   Without them the check runs on a stored scan (.gpu_check/scan, carried with the tree); with
+#   neither it stops and says how to make one.
+# Outputs: the table on stdout; speed.md, speed.json and gpu_check.log in $OUT when set (else $WORK).
+# Exit codes: 0 done; 3 torch or a package missing; 4 CUDA asked for but not available; 5 no scan
+# and no arm simulator; 124 the --limit ran out; else the benchmark's own exit code.
+set -u
+cd "$(dirname "$0")/.." || exit 1
+ROOT=$PWD
+DEVICE=cuda
+CONFIG=config/sim.yaml
+SCAN=
+CAP=150
+LIMIT=285
+WORK=${TMPDIR:-/tmp}/fitngp-gpu-check
+BASELINE=docs/bench/speed/speed.json
+while [ $# -gt 0 ]; do
+    case "$1" in
+        --device) DEVICE=$2; shift 2 ;;
+        --config) CONFIG=$2; shift 2 ;;
+        --scan) SCAN=$2; shift 2 ;;
+        --cap) CAP=$2; shift 2 ;;
+        --limit) LIMIT=$2; shift 2 ;;
+        --work) WORK=$2; shift 2 ;;
+        --baseline) BASELINE=$2; shift 2 ;;
+        -h|--help) sed -n '2,28p' "$0"; exit 0 ;;
+        *) echo "gpu_check: unknown option $1 (see --help)" >&2; exit 2 ;;
+    esac
+done
+RESULTS=${OUT:-$WORK}
+mkdir -p "$WORK" "$RESULTS" || exit 1
+LOG=$RESULTS/gpu_check.log
+: > "$LOG"
+say() { echo "gpu_check: $*" | tee -a "$LOG"; }
+
+# --- python and torch
+if [ -n "${PYTHON:-}" ]; then PY=$PYTHON
+elif [ -x "$ROOT/.venv/bin/python" ]; then PY=$ROOT/.venv/bin/python
+else PY=python3
+fi
+say "python: $("$PY" -c 'import sys; print(sys.version.split()[0], sys.executable)' 2>&1)"
+if ! TORCH=$("$PY" -c 'import torch; print(torch.__version__); print(torch.cuda.is_available())' 2>&1); then
+    say "torch: NOT importable by $PY ($(echo "$TORCH" | tail -1)); nothing run"
+    exit 3
+fi
+TORCH_VERSION=$(echo "$TORCH" | sed -n 1p)
+CUDA_OK=$(echo "$TORCH" | sed -n 2p)
+say "torch $TORCH_VERSION: torch.cuda.is_available() = $CUDA_OK"
+if [ "$CUDA_OK" = "True" ]; then
+    say "GPU: $("$PY" -c 'import torch; p = torch.cuda.get_device_properties(0); print(p.name, f"{p.total_memory / 2**30:.0f} GiB")' 2>&1)"
+fi
+case "$DEVICE" in
+    cuda*) if [ "$CUDA_OK" != "True" ]; then
+               say "--device $DEVICE asked for, but this torch sees no CUDA GPU: nothing run"
+               say "(a CPU-only torch build, or no driver; 'bash bench/gpu_check.sh --device cpu' runs the same path on CPU)"
+               exit 4
+           fi ;;
+esac
+
+# --- the packages: wheels carried in .whl/ first, then this tree
+export PYTHONUNBUFFERED=1
+export PYTHONPATH="$ROOT${PYTHONPATH:+:$PYTHONPATH}"
+if ls "$ROOT"/.whl/*.whl > /dev/null 2>&1; then
+    if "$PY" -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$WORK/site" \
+            "$ROOT"/.whl/*.whl >> "$LOG" 2>&1; then
+        export PYTHONPATH="$PYTHONPATH:$WORK/site"
+        say "wheels from .whl/ installed into $WORK/site: $(cd "$ROOT/.whl" && ls ./*.whl | sed 's|^\./||' | tr '\n' ' ')"
+    else
+        say "wheels in .whl/ did not install (see $LOG)"
+    fi
+fi
+MISSING=$("$PY" - <<'EOF' 2>&1
+import importlib
+need = {"numpy": "numpy", "scipy": "scipy", "cv2": "opencv-python-headless", "skimage": "scikit-image",
+        "yaml": "pyyaml", "rich": "rich", "matplotlib": "matplotlib", "trimesh": "trimesh", "embreex": "embreex",
+        "fitngp.bench.speed": "fitngp (this tree)"}
+missing = []
+for mod, pkg in need.items():
+    try:
+        importlib.import_module(mod)
+    except Exception as e:
+        missing.append(f"{pkg} ({type(e).__name__}: {e})")
+print("; ".join(missing))
+EOF
+)
+if [ -n "$MISSING" ]; then
+    say "missing for the field and the fit: $MISSING"
+    say "carry them as wheels in .whl/ (docs/bench/README.md, 'The GPU check'); nothing run"
+    exit 3
+fi
+SIM=$("$PY" - <<'EOF' 2>&1
+import importlib
+missing = []
+for mod in ("pinocchio", "ruckig", "manifold3d", "shapely", "mapbox_earcut"):
+    try:
+        importlib.import_module(mod)
+    except Exception:
+        missing.append(mod)
+print(" ".join(missing))
+EOF
+)
+if [ -z "$SCAN" ] && [ -d "$ROOT/.gpu_check/scan" ]; then SCAN=$ROOT/.gpu_check/scan; fi
+if [ -n "$SCAN" ]; then
+    say "scan: the stored one in $SCAN (the arm simulator is not run)"
+elif [ -z "$SIM" ]; then
+    say "scan: the simulated cell scans here (pinocchio, ruckig, manifold3d, shapely, mapbox_earcut import)"
+else
+    say "scan: none stored, and the arm simulator cannot run here (missing: $SIM); nothing run"
+    say "make one on a machine that has them: fitngp bench speed --config $CONFIG --device cpu --out .gpu_check"
+    say "(it leaves .gpu_check/scan; carry .gpu_check with the tree)"
+    exit 5
+fi
+
+# --- the benchmark: one table
+ARGS=(bench speed --config "$CONFIG" --device "$DEVICE" --out "$WORK/speed" --budget "$CAP")
+[ -n "$SCAN" ] && ARGS+=(--scan "$SCAN")
+[ "$BASELINE" != "none" ] && [ -f "$BASELINE" ] && ARGS+=(--baseline "$BASELINE")
+say "running: fitngp ${ARGS[*]} (at most $LIMIT s)"
+T0=$(date +%s)
+timeout --kill-after=10 "$LIMIT" "$PY" -m fitngp.cli "${ARGS[@]}" 2>&1 | tee -a "$LOG"
+RC=${PIPESTATUS[0]}
+say "exit $RC after $(( $(date +%s) - T0 )) s"
+if [ "$RC" -eq 0 ] && [ "$RESULTS" != "$WORK/speed" ]; then
+    cp "$WORK/speed/speed.md" "$WORK/speed/speed.json" "$RESULTS/" && say "written: $RESULTS/speed.md, speed.json"
+fi
+[ "$RC" -eq 124 ] && say "the benchmark ran past --limit $LIMIT s and was stopped"
+exit "$RC"
