@@ -48,6 +48,11 @@ class Protocol:
     width: int
     height: int
     curve_scene_count: int  # the curves use the first K scenes (they cost one field per point)
+    max_steps: int = 0
+    """0: the field's budget is ``budget_s`` of wall-clock time (the stored protocol). N > 0: a step
+    budget of N global steps (and ``local_steps`` per local field) with ``budget_s`` as a cap, so a
+    case is the same on any machine and however many run beside it."""
+    local_steps: int = 0
 
 
 FULL = Protocol(("m8_1", "m8_2", "m8_3", "m8_4"), (10, 20, 30, 40, 60, 78), (30.0, 60.0, 90.0, 120.0, 180.0),
@@ -72,11 +77,14 @@ def _base_config(config: Any, proto: Protocol) -> Any:
 
     # the protocol's field budget is wall-clock time, as when its stored cases were measured: no
     # step budget (global or local), evaluations every eval_every_s, and the quality gates off
-    # (a benchmark measures what a field of that budget gives, however poor)
+    # (a benchmark measures what a field of that budget gives, however poor); or, with
+    # proto.max_steps, a step budget and evaluations every eval_every_steps (the config's)
+    budget: dict[str, Any] = ({"max_steps": proto.max_steps, "local_steps": proto.local_steps or 60}
+                              if proto.max_steps > 0 else
+                              {"max_steps": 100000, "local_steps": 100000, "eval_every_steps": 0})
     return with_overrides(config, camera={"width": proto.width, "height": proto.height},
-                          field={"budget_s": proto.budget_s, "max_steps": 100000, "local_steps": 100000,
-                                 "eval_every_steps": 0, "gate_min_psnr_db": 0, "gate_min_step_fraction": 0,
-                                 "gate_max_occupied": 1},
+                          field={"budget_s": proto.budget_s, **budget, "gate_min_psnr_db": 0,
+                                 "gate_min_step_fraction": 0, "gate_max_occupied": 1},
                           fit={"gate_min_objects": 0})
 
 
@@ -382,7 +390,7 @@ def plan_paper(config: Any, out: Path, proto: Protocol, log=print) -> tuple[list
 
 
 def run_paper(config: Any, out: Path, proto: Protocol, log=print, refit: bool = False, jobs: int = 1,
-              report_only: bool = False) -> Path:
+              report_only: bool = False, ray: str | None = None) -> Path:
     """Run (or continue) the protocol; write ``OUT/paper.md``, ``paper.json`` and the plots.
 
     ``refit``: every case whose field is in ``OUT/work/`` is proposed and fitted again on that
@@ -395,6 +403,10 @@ def run_paper(config: Any, out: Path, proto: Protocol, log=print, refit: bool = 
 
     ``report_only``: run nothing; write the report from the cases stored so far (a long run that is
     still going, or one stopped part way). The protocol line says how many cases are missing.
+
+    ``ray``: run the cases as tasks on this Ray cluster instead (``local``, ``auto`` or
+    ``HOST:PORT``; :mod:`fitngp.bench.cluster`), each asking for ``field.threads`` CPUs (1 where
+    that is 0); ``jobs`` is then unused.
     """
     out = Path(out)
     store = CaseStore(out)
@@ -425,8 +437,13 @@ def run_paper(config: Any, out: Path, proto: Protocol, log=print, refit: bool = 
             log(f"  {c.key}: already done (resumed)")
             done[c.key] = stored
     if pending:
-        log(f"{len(pending)} case(s) to run of {len(plan)}, {jobs} at a time")
-    if jobs <= 1:
+        log(f"{len(pending)} case(s) to run of {len(plan)}, " + (f"as tasks on Ray ({ray})" if ray else
+                                                                 f"{jobs} at a time"))
+    if ray is not None and pending:
+        from fitngp.bench.cluster import run_on_ray
+
+        done.update(run_on_ray(pending, store, ray, case_cpus(config), log))
+    elif jobs <= 1:
         for c, fn in pending:
             done[c.key] = store.put(c.key, _timed(fn))
     else:
@@ -437,6 +454,12 @@ def run_paper(config: Any, out: Path, proto: Protocol, log=print, refit: bool = 
               for k in ("views", "coverage")}
     curves = {k: {x: cs for x, cs in v.items() if cs} for k, v in curves.items()}
     return write_paper_report(out, proto, results, curves, planned=len(plan), missing=missing)
+
+
+def case_cpus(config: Any) -> int:
+    """The CPUs a case asks a cluster for: ``field.threads`` (1 where it is 0, all cores: a
+    cluster's node is shared by the cases it runs)."""
+    return max(1, int(config.field.threads))
 
 
 def _stamped(fn: Callable[..., dict], commit: str) -> dict:
@@ -560,8 +583,9 @@ def write_paper_report(out: Path, proto: Protocol, results: dict, curves: dict, 
     n_curve = min(proto.curve_scene_count, len(proto.scenes))
     curves_txt = (f"{proto.seeds} seed(s) per curve point; curves on {n_curve} scene(s)"
                   if proto.views_curve or proto.coverage_curve else "curves not run (--no-curves)")
-    proto_txt = (f"scenes {', '.join(proto.scenes)}; {proto.width}×{proto.height}; field budget {proto.budget_s:g} s; "
-                 f"{curves_txt}")
+    budget = (f"field budget {proto.max_steps} steps (+{proto.local_steps or 60} per local field, cap "
+              f"{proto.budget_s:g} s)" if proto.max_steps > 0 else f"field budget {proto.budget_s:g} s")
+    proto_txt = f"scenes {', '.join(proto.scenes)}; {proto.width}×{proto.height}; {budget}; {curves_txt}"
     every = {c["key"]: c for cs in results.values() for c in cs}
     every.update({c["key"]: c for v in curves.values() for cs in v.values() for c in cs})
     commits = sorted({c.get("refit_commit") or c.get("commit") or "unknown" for c in every.values()})

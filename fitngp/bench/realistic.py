@@ -239,8 +239,18 @@ def _median(xs: list[float]) -> float:
     return float(np.median(xs)) if len(xs) else float("nan")
 
 
-def run_realistic(config: Any, out: Path, suite: Suite, work: Path | None = None, log=print) -> Path:
-    """Render (cached) and run every scene of ``suite``; write ``OUT/realistic[_quick].md`` + json + plot."""
+def run_realistic(config: Any, out: Path, suite: Suite, work: Path | None = None, log=print, jobs: int = 1,
+                  ray: str | None = None) -> Path:
+    """Render (cached) and run every scene of ``suite``; write ``OUT/realistic[_quick].md`` + json + plot.
+
+    Each scene is one case (its scan, then field, proposals and fit), stored as it finishes and
+    skipped by a rerun at the same commit. ``jobs``: that many cases at once in worker processes
+    (``cores // jobs`` torch threads each); ``ray``: as tasks on that Ray cluster
+    (:mod:`fitngp.bench.cluster`), each asking for ``field.threads`` CPUs (1 where that is 0)."""
+    from functools import partial
+
+    from fitngp.bench.paper import PlannedCase, _run_parallel, _timed, case_cpus
+
     out = Path(out)
     tag = "" if suite == FULL else "_quick" if suite == QUICK else "_smoke"
     work = Path(work) if work is not None else Path(config.cell.runs_dir) / f"bench_realistic{tag}"
@@ -248,22 +258,39 @@ def run_realistic(config: Any, out: Path, suite: Suite, work: Path | None = None
     cfg = suite_config(config, suite)
     store = CaseStore(work)
     commit = machine_stamp()["commit"]
-    cases = []
     t_all = time.time()
-    for scene in suite.scenes:
-        log(f"scene {scene}")
-        scan_root, scan_s = scan_scene(cfg, scene, work, log)
-        key = f"{scene}-{render_key(cfg, scene)}-{commit}"
+    keys = {scene: f"{scene}-{render_key(cfg, scene)}-{commit}" for scene in suite.scenes}
+    done: dict[str, dict] = {}
+    pending = []
+    for scene, key in keys.items():
         case = store.get(key)
         if case is None:
-            case = run_scene(cfg, scene, scan_root, work, log)
-            case["seconds"] = {"scan": round(scan_s, 1), **case["seconds"]}
-            case = store.put(key, case)
+            c = PlannedCase(key, partial(realistic_case, cfg, scene, work))
+            pending.append((c, c.fn))
         else:
             log(f"  {scene}: already done at {commit} (resumed)")
-        cases.append(case)
+            done[key] = case
+    if ray is not None and pending:
+        from fitngp.bench.cluster import run_on_ray
+
+        done.update(run_on_ray(pending, store, ray, case_cpus(cfg), log))
+    elif jobs > 1 and len(pending) > 1:
+        done.update(_run_parallel(pending, store, jobs, log))
+    else:
+        for c, fn in pending:
+            done[c.key] = store.put(c.key, _timed(fn))
+    cases = [done[keys[scene]] for scene in suite.scenes]
     wall = time.time() - t_all
     return write_realistic_report(out, suite, cases, wall, tag, cfg, commit)
+
+
+def realistic_case(cfg: Any, scene: str, work: Path, log=print) -> dict:
+    """One scene: its scan (cached), then field, proposals and fit, scored; seconds per stage."""
+    log(f"scene {scene}")
+    scan_root, scan_s = scan_scene(cfg, scene, work, log)
+    case = run_scene(cfg, scene, scan_root, work, log)
+    case["seconds"] = {"scan": round(scan_s, 1), **case["seconds"]}
+    return case
 
 
 def family_rows(cases: list[dict]) -> list[list[Any]]:

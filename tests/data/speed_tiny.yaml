@@ -26,3 +26,4 @@ fit:
   polish_iterations: 5
   spin_views_max: 4
   overlay_views: 1
+  min_fitness: 0.05
