@@ -6,20 +6,23 @@
 #
 #   bash bench/gpu_check.sh                 # CUDA; exits 4 (and runs nothing) where torch sees no GPU
 #   bash bench/gpu_check.sh --device cpu --config tests/data/speed_tiny.yaml   # the same path on CPU (the test)
+#   bash bench/gpu_check.sh --prepare       # here, first: the wheels into .whl/, the scan into .gpu_check/scan
+#                                           # (of config/demo.yaml, the calibrated cell, as docs/bench/speed/)
 #
-# Options: --device D (cuda), --config FILE (config/sim.yaml), --scan DIR (a stored scan: DIR/scan of an
-# earlier `fitngp bench speed --out DIR`; default .gpu_check/scan when there), --cap S (the field's
-# wall-clock cap, 150 s), --limit S (the whole benchmark's, 285 s), --work DIR (where runs go,
-# ${TMPDIR:-/tmp}/fitngp-gpu-check), --baseline FILE (docs/bench/speed/speed.json; "none": no column).
+# Options: --device D (cuda), --config FILE (config/sim.yaml), --scan DIR (a stored scan: DIR/scan of
+# an earlier `fitngp bench speed --out DIR`; default .gpu_check/scan where it exists; "sim": scan here),
+# --cap S (the field's wall-clock cap, 150 s), --limit S (the whole benchmark's, 285 s), --work DIR
+# (where runs go, ${TMPDIR:-/tmp}/fitngp-gpu-check), --baseline FILE (docs/bench/speed/speed.json;
+# "none": no column).
 #
 # What it needs and where it comes from (each is checked and reported before anything runs):
 # - torch, numpy, scipy, opencv, scikit-image, yaml, rich, matplotlib: the machine's python3.
 # - trimesh and embreex (the fit's meshes and ray casts): where python3 lacks them, wheels in .whl/
-#   (see docs/bench/README.md, "The GPU check"), installed with pip --no-index into $WORK/site.
+#   (--prepare downloads them), installed with pip --no-index into $WORK/site.
 # - fitngp itself: this tree, on PYTHONPATH (nothing is installed; the .venv is used where it exists).
 # - the arm simulator (pinocchio, ruckig, manifold3d, shapely, mapbox_earcut): only to scan here.
-#   Without them the check runs on a stored scan (.gpu_check/scan, carried with the tree); with
-#   neither it stops and says how to make one.
+#   Without them the check runs on a stored scan (.gpu_check/scan, made by --prepare and carried
+#   with the tree: carry .whl and .gpu_check/scan); with neither it stops and says how to make one.
 # Outputs: the table on stdout; speed.md, speed.json and gpu_check.log in $OUT when set (else $WORK).
 # Exit codes: 0 done; 3 torch or a package missing; 4 CUDA asked for but not available; 5 no scan
 # and no arm simulator; 124 the --limit ran out; else the benchmark's own exit code.
@@ -33,15 +36,18 @@ CAP=150
 LIMIT=285
 WORK=${TMPDIR:-/tmp}/fitngp-gpu-check
 BASELINE=docs/bench/speed/speed.json
+PREPARE=
+PREPARE_CONFIG=config/demo.yaml
 while [ $# -gt 0 ]; do
     case "$1" in
         --device) DEVICE=$2; shift 2 ;;
-        --config) CONFIG=$2; shift 2 ;;
+        --config) CONFIG=$2; PREPARE_CONFIG=$2; shift 2 ;;
         --scan) SCAN=$2; shift 2 ;;
         --cap) CAP=$2; shift 2 ;;
         --limit) LIMIT=$2; shift 2 ;;
         --work) WORK=$2; shift 2 ;;
         --baseline) BASELINE=$2; shift 2 ;;
+        --prepare) PREPARE=1; shift ;;
         -h|--help) sed -n '2,28p' "$0"; exit 0 ;;
         *) echo "gpu_check: unknown option $1 (see --help)" >&2; exit 2 ;;
     esac
@@ -56,6 +62,29 @@ say() { echo "gpu_check: $*" | tee -a "$LOG"; }
 if [ -n "${PYTHON:-}" ]; then PY=$PYTHON
 elif [ -x "$ROOT/.venv/bin/python" ]; then PY=$ROOT/.venv/bin/python
 else PY=python3
+fi
+
+# --- --prepare (on a machine with the package registry and the arm simulator: this project's own)
+if [ -n "$PREPARE" ]; then
+    rm -rf "$ROOT/.whl" && mkdir -p "$ROOT/.whl" || exit 1
+    for pkg in trimesh embreex; do
+        ver=$("$PY" -c "import importlib.metadata as m; print(m.version('$pkg'))") || exit 3
+        "$PY" -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
+            --platform manylinux_2_28_x86_64 --platform manylinux_2_17_x86_64 --platform manylinux2014_x86_64 \
+            -d "$ROOT/.whl" "$pkg==$ver" >> "$LOG" 2>&1 || { say "pip download $pkg==$ver failed (see $LOG)"; exit 3; }
+    done
+    export PYTHONPATH="$ROOT${PYTHONPATH:+:$PYTHONPATH}"
+    if [ "$PREPARE_CONFIG" = config/demo.yaml ] && [ ! -f "$ROOT/runs/calibration/hand_eye.yaml" ]; then
+        "$PY" -m fitngp.cli calibrate --headless --sim --out runs/calibration >> "$LOG" 2>&1 \
+            || { say "the simulated calibration failed (see $LOG)"; exit 1; }
+    fi
+    rm -rf "$ROOT/.gpu_check/scan"
+    "$PY" -c 'import sys; from pathlib import Path; from fitngp.bench.speed import make_scan, speed_config; from fitngp.config import load_config; make_scan(speed_config(load_config(sys.argv[1])), Path(sys.argv[2]))' \
+        "$PREPARE_CONFIG" "$ROOT/.gpu_check/scan" 2>&1 | tee -a "$LOG"
+    [ "${PIPESTATUS[0]}" -eq 0 ] || { say "the scan failed (see $LOG)"; exit 1; }
+    say "prepared with $PREPARE_CONFIG: .whl ($(du -sh "$ROOT/.whl" | cut -f1)), .gpu_check/scan ($(du -sh "$ROOT/.gpu_check/scan" | cut -f1))"
+    say "on the GPU machine: bash bench/gpu_check.sh, carrying .whl and .gpu_check/scan"
+    exit 0
 fi
 say "python: $("$PY" -c 'import sys; print(sys.version.split()[0], sys.executable)' 2>&1)"
 if ! TORCH=$("$PY" -c 'import torch; print(torch.__version__); print(torch.cuda.is_available())' 2>&1); then
@@ -119,14 +148,14 @@ print(" ".join(missing))
 EOF
 )
 if [ -z "$SCAN" ] && [ -d "$ROOT/.gpu_check/scan" ]; then SCAN=$ROOT/.gpu_check/scan; fi
+[ "$SCAN" = sim ] && SCAN=
 if [ -n "$SCAN" ]; then
     say "scan: the stored one in $SCAN (the arm simulator is not run)"
 elif [ -z "$SIM" ]; then
     say "scan: the simulated cell scans here (pinocchio, ruckig, manifold3d, shapely, mapbox_earcut import)"
 else
     say "scan: none stored, and the arm simulator cannot run here (missing: $SIM); nothing run"
-    say "make one on a machine that has them: fitngp bench speed --config $CONFIG --device cpu --out .gpu_check"
-    say "(it leaves .gpu_check/scan; carry .gpu_check with the tree)"
+    say "make one on a machine that has them: bash bench/gpu_check.sh --prepare (then carry .whl and .gpu_check/scan)"
     exit 5
 fi
 

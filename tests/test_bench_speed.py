@@ -16,6 +16,9 @@ ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "bench" / "gpu_check.sh"
 TINY = ROOT / "tests" / "data" / "speed_tiny.yaml"
 SIM_PACKAGES = ("pinocchio", "ruckig", "manifold3d", "shapely", "mapbox_earcut")
+# what else the GPU machine's python lacks (docs: its package list); trimesh and embreex come as wheels
+BARE = SIM_PACKAGES + ("textual", "textual_image", "mitsuba", "drjit", "ray", "rtree", "rtde_control", "rtde_receive",
+                       "dashboard_client", "depthai", "serial")
 
 
 def _block(tmp_path: Path, modules: tuple[str, ...]) -> str:
@@ -41,7 +44,7 @@ def _script(tmp_path: Path, *args: str, block: tuple[str, ...] = (), out: Path |
 @pytest.mark.slow
 def test_gpu_check_runs_end_to_end_on_cpu_and_on_a_stored_scan_without_the_arm_simulator(tmp_path):
     out = tmp_path / "out"
-    p = _script(tmp_path, "--device", "cpu", "--config", str(TINY), out=out)
+    p = _script(tmp_path, "--device", "cpu", "--config", str(TINY), "--scan", "sim", out=out)
     log = p.stdout + p.stderr
     assert p.returncode == 0, log
     assert "torch.cuda.is_available() = False" in log or "torch.cuda.is_available() = True" in log
@@ -60,10 +63,11 @@ def test_gpu_check_runs_end_to_end_on_cpu_and_on_a_stored_scan_without_the_arm_s
     scan = tmp_path / "work" / "speed" / "scan"
     assert (scan / "scan.json").is_file() and (scan / "scan" / "transforms.json").is_file()
 
-    # a bare machine: no arm simulator, so the check runs the field and the fit on the stored scan
+    # a bare machine: no arm simulator (nor the UI, the renderer, Ray, the vendor SDKs), so the check
+    # runs the field and the fit on the stored scan
     out2 = tmp_path / "out2"
     p = _script(tmp_path, "--device", "cpu", "--config", str(TINY), "--scan", str(scan), "--work",
-                str(tmp_path / "work2"), block=SIM_PACKAGES, out=out2)
+                str(tmp_path / "work2"), block=BARE, out=out2)
     log = p.stdout + p.stderr
     assert p.returncode == 0, log
     assert f"scan: the stored one in {scan}" in log
@@ -95,10 +99,10 @@ def test_gpu_check_says_which_package_is_missing_and_runs_nothing(tmp_path):
 
 
 def test_gpu_check_without_a_scan_or_the_arm_simulator_says_how_to_make_one(tmp_path):
-    p = _script(tmp_path, "--device", "cpu", block=SIM_PACKAGES)
+    p = _script(tmp_path, "--device", "cpu", "--scan", "sim", block=SIM_PACKAGES)
     assert p.returncode == 5, p.stdout + p.stderr
     assert "missing: pinocchio ruckig manifold3d shapely mapbox_earcut" in p.stdout
-    assert "fitngp bench speed --config config/sim.yaml --device cpu --out .gpu_check" in p.stdout
+    assert "bash bench/gpu_check.sh --prepare (then carry .whl and .gpu_check/scan)" in p.stdout
 
 
 def _device_run(device: str, steps: int, psnr: float, found: int, secs: dict) -> dict:

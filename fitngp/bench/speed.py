@@ -173,19 +173,43 @@ def run_speed(config: Any, out: Path, quick: bool = False, devices: list[str] | 
     else:
         scan_data, scan_meta = read_scan(Path(scan))
         scan_meta["stored"] = True
-    runs = [time_stages(cfg, scan_data, out / "work", d, log) for d in devices]
+    load = [_load()]
+    runs = []
+    for d in devices:
+        runs.append(time_stages(cfg, scan_data, out / "work", d, log))
+        load.append(_load())
     stamp = machine_stamp(_device())
     columns = [(_label(r["device"], stamp), r) for r in runs]
+    notes = [f"Load average (1 min) at the start and after each device: {', '.join(_f(x, '.1f') for x in load)} "
+             f"on {stamp['cores']} cores (above about half the cores, other work shared the machine: the times "
+             "are then not this machine's alone; the steps and the accuracy do not depend on it)."]
     base = json.loads(Path(baseline).read_text()) if baseline is not None else None
     if base is not None:
         bstamp = base.get("stamp", {})
         columns += [(f"{_label(r['device'], bstamp)} (stored, {bstamp.get('date', '?')[:10]})", r)
                     for r in base.get("devices", [])]
+        bscan = base.get("scan") or {}
+        same = all(bscan.get(k) == scan_meta.get(k) for k in ("views", "resolution", "scene", "arm_time_s"))
+        notes.append(f"The stored columns are {baseline} (commit {bstamp.get('commit', '?')}), on "
+                     + ("the same scan plan" if same else
+                        f"another scan: {bscan.get('views', '?')} views at {bscan.get('resolution', '?')} of "
+                        f"{bscan.get('scene', '?')}") + "." if base.get("devices") else
+                     f"{baseline} holds no per-device results (an older format): no stored columns.")
     table = speed_table(scan_meta, columns)
-    raw = {"scan": scan_meta, "devices": runs, "quick": quick,
+    raw = {"scan": scan_meta, "devices": runs, "quick": quick, "load_average": load,
            "baseline": str(baseline) if baseline is not None else None}
     return write_report(out, "speed" + ("_quick" if quick else ""), "fitngp bench speed", stamp,
-                        [("Stages", table)], raw)
+                        [("Stages", table + "\n\n" + "\n\n".join(notes))], raw)
+
+
+def _load() -> float | None:
+    """The 1-minute load average (None where the system has none)."""
+    import os
+
+    try:
+        return round(os.getloadavg()[0], 2)
+    except OSError:
+        return None
 
 
 def _label(device: str, stamp: dict) -> str:
@@ -230,9 +254,11 @@ def device_cells(r: dict, arm_time_s: float | None = None) -> dict[str, tuple[st
                  + f", PSNR {_f(fld.get('held_out_psnr'), '.2f')} dB" + local_txt)
     secs = fit.get("seconds")
     split = ", ".join(f"{k} {v:.1f}" for k, v in secs.items() if k != "total") if isinstance(secs, dict) else ""
-    found = (f"{tr.get('found')}/{tr.get('objects')} found, median {_f(tr.get('median_translation_mm'), '.2f')} mm"
-             f" / {_f(tr.get('median_rotation_deg'), '.2f')}°" if tr.get("objects") is not None else
-             f"{fit.get('results')} objects (no truth)")
+    extra = ", ".join(f"{tr[k]} {name}" for k, name in (("wrong_model", "wrong model"), ("phantoms", "phantom"))
+                      if tr.get(k))
+    found = (f"{tr.get('found')}/{tr.get('objects')} found" + (f" (+{extra})" if extra else "")
+             + f", median {_f(tr.get('median_translation_mm'), '.2f')} mm / {_f(tr.get('median_rotation_deg'), '.2f')}°"
+             if tr.get("objects") is not None else f"{fit.get('results')} objects (no truth)")
     total = sum(float(s.get(k, 0.0)) for k in STAGES)
     job = total + float(arm_time_s) if isinstance(arm_time_s, (int, float)) else float("nan")
     return {
