@@ -79,10 +79,16 @@ if [ -n "$PREPARE" ]; then
             || { say "the simulated calibration failed (see $LOG)"; exit 1; }
     fi
     rm -rf "$ROOT/.gpu_check/scan"
-    "$PY" -c 'import sys; from pathlib import Path; from fitngp.bench.speed import make_scan, speed_config; from fitngp.config import load_config; make_scan(speed_config(load_config(sys.argv[1])), Path(sys.argv[2]))' \
+    # the scan, then its images as lossless WebP (the same pixels, 18% smaller: it travels)
+    "$PY" -c 'import sys; from pathlib import Path; from fitngp.bench.speed import make_scan, speed_config, webp_scan
+from fitngp.config import load_config
+root = Path(sys.argv[2]); make_scan(speed_config(load_config(sys.argv[1])), root)
+a, b = webp_scan(root / "scan"); print(f"images {a / 2**20:.1f} MiB as PNG, {b / 2**20:.1f} MiB as lossless WebP")' \
         "$PREPARE_CONFIG" "$ROOT/.gpu_check/scan" 2>&1 | tee -a "$LOG"
     [ "${PIPESTATUS[0]}" -eq 0 ] || { say "the scan failed (see $LOG)"; exit 1; }
-    say "prepared with $PREPARE_CONFIG: .whl ($(du -sh "$ROOT/.whl" | cut -f1)), .gpu_check/scan ($(du -sh "$ROOT/.gpu_check/scan" | cut -f1))"
+    say "prepared with $PREPARE_CONFIG: .whl ($(du -sh "$ROOT/.whl" | cut -f1)), .gpu_check/scan ($(du -sh "$ROOT/.gpu_check/scan" | cut -f1)); with the tracked tree $(
+        { du -cb "$ROOT/.whl" "$ROOT/.gpu_check/scan" | tail -1 | cut -f1; git -C "$ROOT" ls-files -z | (cd "$ROOT" && xargs -0 du -cb 2>/dev/null) | grep total$ | cut -f1; } \
+        | awk '{ s += $1 } END { printf "%.1f MiB", s / 1048576 }')"
     say "on the GPU machine: bash bench/gpu_check.sh, carrying .whl and .gpu_check/scan"
     exit 0
 fi

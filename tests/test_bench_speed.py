@@ -167,3 +167,27 @@ def test_speed_devices_and_stored_scans_are_checked_before_anything_runs(tmp_pat
     (tmp_path / "scan.json").write_text(json.dumps({"arm_time_s": 5.0}))
     assert read_scan(tmp_path) == (tmp_path / "scan", {"arm_time_s": 5.0})
     assert read_scan(tmp_path / "scan") == (tmp_path / "scan", {"arm_time_s": 5.0})
+
+
+def test_a_scan_carried_as_lossless_webp_reads_the_same_pixels(tmp_path):
+    import numpy as np
+
+    from fitngp.bench.speed import webp_scan
+    from fitngp.io import read_image, write_image
+
+    rng = np.random.default_rng(0)
+    imgs = [rng.integers(0, 256, (48, 64, 3), dtype=np.uint8) for _ in range(2)]
+    (tmp_path / "images").mkdir()
+    for k, img in enumerate(imgs):
+        write_image(tmp_path / "images" / f"frame_{k:04d}.png", img)
+    frames = [{"file_path": f"images/frame_{k:04d}.png", "fitngp": {"view_index": k}} for k in range(2)]
+    (tmp_path / "transforms.json").write_text(json.dumps({"fl_x": 50.0, "frames": frames}))
+    before, after = webp_scan(tmp_path)
+    doc = json.loads((tmp_path / "transforms.json").read_text())
+    assert [f["file_path"] for f in doc["frames"]] == ["images/frame_0000.webp", "images/frame_0001.webp"]
+    assert doc["fl_x"] == 50.0 and doc["frames"][1]["fitngp"] == {"view_index": 1}
+    assert sorted(p.name for p in (tmp_path / "images").iterdir()) == ["frame_0000.webp", "frame_0001.webp"]
+    for k, img in enumerate(imgs):
+        assert np.array_equal(read_image(tmp_path / doc["frames"][k]["file_path"]), img)
+    assert before > 0 and after > 0
+    assert webp_scan(tmp_path)[0] == 0   # already WebP: nothing to do

@@ -92,6 +92,35 @@ def make_scan(cfg: Any, root: Path, log: Callable[[str], None] = print) -> dict[
     return meta
 
 
+def webp_scan(scan_data: Path) -> tuple[int, int]:
+    """Re-encode a scan's PNG images as lossless WebP, in place (``transforms.json`` follows): the
+    same pixels, checked image by image, about 18% smaller (the demo scan: 49 → 40 MiB), for a
+    scan carried to a machine with little transfer room. Returns the bytes before and after."""
+    import cv2
+    import numpy as np
+
+    from fitngp.io import atomic_write_json
+
+    doc = json.loads((scan_data / "transforms.json").read_text())
+    before = after = 0
+    for f in doc["frames"]:
+        src = scan_data / f["file_path"]
+        if src.suffix.lower() != ".png":
+            continue
+        img = cv2.imread(str(src), cv2.IMREAD_UNCHANGED)
+        ok, buf = cv2.imencode(".webp", img, [cv2.IMWRITE_WEBP_QUALITY, 101])   # > 100: lossless
+        if not ok or not np.array_equal(cv2.imdecode(buf, cv2.IMREAD_UNCHANGED), img):
+            raise RuntimeError(f"{src}: this OpenCV cannot write it as lossless WebP")
+        dst = src.with_suffix(".webp")
+        dst.write_bytes(buf.tobytes())
+        before += src.stat().st_size
+        after += dst.stat().st_size
+        f["file_path"] = str(Path(f["file_path"]).with_suffix(".webp"))
+        src.unlink()
+    atomic_write_json(scan_data / "transforms.json", doc)
+    return before, after
+
+
 def read_scan(path: Path) -> tuple[Path, dict[str, Any]]:
     """A stored scan: a run folder whose scan is done (``OUT/scan`` of an earlier run) or a
     dataset folder (``transforms.json``); returns the dataset folder and its ``scan.json`` (empty
