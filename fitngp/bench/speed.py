@@ -108,8 +108,11 @@ def webp_scan(scan_data: Path) -> tuple[int, int]:
         if src.suffix.lower() != ".png":
             continue
         img = cv2.imread(str(src), cv2.IMREAD_UNCHANGED)
+        if img is None:
+            raise RuntimeError(f"{src}: not a readable image")
         ok, buf = cv2.imencode(".webp", img, [cv2.IMWRITE_WEBP_QUALITY, 101])   # > 100: lossless
-        if not ok or not np.array_equal(cv2.imdecode(buf, cv2.IMREAD_UNCHANGED), img):
+        back = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED) if ok else None
+        if back is None or not np.array_equal(back, img):
             raise RuntimeError(f"{src}: this OpenCV cannot write it as lossless WebP")
         dst = src.with_suffix(".webp")
         dst.write_bytes(buf.tobytes())
