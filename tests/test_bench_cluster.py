@@ -83,3 +83,34 @@ def test_ray_flags_are_checked_and_a_missing_ray_says_how_to_install_it(tmp_path
     assert case_cpus(load_config(TINY)) == 1
     assert case_cpus(load_config(None)) == 1
     assert case_cpus(with_overrides(load_config(None), field={"threads": 4})) == 4
+
+
+@pytest.mark.slow
+def test_realistic_on_a_local_ray_equals_the_same_case_run_here(tmp_path):
+    pytest.importorskip("ray")
+    pytest.importorskip("mitsuba")
+    import torch
+
+    from fitngp.bench.realistic import REALISTIC_CONFIG, SMOKE, run_realistic
+    from fitngp.config import load_config, with_overrides
+
+    from dataclasses import replace
+
+    config = with_overrides(load_config(REALISTIC_CONFIG), cell={"runs_dir": str(tmp_path / "runs")},
+                            field={"threads": 1})
+    # a cap far above the time the steps take: the field's schedules (resolution, poses, local
+    # fields) follow the larger of the step and the time fraction, so a tight cap (SMOKE's 60 s on a
+    # busy machine) makes a case depend on the clock even when the steps end it
+    suite = replace(SMOKE, cap_s=1200.0)
+    threads = torch.get_num_threads()
+    try:
+        here = run_realistic(config, tmp_path / "here", suite, work=tmp_path / "w1", log=lambda *a: None)
+    finally:
+        torch.set_num_threads(threads)
+    shutil.copytree(tmp_path / "w1" / "scans", tmp_path / "w2" / "scans")   # the same renders
+    on_ray = run_realistic(config, tmp_path / "ray", suite, work=tmp_path / "w2", log=lambda *a: None, ray="local")
+    (a,) = json.loads(here.with_suffix(".json").read_text())["cases"]
+    (b,) = json.loads(on_ray.with_suffix(".json").read_text())["cases"]
+    assert a["objects"] == 7 and a["field_steps"] == SMOKE.steps
+    assert {k: v for k, v in a.items() if k not in ("seconds", "wall_s", "rays_per_s")} == \
+        {k: v for k, v in b.items() if k not in ("seconds", "wall_s", "rays_per_s")}
