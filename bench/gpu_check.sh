@@ -11,7 +11,7 @@
 #
 # Options: --device D (cuda), --config FILE (config/sim.yaml), --scan DIR (a stored scan: DIR/scan of
 # an earlier `fitngp bench speed --out DIR`; default .gpu_check/scan where it exists; "sim": scan here),
-# --cap S (the field's wall-clock cap, 150 s), --limit S (the whole benchmark's, 285 s), --work DIR
+# --cap S (the field's wall-clock cap, 170 s), --limit S (the whole benchmark's, 280 s), --work DIR
 # (where runs go, ${TMPDIR:-/tmp}/fitngp-gpu-check), --baseline FILE (docs/bench/speed/speed.json;
 # "none": no column).
 #
@@ -32,8 +32,8 @@ ROOT=$PWD
 DEVICE=cuda
 CONFIG=config/sim.yaml
 SCAN=
-CAP=150
-LIMIT=285
+CAP=170
+LIMIT=280
 WORK=${TMPDIR:-/tmp}/fitngp-gpu-check
 BASELINE=docs/bench/speed/speed.json
 PREPARE=

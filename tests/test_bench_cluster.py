@@ -33,7 +33,7 @@ def test_ray_local_runs_the_cases_and_matches_jobs_1(tmp_path, capsys):
 
 def _ray_matches_jobs_1(tmp_path, capsys):
     # three cases: "all", "no_refine", and "no_normals" on the "all" case's field (it waits for it)
-    args = ["bench", "paper", "--smoke", "--no-curves", "--steps", "40", "--budget", "300", "--config", TINY]
+    args = ["bench", "paper", "--smoke", "--no-curves", "--steps", "40", "--budget", "1200", "--config", TINY]
     one, ray = tmp_path / "jobs1", tmp_path / "ray"
     assert main([*args, "--jobs", "1", "--out", str(one)]) == 0
     shutil.copytree(one / "work" / "scan_default", ray / "work" / "scan_default")   # the same scan for both
@@ -89,12 +89,12 @@ def test_ray_flags_are_checked_and_a_missing_ray_says_how_to_install_it(tmp_path
 def test_realistic_on_a_local_ray_equals_the_same_case_run_here(tmp_path):
     pytest.importorskip("ray")
     pytest.importorskip("mitsuba")
+    from dataclasses import replace
+
     import torch
 
     from fitngp.bench.realistic import REALISTIC_CONFIG, SMOKE, run_realistic
     from fitngp.config import load_config, with_overrides
-
-    from dataclasses import replace
 
     config = with_overrides(load_config(REALISTIC_CONFIG), cell={"runs_dir": str(tmp_path / "runs")},
                             field={"threads": 1})

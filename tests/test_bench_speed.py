@@ -44,7 +44,7 @@ def _script(tmp_path: Path, *args: str, block: tuple[str, ...] = (), out: Path |
 @pytest.mark.slow
 def test_gpu_check_runs_end_to_end_on_cpu_and_on_a_stored_scan_without_the_arm_simulator(tmp_path):
     out = tmp_path / "out"
-    p = _script(tmp_path, "--device", "cpu", "--config", str(TINY), "--scan", "sim", out=out)
+    p = _script(tmp_path, "--device", "cpu", "--config", str(TINY), "--scan", "sim", "--cap", "1200", out=out)
     log = p.stdout + p.stderr
     assert p.returncode == 0, log
     assert "torch.cuda.is_available() = False" in log or "torch.cuda.is_available() = True" in log
@@ -66,7 +66,7 @@ def test_gpu_check_runs_end_to_end_on_cpu_and_on_a_stored_scan_without_the_arm_s
     # a bare machine: no arm simulator (nor the UI, the renderer, Ray, the vendor SDKs), so the check
     # runs the field and the fit on the stored scan
     out2 = tmp_path / "out2"
-    p = _script(tmp_path, "--device", "cpu", "--config", str(TINY), "--scan", str(scan), "--work",
+    p = _script(tmp_path, "--device", "cpu", "--config", str(TINY), "--scan", str(scan), "--cap", "1200", "--work",
                 str(tmp_path / "work2"), block=BARE, out=out2)
     log = p.stdout + p.stderr
     assert p.returncode == 0, log

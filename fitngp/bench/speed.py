@@ -52,11 +52,17 @@ def resolve_devices(spec: str | None) -> list[str]:
     return devices
 
 
+CAP_S = 3600.0
+"""The field's default wall-clock cap here: far above what its steps take, because the field's
+schedules (resolution, pose refinement, local fields) follow the larger of the step and the time
+fraction, so a cap within reach lets the clock change the field (docs/bench/README.md)."""
+
+
 def speed_config(config: Any, quick: bool = False, cap_s: float | None = None) -> Any:
     """The job's config as the benchmark runs it: the step budget of the config (``--quick``: a
-    smaller one at 320×240), ``cap_s`` as the wall-clock cap where given, and the quality gates
-    off (a benchmark reports what the field and the fit reached, however poor; the table shows
-    the steps and the PSNR the gates would judge)."""
+    smaller one at 320×240), ``cap_s`` as the wall-clock cap (default :data:`CAP_S`), and the
+    quality gates off (a benchmark reports what the field and the fit reached, however poor; the
+    table shows the steps and the PSNR the gates would judge)."""
     from fitngp.options import with_overrides
 
     field: dict[str, Any] = {"gate_min_psnr_db": 0, "gate_min_step_fraction": 0, "gate_max_occupied": 1}
@@ -65,8 +71,7 @@ def speed_config(config: Any, quick: bool = False, cap_s: float | None = None) -
         w, h, steps, local = QUICK_SIZE
         overrides["camera"] = {"width": w, "height": h}
         field.update(max_steps=steps, local_steps=local)
-    if cap_s is not None:
-        field["budget_s"] = float(cap_s)
+    field["budget_s"] = float(cap_s if cap_s is not None else CAP_S)
     return with_overrides(config, field=field, **overrides)
 
 

@@ -17,7 +17,7 @@ field:
   batch_rays: 2048
   lr_density: 0.4
   max_local_fields: 2
-  budget_s: 120
+  budget_s: 1200
   threads: 1
   eval_every_steps: 10
 fit:
