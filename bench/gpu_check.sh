@@ -93,15 +93,18 @@ a, b = webp_scan(root / "scan"); print(f"images {a / 2**20:.1f} MiB as PNG, {b /
     exit 0
 fi
 say "python: $("$PY" -c 'import sys; print(sys.version.split()[0], sys.executable)' 2>&1)"
-if ! TORCH=$("$PY" -c 'import torch; print(torch.__version__); print(torch.cuda.is_available())' 2>&1); then
-    say "torch: NOT importable by $PY ($(echo "$TORCH" | tail -1)); nothing run"
+# stdout alone is read: a warning torch prints on import goes to the log
+if ! TORCH=$("$PY" -c 'import torch; print(torch.__version__); print(torch.cuda.is_available())' 2>"$WORK/torch.err"); then
+    cat "$WORK/torch.err" >> "$LOG"
+    say "torch: NOT importable by $PY ($(tail -1 "$WORK/torch.err")); nothing run"
     exit 3
 fi
+cat "$WORK/torch.err" >> "$LOG"
 TORCH_VERSION=$(echo "$TORCH" | sed -n 1p)
 CUDA_OK=$(echo "$TORCH" | sed -n 2p)
 say "torch $TORCH_VERSION: torch.cuda.is_available() = $CUDA_OK"
 if [ "$CUDA_OK" = "True" ]; then
-    say "GPU: $("$PY" -c 'import torch; p = torch.cuda.get_device_properties(0); print(p.name, f"{p.total_memory / 2**30:.0f} GiB")' 2>&1)"
+    say "GPU: $("$PY" -c 'import torch; p = torch.cuda.get_device_properties(0); print(p.name, f"{p.total_memory / 2**30:.0f} GiB")' 2>>"$LOG")"
 fi
 case "$DEVICE" in
     cuda*) if [ "$CUDA_OK" != "True" ]; then

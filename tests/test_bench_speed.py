@@ -91,6 +91,12 @@ def test_gpu_check_refuses_cuda_where_torch_sees_none(tmp_path):
     assert "torch.cuda.is_available() = False" in (tmp_path / "out" / "gpu_check.log").read_text()
 
 
+def test_gpu_check_without_torch_says_so_and_runs_nothing(tmp_path):
+    p = _script(tmp_path, block=("torch",))
+    assert p.returncode == 3, p.stdout + p.stderr
+    assert f"torch: NOT importable by {sys.executable}" in p.stdout and "nothing run" in p.stdout
+
+
 def test_gpu_check_says_which_package_is_missing_and_runs_nothing(tmp_path):
     p = _script(tmp_path, "--device", "cpu", block=("embreex",))
     assert p.returncode == 3, p.stdout + p.stderr
