@@ -74,6 +74,8 @@ def test_ray_flags_are_checked_and_a_missing_ray_says_how_to_install_it(tmp_path
 
     assert main(["bench", "paper", "--smoke", "--jobs", "2", "--ray", "local", "--out", str(tmp_path)]) == 2
     assert "--jobs and --ray: choose one" in capsys.readouterr().err
+    assert main(["bench", "paper", "--smoke", "--steps", "0", "--out", str(tmp_path)]) == 2
+    assert "--steps 0: pass a number of field steps ≥ 1" in capsys.readouterr().err
     monkeypatch.setitem(sys.modules, "ray", None)
     with pytest.raises(InputError, match=r'pip install -e ".\[cluster\]"'):
         connect("local")

@@ -30,7 +30,9 @@ def cmd_bench(args) -> int:
             proto = _replace(proto, budget_s=float(args.budget))
         if args.no_curves:
             proto = _replace(proto, views_curve=(), coverage_curve=())
-        if getattr(args, "steps", None):
+        if getattr(args, "steps", None) is not None:
+            if int(args.steps) < 1:
+                raise InputError(f"--steps {args.steps}: pass a number of field steps ≥ 1")
             proto = _replace(proto, max_steps=int(args.steps))
         md = run_paper(config, out, proto, refit=bool(args.refit), jobs=_jobs(args),
                        report_only=bool(args.report), ray=getattr(args, "ray", None))
