@@ -567,10 +567,11 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
     align_next = sum(1 for a in cfg.pose_align_at if tr.step / cfg.max_steps > a)  # a resumed run skips done rounds
     samples_total = 0.0
     while True:
-        frac = max(tr.step / cfg.max_steps, elapsed() / global_budget) if global_budget > 0 else 1.0
-        if frac >= 1.0:
-            # the step budget is the normal end (the same field on a fast or a busy machine); the
-            # wall-clock cap ending it first is a starved field, and the report says so
+        # every schedule (resolution, pose windows, alignment rounds) follows the steps alone, so
+        # the same seed gives the same field on a fast or a busy machine; the wall-clock cap only
+        # ends training, and when it ends it first the field is starved and the report says so
+        frac = tr.step / cfg.max_steps
+        if frac >= 1.0 or global_budget <= 0 or elapsed() >= global_budget:
             stopped_by = "time_cap" if tr.step < cfg.max_steps else "max_steps"
             break
         if should_stop is not None and should_stop():
@@ -854,8 +855,8 @@ def train_local_field(dataset: Dataset, box_min, box_max, config: FieldConfig, p
     samples = 0.0
     while True:
         el = time.perf_counter() - t_start
-        frac = max(tr.step / steps, el / budget_s)
-        if frac >= 1.0 or (should_stop is not None and should_stop()):
+        frac = tr.step / steps  # the schedule follows the steps; the cap only ends training
+        if frac >= 1.0 or el >= budget_s or (should_stop is not None and should_stop()):
             break
         tr.set_level(frac)
         loss = tr.train_step(frac)
