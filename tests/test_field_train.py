@@ -185,3 +185,35 @@ def test_bad_input(tmp_path):
 def test_box_that_sees_nothing_is_a_clear_error(scene, tmp_path):
     with pytest.raises(DatasetError, match="no pixel"):
         train_field(load_dataset(scene), tiny_config(), tmp_path, region=([5.0, 5.0, 0.0], [5.1, 5.1, 0.05]))
+
+
+@pytest.mark.slow
+def test_the_wall_clock_cap_does_not_change_a_field_that_reaches_its_steps(scene, tmp_path, monkeypatch):
+    """Same seed, same steps: the same field, whether the cap is far or just within reach. The
+    machine's clock is made slow to start (100 s before the first step, as a busy machine loading
+    its images) and then 0.05 s a reading: under a cap just above the whole run, a schedule that
+    followed the clock (resolution, pose windows) would jump ahead at once and change the field;
+    the steps alone must decide it."""
+    import types
+
+    import fitngp.fitting.field.train as train_mod
+
+    clock = {"t": 0.0, "calls": 0}
+
+    def fast() -> float:
+        clock["calls"] += 1
+        clock["t"] += 100.0 if clock["calls"] == 2 else 0.05
+        return clock["t"]
+
+    monkeypatch.setattr(train_mod, "time", types.SimpleNamespace(perf_counter=fast))
+    cfg = tiny_config(max_steps=80, warmup_steps=16)
+    _, far = train_field(load_dataset(scene), replace(cfg, budget_s=1e9), tmp_path / "far")
+    cap = far["elapsed_s"] * 1.05
+    clock.update(t=0.0, calls=0)
+    _, near = train_field(load_dataset(scene), replace(cfg, budget_s=cap), tmp_path / "near")
+    assert far["steps"] == near["steps"] == 80 and near["stopped_by"] == "max_steps"
+    a = torch.load(tmp_path / "far" / "field.pt", weights_only=False)["model"]["state"]
+    b = torch.load(tmp_path / "near" / "field.pt", weights_only=False)["model"]["state"]
+    assert a["voxel"] == b["voxel"] and a["state"].keys() == b["state"].keys()
+    for k in a["state"]:
+        assert torch.equal(a["state"][k], b["state"][k]), k
