@@ -92,21 +92,35 @@ def _where(layers: list[YamlDoc], section: str, key: str) -> tuple[str, int | No
     return layers[-1].file, None
 
 
+def _set_by(layers: list[YamlDoc], path: tuple[str, ...]) -> tuple[str, int | None]:
+    return _where_deep(layers, ".".join(path))
+
+
 def _check_across(config: Config, layers: list[YamlDoc]) -> None:
-    """Checks that need two sections: an injected sim fault at a view the scan never reaches."""
-    n_views = config.scan.views or sum(config.scan.views_per_ring)
-    for name in ("protective_stop_at_view", "disconnect_at_view", "stall_at_view", "camera_timeout_at_view"):
-        at = getattr(config.sim.faults, name)
-        if at > n_views:
-            file, line = layers[-1].file, None
-            for doc in reversed(layers):
-                faults = (doc.data.get("sim") or {}).get("faults") if isinstance(doc.data.get("sim"), dict) else None
-                if isinstance(faults, dict) and name in faults:
-                    file, line = doc.file, doc.line(("sim", "faults", name))
-                    break
-            raise ConfigError(file, line, f"sim.faults.{name}",
-                              f"{at} never comes: the scan has {n_views} views (scan.views, scan.views_per_ring); "
-                              f"use 0..{n_views}, or -1 for no fault")
+    """Checks that need two sections: an injected sim fault at a view the scan never visits (the
+    faults are keyed by view index), or at a training step the field never reaches."""
+    from fitngp.cell.scan.viewpoints import select_viewpoints
+
+    faults = config.sim.faults
+    names = ("protective_stop_at_view", "disconnect_at_view", "stall_at_view", "camera_timeout_at_view")
+    if any(getattr(faults, n) >= 0 for n in names):
+        selected = sorted(v.index for v in select_viewpoints(config.scan))
+        for name in names:
+            at = getattr(faults, name)
+            if at >= 0 and at not in selected:
+                file, line = _set_by(layers, ("sim", "faults", name))
+                shown = ", ".join(map(str, selected[:12])) + (" …" if len(selected) > 12 else "")
+                raise ConfigError(file, line, f"sim.faults.{name}",
+                                  f"{at} never comes: view {at} is not one of the scan's {len(selected)} views "
+                                  f"(scan.views, scan.views_per_ring, scan.seed): use one of {shown}, or -1 for "
+                                  "no fault")
+    for name in ("checkpoint_error_at_step", "device_lost_at_step"):
+        at = getattr(faults, name)
+        if at > config.field.max_steps:
+            file, line = _set_by(layers, ("sim", "faults", name))
+            raise ConfigError(file, line, f"sim.faults.{name}", f"{at} never comes: the field trains "
+                              f"{config.field.max_steps} steps (field.max_steps); use 0..{config.field.max_steps}, "
+                              "or -1 for no fault")
 
 
 def check_files(config: Config, layers: list[YamlDoc] | None = None) -> None:
@@ -174,3 +188,86 @@ def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None
     if files:
         check_files(config, layers)
     return config
+
+
+# --- resuming a run with another config -------------------------------------------------------
+
+RESUME_SAFE = ("field.budget_s", "field.device", "field.threads", "fit.device", "sim.realtime", "sim.faults.",
+               "cell.runs_dir", "cell.name", "arm.host", "board.", "calibration.")
+"""Keys a resume may change (prefixes end with a dot): where the work runs and how long it may
+take, the rehearsal's faults, the controller's address; nothing a stage's result depends on."""
+
+RESUME_NEVER = ("sim.scene", "scan.")
+"""Keys a resume never changes: the scene and the scan plan (the frames on disk came from them)."""
+
+STAGE_KEYS = {"scan": ("cell.", "arm.", "camera.", "gripper.", "scan.", "sim."), "field": ("field.",),
+              "propose": ("fit.proposal_", "fit.search_", "cell.table_z"), "fit": ("fit.", "objects.")}
+"""What each job stage depends on (prefixes)."""
+
+
+def _flat(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def _matches(key: str, prefixes: tuple[str, ...]) -> bool:
+    return any(key == p or (p.endswith((".", "_")) and key.startswith(p)) for p in prefixes)
+
+
+def resume_config(run_config: Config, path: str | Path, done: set[str]) -> tuple[Config, list[str], list[str]]:
+    """The config a resume of a run uses when ``--config path`` is given: the run's own config,
+    with only the keys of :data:`RESUME_SAFE` that ``path`` changes applied. Returns (config,
+    applied, kept): ``applied`` lists "key: old → new", ``kept`` the keys only finished stages
+    (``done``) depend on, whose run values stay. A change to the scene, the scan plan, or a key an
+    unfinished stage depends on is refused (ConfigError at the file and line that set it)."""
+    from fitngp.cell.runs import config_to_dict
+
+    new = load_config(path, files=True)
+    old_flat, new_flat = _flat(config_to_dict(run_config)), _flat(config_to_dict(new))
+    layers = _load_layers(Path(path) if Path(path).exists() else shipped(path))
+    applied: list[str] = []
+    kept: list[str] = []
+    overrides: dict[str, Any] = {}
+    for key in sorted(new_flat):
+        old_v, new_v = old_flat.get(key), new_flat[key]
+        if old_v == new_v:
+            continue
+        section, _, rest = key.partition(".")
+        change = f"{key}: {old_v!r} → {new_v!r}"
+        if _matches(key, RESUME_SAFE) and not _matches(key, RESUME_NEVER):
+            applied.append(change)
+            node = overrides.setdefault(section, {})
+            *parents, leaf = rest.split(".")
+            for p in parents:
+                node = node.setdefault(p, {})
+            node[leaf] = new_v
+            continue
+        needs = [s for s, prefixes in STAGE_KEYS.items() if _matches(key, prefixes) and s not in done]
+        if _matches(key, RESUME_NEVER) or needs:
+            why = ("the frames on disk were captured with it" if _matches(key, RESUME_NEVER)
+                   else f"the unfinished {needs[0]} stage depends on it")
+            file, line = _where_deep(layers, key)
+            raise ConfigError(file, line, key, f"{old_v!r} in the run, {new_v!r} here: a resume may not change it "
+                              f"({why}); leave it out of this config, or start a new run")
+        kept.append(key)
+    config = with_overrides(run_config, **overrides) if overrides else run_config
+    return config, applied, kept
+
+
+def _where_deep(layers: list[YamlDoc], key: str) -> tuple[str, int | None]:
+    """The file and line that set the dotted ``key`` last (the top file when none did)."""
+    path = tuple(key.split("."))
+    for doc in reversed(layers):
+        node: Any = doc.data
+        for part in path:
+            node = node.get(part) if isinstance(node, dict) else None
+            if node is None:
+                break
+        else:
+            return doc.file, doc.line(path)
+    return layers[-1].file, None

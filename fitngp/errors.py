@@ -17,3 +17,11 @@ class QualityGateFailed(JobFailed):
         super().__init__(message)
         self.gate = gate
         self.hint = hint
+
+
+class ComputeDeviceLost(JobFailed):
+    """The GPU (or the device the field or the fit runs on) went away mid-stage. Exit 1; the
+    stage is resumable from its last checkpoint."""
+
+    hint = ("check the device (nvidia-smi; a reset or a reboot may be needed), then resume: the field "
+            "continues from its last checkpoint, the fit starts again")

@@ -7,6 +7,19 @@ os.environ.setdefault("OMP_NUM_THREADS", "2")
 
 
 @pytest.fixture(scope="session", autouse=True)
+def _cell_locks_in_tmp(tmp_path_factory):
+    """The cells' device locks (fitngp.cell.runs.CellLock) of this test session live in a folder of
+    its own: a session in another checkout drives its own simulated cells."""
+    before = os.environ.get("FITNGP_LOCK_DIR")
+    os.environ["FITNGP_LOCK_DIR"] = str(tmp_path_factory.mktemp("locks"))
+    yield
+    if before is None:
+        os.environ.pop("FITNGP_LOCK_DIR", None)
+    else:
+        os.environ["FITNGP_LOCK_DIR"] = before
+
+
+@pytest.fixture(scope="session", autouse=True)
 def _session_cwd_in_tmp(tmp_path_factory):
     """Module- and session-scoped fixtures run in a folder of their own, too (see below)."""
     before = os.getcwd()

@@ -229,12 +229,31 @@ def test_the_runs_lock_itself(tmp_path):
     assert not list(tmp_path.glob("*.tmp"))
 
 
+def _views_of(scan: dict) -> list[int]:
+    from fitngp.cell.config import ScanConfig
+    from fitngp.cell.scan.viewpoints import select_viewpoints
+
+    return sorted(v.index for v in select_viewpoints(ScanConfig(**scan)))
+
+
 @pytest.mark.parametrize("fault", ["protective_stop", "disconnect", "stall", "camera_timeout"])
 def test_a_fault_at_a_view_that_never_comes_is_refused(tmp_path, capsys, fault):
-    p = write(tmp_path, f"scan:\n  views: 30\nsim:\n  faults:\n    {fault}_at_view: 63\n")
-    check_refused(capsys, ["config", "--config", str(p)], f"{p}:5: sim.faults.{fault}_at_view:", "never comes")
-    p = write(tmp_path, f"scan:\n  views: 30\nsim:\n  faults:\n    {fault}_at_view: 15\n")
+    # faults are keyed by view index (the view_index of transforms.json): a view the scan's random
+    # subset leaves out never comes, nor one past the hemisphere's 78
+    chosen = _views_of({"views": 30})
+    left_out = next(i for i in range(78) if i not in chosen)
+    for at in (left_out, 200):
+        p = write(tmp_path, f"scan:\n  views: 30\nsim:\n  faults:\n    {fault}_at_view: {at}\n")
+        check_refused(capsys, ["config", "--config", str(p)], f"{p}:5: sim.faults.{fault}_at_view:",
+                      f"{at} never comes: view {at} is not one of the scan's 30 views")
+    p = write(tmp_path, f"scan:\n  views: 30\nsim:\n  faults:\n    {fault}_at_view: {chosen[7]}\n")
     assert main(["config", "--config", str(p)]) == 0
+
+
+@pytest.mark.parametrize("fault", ["checkpoint_error_at_step", "device_lost_at_step"])
+def test_a_field_fault_past_the_step_budget_is_refused(tmp_path, capsys, fault):
+    p = write(tmp_path, f"field:\n  max_steps: 100\nsim:\n  faults:\n    {fault}: 101\n")
+    check_refused(capsys, ["config", "--config", str(p)], f"{p}:5: sim.faults.{fault}:", "never comes")
 
 
 def test_a_resume_may_not_change_the_scene(tmp_path, capsys):

@@ -35,7 +35,16 @@ TINY = {
               "gate_min_psnr_db": 0, "gate_min_step_fraction": 0, "gate_max_occupied": 1},
     "fit": {"hypotheses": 8, "iterations": 10, "surface_points": 128, "gate_min_objects": 0},
 }
-K_FAULT = 3
+K_FAULT = 3  # the fault comes at the 4th view the scan visits
+
+
+def view_at_move(k: int) -> int:
+    """The view index (transforms.json's view_index, what sim.faults.*_at_view names) of the scan's
+    k-th move on the tiny cell."""
+    from fitngp.cell.scan import plan_scan
+
+    cfg = tiny_config()
+    return plan_scan(cfg, np.asarray(cfg.arm.home, float)).moves[k].view_index
 
 
 def tiny_config(**faults):
@@ -62,12 +71,11 @@ def sim_cell(tmp_path: Path, name: str, pipeline: Pipeline | None = None, **faul
 def same_dataset(a: Path, b: Path) -> None:
     da, db = load_dataset(a), load_dataset(b)
     assert [f.view_index for f in da.frames] == [f.view_index for f in db.frames]
-    # same poses up to the encoder's reading noise (2e-5 rad): a few tens of micrometres
-    assert np.abs(da.poses()[:, :3, 3] - db.poses()[:, :3, 3]).max() < 2e-4
-    assert np.abs(da.poses()[:, :3, :3] - db.poses()[:, :3, :3]).max() < 1e-3
+    # the same poses and the same images: the sim's reading and capture noise are seeded by the view,
+    # so a resumed scan (in this process or a new one) captures each view as an uninterrupted one
+    assert np.abs(da.poses() - db.poses()).max() < 1e-9
     for i in range(len(da)):
-        diff = np.abs(da.image(i).astype(float) - db.image(i).astype(float)).mean()
-        assert diff < 6.0, f"view {da.frames[i].view_index}: images differ by {diff:.1f} levels"
+        assert np.array_equal(da.image(i), db.image(i)), f"view {da.frames[i].view_index}: images differ"
     # the sim's ground truth lists the same views
     ta = json.loads((a / "truth.json").read_text())
     assert [c["view_index"] for c in ta["cameras"]] == [f.view_index for f in da.frames]
@@ -87,7 +95,7 @@ def reference(tmp_path_factory) -> Path:
 
 @pytest.mark.parametrize("fault", ["protective_stop", "disconnect", "stall", "camera_timeout"])
 def test_injected_fault_mid_scan_then_resume_matches_an_uninterrupted_scan(tmp_path, reference, fault):
-    cell = sim_cell(tmp_path, "runs", **{f"{fault}_at_view": K_FAULT})
+    cell = sim_cell(tmp_path, "runs", **{f"{fault}_at_view": view_at_move(K_FAULT)})
     try:
         cell.connect()
         assert cell.run_job() is State.FAULT
@@ -146,7 +154,7 @@ def headless_run(tmp_path_factory) -> Path:
     tmp = tmp_path_factory.mktemp("headless")
     cfg = tmp / "tiny.yaml"
     cfg.write_text(yaml.safe_dump({"extends": str(Path(__file__).resolve().parents[1] / "config" / "sim.yaml"),
-                                   **TINY, "sim": {"faults": {"protective_stop_at_view": K_FAULT}}}))
+                                   **TINY, "sim": {"faults": {"protective_stop_at_view": view_at_move(K_FAULT)}}}))
     assert main(["run", "--headless", "--sim", "--config", str(cfg), "--out", str(tmp / "runs")]) == 1
     (run,) = [p for p in (tmp / "runs").iterdir() if p.is_dir()]
     meta = json.loads((run / "run.json").read_text())

@@ -40,6 +40,16 @@ def tiny_config(tmp_path, **sim):
                           sim=sim)
 
 
+def view_at_move(tmp_path, k: int) -> int:
+    """The view index (what sim.faults.*_at_view names) of the tiny scan's k-th move."""
+    import numpy as np
+
+    from fitngp.cell.scan import plan_scan
+
+    cfg = tiny_config(tmp_path)
+    return plan_scan(cfg, np.asarray(cfg.arm.home, float)).moves[k].view_index
+
+
 def quick_stages(pipeline: Pipeline) -> Pipeline:
     """Real connect and scan; small stand-ins for field, propose and fit (a written poses.json)."""
 
@@ -127,7 +137,7 @@ def test_stop_mid_move_halts_the_sim_arm_within_one_control_period(tmp_path):
 
 
 def test_fault_mid_scan_banner_then_resume_completes_the_scan(tmp_path):
-    config = tiny_config(tmp_path, faults={"protective_stop_at_view": 2})
+    config = tiny_config(tmp_path, faults={"protective_stop_at_view": view_at_move(tmp_path, 2)})
     cell = Cell.from_config(config, sim=True, pipeline=quick_stages(Pipeline()))
 
     async def main():
@@ -180,7 +190,7 @@ def test_full_real_job_reaches_results(tmp_path):
 
 
 def test_the_sim_pendant_key_clears_a_protective_stop_for_rehearsals(tmp_path):
-    config = tiny_config(tmp_path, faults={"protective_stop_at_view": 1})
+    config = tiny_config(tmp_path, faults={"protective_stop_at_view": view_at_move(tmp_path, 1)})
     cell = Cell.from_config(config, sim=True, pipeline=quick_stages(Pipeline()))
 
     async def main():

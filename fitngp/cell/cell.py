@@ -46,9 +46,9 @@ from fitngp.cell.machine import (
     Transition,
     TransitionError,
 )
-from fitngp.cell.pipeline import Pipeline, StageContext
+from fitngp.cell.pipeline import Pipeline, StageContext, StageStopped
 from fitngp.cell.progress import Channel, LogLine, Progress
-from fitngp.cell.runs import JOB_STAGES, RunFolder
+from fitngp.cell.runs import JOB_STAGES, RunFolder, RunLock
 from fitngp.drivers.base import Arm, ArmStatus, Camera, DriverFault, Gripper
 
 log = logging.getLogger(__name__)
@@ -84,6 +84,7 @@ class Cell:
         self._busy = threading.Lock()  # one blocking job at a time
         self._wizard_halted = False  # a wizard step ended in STOPPED / FAULT: clear it, never resume it
         self._last_logged: dict[str, float] = {}
+        self._run_lock: RunLock | None = None  # the run folder this cell writes: one job on it at a time
         self.machine.subscribe(self.channel.publish)
         self._unsub = self.channel.subscribe(self._on_message)
 
@@ -135,6 +136,12 @@ class Cell:
         with self._job():
             if resume_dir is not None:
                 run = RunFolder.open(resume_dir)
+                self._hold(run)
+                removed = run.remove_orphans()
+                if removed:
+                    self.channel.log(f"removed {len(removed)} half-written file(s) an interrupted job left: "
+                                     + ", ".join(str(p.relative_to(run.root)) for p in removed[:5])
+                                     + (" …" if len(removed) > 5 else ""))
                 if stage is Stage.SCAN or stage not in JOB_STAGES:
                     nxt = run.next_stage()
                     stage = nxt if nxt is not None else Stage.FIT
@@ -150,6 +157,7 @@ class Cell:
                     raise TransitionError(self.state, Start(stage))
                 if run is None:
                     run = RunFolder.create(self.runs_dir, self.config)
+                    self._hold(run)
                 self.run = run
                 self.machine.handle(Start(stage))
                 self.results = []
@@ -160,6 +168,18 @@ class Cell:
             self._record_hand_eye()
             self._log({"kind": "job", "start": stage.value, "resumed": resume_dir is not None})
             return self._drive()
+
+    def _hold(self, run: RunFolder) -> None:
+        """Take ``run``'s lock (InputError naming the holder when another job has it); the run held
+        before is released."""
+        if self._run_lock is not None and self._run_lock.path.parent == run.root:
+            return
+        lock = RunLock(run.root).acquire(reentrant=True)
+        if lock.took_over is not None:
+            self.channel.log(lock.took_over_line() or "", "warning")
+        if self._run_lock is not None:
+            self._run_lock.release()
+        self._run_lock = lock
 
     def offer_run(self, run_dir: str | Path | None) -> RunFolder | None:
         """Make ``run_dir`` (a run folder on disk) the run that :meth:`resume` continues from a
@@ -432,7 +452,14 @@ class Cell:
                 dev.close()
             except Exception:
                 log.exception("closing %r failed", dev)
+        self.release_run()
         self._unsub()
+
+    def release_run(self) -> None:
+        """Give up the run folder's lock (:meth:`close` does; a forced exit does only this)."""
+        if self._run_lock is not None:
+            self._run_lock.release()
+            self._run_lock = None
 
     # --- internals --------------------------------------------------------------------------
 
@@ -526,6 +553,9 @@ class Cell:
         t0 = time.time()
         try:
             complete = bool(fn(ctx))
+        except StageStopped as e:  # the stage's own way to its safe point after a request
+            log.info("stage %s: %s", stage.value, e)
+            complete = False
         except DriverFault as e:
             self._on_fault(stage, e)
             return

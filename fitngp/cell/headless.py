@@ -3,6 +3,10 @@
 The job runs in a worker thread; the main thread only watches, so Ctrl-C (KeyboardInterrupt,
 delivered to the main thread) reaches :meth:`Cell.stop` at once: the arm stops first, the stage
 ends at its next safe point and the run folder stays resumable (``fitngp run --resume RUN``).
+SIGTERM does the same (exit 143 instead of 130). A second Ctrl-C within
+:data:`FORCE_WINDOW_S` of the first does not wait for the safe point: run.json is written
+"stopped" again and :class:`ForcedExit` ends the process at once (the stage is cut short and
+reruns on resume; a half-written file it leaves is removed then).
 """
 
 from __future__ import annotations
@@ -19,6 +23,17 @@ from fitngp.cell.progress import LogLine, Progress
 from fitngp.cell.report import truth_summary
 
 EXIT_DONE, EXIT_FAILED, EXIT_INTERRUPTED, EXIT_TERMINATED = 0, 1, 130, 143
+FORCE_WINDOW_S = 3.0
+"""A second interrupt within this many seconds of the first forces the exit."""
+
+
+class ForcedExit(BaseException):
+    """A second interrupt: exit now with ``code`` (the caller releases its locks, then
+    ``os._exit``); the arm is stopped and run.json says "stopped"."""
+
+    def __init__(self, code: int):
+        super().__init__(code)
+        self.code = code
 
 
 class _Display:
@@ -128,15 +143,28 @@ def _wait(cell: Cell, done: threading.Event, console: Any) -> str | None:
     CPython 3.11 a ``join(timeout)`` that Ctrl-C interrupts can mark the still-running thread as
     stopped, and the devices would then be closed under a running stage."""
     why: str | None = None
+    first = 0.0
     while not done.is_set():
         try:
             done.wait(0.2)
         except KeyboardInterrupt as e:
             if why is None:
+                first = time.monotonic()
                 why = "terminate" if isinstance(e, Terminated) else "interrupt"
                 what = "SIGTERM" if why == "terminate" else "Ctrl-C"
-                console.print(f"[bold yellow]{what}: stopping the arm; the run folder stays resumable[/]")
+                state = getattr(cell, "state", None)
+                stage = f" ({state.value})" if state is not None else ""
+                console.print(f"[bold yellow]{what}: stopping the arm{stage}; the stage stops at its next safe "
+                              f"point and the run folder stays resumable (Ctrl-C again within {FORCE_WINDOW_S:g} s: "
+                              "exit at once)[/]")
                 cell.stop()
+            elif time.monotonic() - first <= FORCE_WINDOW_S:
+                cell.stop()  # again: the arm stays stopped and run.json says "stopped"
+                run = getattr(cell, "run_dir", None)
+                resume = f"; resume with: fitngp run --headless --resume {run}" if run else ""
+                console.print(f"[bold yellow]second interrupt: exiting now without waiting for the safe point; "
+                              f"the run folder is resumable{resume}[/]")
+                raise ForcedExit(EXIT_TERMINATED if why == "terminate" else EXIT_INTERRUPTED) from None
             else:
                 console.print("[yellow]still stopping: waiting for the stage to reach a safe point[/]")
     return why
@@ -159,6 +187,7 @@ def run_headless(cell: Cell, resume_dir: Path | None = None, stage: Stage = Stag
     con = display.console
     unsub = cell.channel.subscribe(display)
     why: str | None = None
+    forced = False
     old_term = None
     if threading.current_thread() is threading.main_thread():
         old_term = signal.signal(signal.SIGTERM, _on_sigterm)
@@ -175,12 +204,18 @@ def run_headless(cell: Cell, resume_dir: Path | None = None, stage: Stage = Stag
             if "error" in box:
                 raise box["error"]
         return _finish(cell, con, why)
+    except ForcedExit:
+        forced = True
+        raise
     finally:
         if old_term is not None:
             signal.signal(signal.SIGTERM, old_term)
         unsub()
         chan_log.removeHandler(null)
-        cell.close()
+        if forced:  # the stage still runs: leave its devices alone (the arm is stopped), free the run
+            cell.release_run()
+        else:
+            cell.close()
 
 
 def _finish(cell: Cell, con: Any, why: str | None) -> int:

@@ -65,6 +65,11 @@ StageFn = Callable[[StageContext], bool]
 # helpers shared by the real stages
 
 
+class StageStopped(Exception):
+    """Raised inside a stage's progress callback when ``ctx.should_stop()`` says so, to end work
+    that has no safe point of its own (the fit's batch) at its next progress report."""
+
+
 def _sim_world(ctx: StageContext) -> Any:
     if ctx.sim_world is not None:
         return ctx.sim_world
@@ -73,6 +78,19 @@ def _sim_world(ctx: StageContext) -> Any:
         if w is not None:
             return w
     return None
+
+
+def _injected(ctx: StageContext, name: str, now: float, what: str) -> bool:
+    """Whether the simulated cell's fault ``sim.faults.<name>`` fires now (``now`` has reached it);
+    each fires once per simulated world, so the same process's resume does not replay it."""
+    world = _sim_world(ctx)
+    faults = getattr(getattr(world, "sim", None), "faults", None)
+    at = getattr(faults, name, -1)
+    if faults is None or at < 0 or now < at or name in world.fired:
+        return False
+    world.fired.add(name)
+    ctx.log(f"injected fault sim.faults.{name} = {at}: {what}", "warning")
+    return True
 
 
 # ---------------------------------------------------------------------------------------------
@@ -121,8 +139,13 @@ def scan_stage(ctx: StageContext) -> bool:
             image = str(scan_dir / "images" / f"frame_{view_index:04d}.png")
         ctx.progress(k, n, message, image, view_index=view_index)
 
-    result = run_scan(ctx.arm, ctx.camera, plan, scan_dir, progress=progress, should_stop=ctx.should_stop,
-                      on_frame=on_frame)
+    world = _sim_world(ctx)
+    try:
+        result = run_scan(ctx.arm, ctx.camera, plan, scan_dir, progress=progress, should_stop=ctx.should_stop,
+                          on_frame=on_frame, before_view=getattr(world, "begin_view", None))
+    finally:
+        if world is not None and hasattr(world, "view_index"):
+            world.view_index = None  # outside the scan (calibration) faults count moves again
     return bool(result.complete)
 
 
@@ -147,7 +170,10 @@ def _truth_recorder(ctx: StageContext) -> Callable[..., None] | None:
 def field_stage(ctx: StageContext) -> bool:
     """Train the field on the scan; continues from the checkpoint in field/ when there is one
     (elapsed time and steps count toward the budgets)."""
+    import errno
+
     from fitngp.dataset import load_dataset
+    from fitngp.errors import ComputeDeviceLost
     from fitngp.fitting.field import train_field
 
     dataset = load_dataset(ctx.run.scan_dir)
@@ -171,9 +197,21 @@ def field_stage(ctx: StageContext) -> bool:
                    "occupied": getattr(p, "occupied", None)}
         ctx.progress(int(round(1000 * frac)), 1000, str(getattr(p, "phase", "")),
                      **{k: v for k, v in metrics.items() if v is not None})
+        if phase == "global" and _injected(ctx, "device_lost_at_step", step, f"device lost at step {step}"):
+            raise ComputeDeviceLost(f"the compute device was lost at training step {step} (simulated)")
 
-    _field, report = train_field(dataset, cfg, ctx.run.field_dir, progress=progress, should_stop=ctx.should_stop,
-                                 resume=resume)
+    def before_checkpoint(step: int) -> None:
+        if _injected(ctx, "checkpoint_error_at_step", step, f"checkpoint write fails at step {step}"):
+            raise OSError(errno.ENOSPC, f"no space left on device writing {ctx.run.field_dir / 'field.pt'} "
+                          f"at training step {step} (simulated)")
+
+    try:
+        _field, report = train_field(dataset, cfg, ctx.run.field_dir, progress=progress,
+                                     should_stop=ctx.should_stop, resume=resume, before_checkpoint=before_checkpoint)
+    except RuntimeError as e:
+        if "CUDA error" in str(e) or "device-side" in str(e):  # the GPU went away or broke mid-training
+            raise ComputeDeviceLost(f"the field's device failed: {e}") from e
+        raise
     rep = report if isinstance(report, dict) else dict(getattr(report, "__dict__", {}))
     ctx.state["field_report"] = rep
     stopped = rep.get("stopped_by") == "stopped"
@@ -234,14 +272,25 @@ def fit_stage(ctx: StageContext) -> bool:
 
     n_objects = max(1, len(proposals))
 
+    def fault_at(frac: float) -> None:
+        if _injected(ctx, "fit_device_lost_at", frac, f"device lost at {frac:.2f} of the fit"):
+            raise ComputeDeviceLost(f"the compute device was lost at {100 * frac:.0f}% of the fit (simulated)")
+
     def progress(phase: str, frac: float) -> None:
         # the bar counts objects (the proposals fitted together in one batch), not per mille
         frac = min(max(float(frac), 0.0), 1.0)
         ctx.progress(int(frac * n_objects), n_objects, str(phase), proposals=len(proposals), fraction=round(frac, 3))
+        if ctx.should_stop():  # the fit's batch has no safe point of its own: end it here, write nothing
+            raise StageStopped(f"the fit stopped at {phase} {100 * frac:.0f}%")
+        fault_at(min(frac, 0.99))
 
+    fault_at(0.0)
     dataset = load_dataset(ctx.run.scan_dir)
     views = PosedViews.from_dataset(dataset, getattr(fld, "refined_poses", None)) if fc.spin_views else None
     results, report = fit(fld, catalogue, proposals, fc, doc.get("table_z"), views=views, progress=progress)
+    if ctx.should_stop():
+        return False
+    fault_at(1.0)
     truth_path = ctx.run.scan_dir / "truth.json"
     if truth_path.is_file():
         score(results, load_truth(truth_path)[0], report, models)

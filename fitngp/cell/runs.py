@@ -193,6 +193,17 @@ class RunFolder:
         self.meta.update(info)
         self.save()
 
+    def remove_orphans(self) -> list[Path]:
+        """Remove the temporary files of atomic writes (``.NAME.XXXX.tmp``) a killed job left in
+        the run folder; returns them. The files they were to replace are intact (old or new)."""
+        removed = []
+        for p in sorted(self.root.rglob(".*.tmp")):
+            if p.is_file() and not p.name.startswith(LOCK_FILE):
+                with contextlib.suppress(FileNotFoundError):
+                    p.unlink()
+                    removed.append(p)
+        return removed
+
     # --- the structured log -----------------------------------------------------------------
 
     def log(self, record: dict[str, Any]) -> None:
@@ -268,15 +279,18 @@ def _alive(pid: int) -> bool:
     return True
 
 
-class RunsLock:
-    """One job at a time in a runs folder: ``acquire`` creates ``LOCK_FILE`` (pid, host) atomically
-    or raises InputError naming the job that holds it; a lock left by a process that is gone (on
-    this host) is taken over. ``release`` removes it if it is still ours."""
+class JobLock:
+    """One job at a time on a resource: ``acquire`` creates the lock file (owner pid and host, JSON)
+    atomically or raises InputError naming the job that holds it; a lock left by a process that
+    is gone (on this host) is taken over (``took_over`` says whose it was). ``release`` removes it
+    if it is still ours. Subclasses name the resource in the refusal."""
 
-    def __init__(self, folder: str | Path):
-        self.path = Path(folder) / LOCK_FILE
+    def __init__(self, path: str | Path, **about: Any):
+        self.path = Path(path)
         self.owner = {"pid": os.getpid(), "host": socket.gethostname()}
+        self.about = about
         self.took_over: dict[str, Any] | None = None
+        self.owned = False
 
     def _holder(self) -> dict[str, Any] | None:
         try:
@@ -287,35 +301,102 @@ class RunsLock:
             return {}
         return data if isinstance(data, dict) else {}
 
-    def acquire(self) -> RunsLock:
+    def refusal(self, pid: int, where: str, holder: dict[str, Any]) -> str:
+        return (f"{self.path.parent}: another job is running here (pid {pid}{where}, {self.path}); wait for it "
+                "to end, or use another --out")
+
+    def acquire(self, reentrant: bool = False) -> JobLock:
+        """Take the lock; ``reentrant``: a lock this process already holds is fine (and stays its
+        first holder's to release)."""
         from fitngp.errors import InputError
 
-        tmp = self.path.with_name(f"{LOCK_FILE}.{os.getpid()}.tmp")
-        tmp.write_text(json.dumps({**self.owner, "since": time.time()}), encoding="utf-8")
+        held = self._holder() or {}
+        if reentrant and held.get("pid") == self.owner["pid"] and held.get("host") == self.owner["host"]:
+            return self
+
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = self.path.with_name(f"{self.path.name}.{os.getpid()}.tmp")
+        tmp.write_text(json.dumps({**self.owner, **self.about, "since": time.time()}), encoding="utf-8")
         try:
             for _ in range(5):
                 with contextlib.suppress(FileExistsError):
                     os.link(tmp, self.path)  # atomic: fails when the lock exists, never half-written
+                    self.owned = True
                     return self
                 holder = self._holder()
                 if holder is None:
                     continue  # released in between: try again
                 pid, host = holder.get("pid"), holder.get("host")
+                if pid == self.owner["pid"] and host == self.owner["host"]:
+                    raise InputError(self.refusal(pid, " (this process)", holder))
                 if isinstance(pid, int) and host and (host != self.owner["host"] or _alive(pid)):
-                    where = "" if host == self.owner["host"] else f" on {host}"
-                    raise InputError(f"{self.path.parent}: another job is running here (pid {pid}{where}, "
-                                     f"{self.path}); wait for it to end, or use another --out")
+                    raise InputError(self.refusal(pid, "" if host == self.owner["host"] else f" on {host}", holder))
                 # a dead owner on this host (or an unreadable lock): take it over
-                stale = self.path.with_name(f"{LOCK_FILE}.stale.{os.getpid()}")
+                stale = self.path.with_name(f"{self.path.name}.stale.{os.getpid()}")
                 with contextlib.suppress(FileNotFoundError):  # another process took it first
                     os.replace(self.path, stale)
                     stale.unlink()
                 self.took_over = holder
-            raise InputError(f"{self.path}: could not take the runs folder's lock; remove it if no job runs")
+            raise InputError(f"{self.path}: could not take the lock; remove it if no job runs")
         finally:
             tmp.unlink(missing_ok=True)
 
+    def took_over_line(self) -> str | None:
+        """The note for the operator when a stale lock was taken over (None when it was free)."""
+        if self.took_over is None:
+            return None
+        return f"note: took over {self.path} left by pid {self.took_over.get('pid', '?')}, which is gone"
+
     def release(self) -> None:
         holder = self._holder() or {}
-        if holder.get("pid") == self.owner["pid"] and holder.get("host") == self.owner["host"]:
+        if self.owned and holder.get("pid") == self.owner["pid"] and holder.get("host") == self.owner["host"]:
             self.path.unlink(missing_ok=True)
+        self.owned = False
+
+
+class RunsLock(JobLock):
+    """One job at a time in a runs folder (``LOCK_FILE`` in it)."""
+
+    def __init__(self, folder: str | Path):
+        super().__init__(Path(folder) / LOCK_FILE)
+
+
+class RunLock(JobLock):
+    """One job at a time on a run folder (``LOCK_FILE`` inside it): a job that writes it, or a
+    resume of it, holds this for as long as the run is the cell's."""
+
+    def __init__(self, run_dir: str | Path):
+        super().__init__(Path(run_dir) / LOCK_FILE)
+
+    def refusal(self, pid: int, where: str, holder: dict[str, Any]) -> str:
+        return (f"{self.path.parent}: this run is held by another job (pid {pid}{where}, {self.path}); wait for "
+                "it to end before resuming it")
+
+
+CELL_LOCK_DIR_ENV = "FITNGP_LOCK_DIR"
+"""Where the cells' device locks live (default: ``fitngp-locks`` in the system's temp folder)."""
+
+
+def cell_lock_key(config: Any) -> str:
+    """Which cell a config drives: the arm's controller address, or the simulated cell's name."""
+    import re
+
+    key = f"sim-{config.cell.name}" if config.arm.driver == "sim" else f"{config.arm.driver}-{config.arm.host}"
+    return re.sub(r"[^A-Za-z0-9._-]", "_", key)
+
+
+class CellLock(JobLock):
+    """One job at a time on a cell's devices (the arm at one address, or one simulated cell),
+    whatever runs folder it writes into: ``<lock dir>/<key>.lock``."""
+
+    def __init__(self, config: Any, run: str = ""):
+        import tempfile
+
+        folder = Path(os.environ.get(CELL_LOCK_DIR_ENV) or Path(tempfile.gettempdir()) / "fitngp-locks")
+        self.key = cell_lock_key(config)
+        super().__init__(folder / f"{self.key}.lock", cell=self.key, runs=run)
+
+    def refusal(self, pid: int, where: str, holder: dict[str, Any]) -> str:
+        runs = f" writing into {holder['runs']}" if holder.get("runs") else ""
+        return (f"the cell {self.key} is in use by another job (pid {pid}{where}{runs}; {self.path}); one job "
+                "drives a cell at a time: wait for it to end")

@@ -17,6 +17,20 @@ def cmd_calibrate(args) -> int:
         config = with_overrides(config, arm={"driver": "sim"}, camera={"driver": "sim"})
     if args.out:  # the wizard saves where the headless run would
         config = with_overrides(config, calibration={"out": str(Path(args.out).resolve())})
+    from fitngp.cell.runs import CellLock
+
+    lock = CellLock(config, "calibration").acquire()  # calibration moves the arm: one job per cell
+    if lock.took_over_line():
+        import sys
+
+        print(lock.took_over_line(), file=sys.stderr)
+    try:
+        return _calibrate(args, config)
+    finally:
+        lock.release()
+
+
+def _calibrate(args, config) -> int:
     if not args.headless:
         # the operator UI on the cell; its calibration wizard drives wizard_flow(cell)
         from fitngp.tui.app import run_app

@@ -11,8 +11,9 @@ It behaves as the project's real arm driver does, so the cell's code path is the
 - ``joint_state()`` reports ``world.joint_reading()`` (encoder noise) stamped with the simulated
   time; ``tcp_pose()`` is NOMINAL FK of that reading, as a controller reports it (the physical
   flange, ``world.true_base_T_tcp()``, differs by the encoder offsets).
-- Injected faults (``sim.faults``), each once, counted in ``execute()`` calls since creation
-  (0-based; the scan makes one call per view): ``protective_stop_at_view`` stops midway and
+- Injected faults (``sim.faults``), each once, at the move to scan view ``k`` (the view the scan
+  announced, ``world.view_index``; outside a scan, the k-th ``execute()`` call since creation,
+  0-based): ``protective_stop_at_view`` stops midway and
   raises :class:`ProtectiveStop`, and the arm refuses to move until the operator clears it on the
   pendant (``world.clear_protective_stop()``, the same as :meth:`clear_protective_stop`; the cell's
   software never calls it);
@@ -188,7 +189,7 @@ class SimArm:
             if self._protective:
                 raise ProtectiveStop("the arm is in a protective stop")
             self.check_trajectory(trajectory)
-            count = self._executes
+            count = self._executes if world.view_index is None else int(world.view_index)
             self._executes += 1
             self._stop.clear()
             self._moving = True
@@ -216,18 +217,18 @@ class SimArm:
                     if fault == "protective_stop" and i == mid:
                         self._protective = True
                         self._qd = np.zeros(6)
-                        raise ProtectiveStop(f"protective stop during move {count} (simulated)")
+                        raise ProtectiveStop(f"protective stop during the move to view {count} (simulated)")
                     if fault == "disconnect" and i == mid:
                         self._connected = False
                         self._qd = np.zeros(6)
-                        raise ArmDisconnected(f"connection lost during move {count} (simulated)")
+                        raise ArmDisconnected(f"connection lost during the move to view {count} (simulated)")
                     if fault == "stall" and i == mid:
                         self._frozen = JointState(world.joint_reading(), self._qd.copy(), float(world.time))
                         self._stalled = True
                     if fault == "stall" and i == mid + stale_steps:
                         self._qd = np.zeros(6)
-                        raise StaleState(f"joint state frozen for {self.config.stale_after_s:.3f} s during move "
-                                         f"{count}; the watchdog stopped the arm (simulated)")
+                        raise StaleState(f"joint state frozen for {self.config.stale_after_s:.3f} s during the "
+                                         f"move to view {count}; the watchdog stopped the arm (simulated)")
                     world.q = q[i].copy()
                     self._qd = qd[i].copy()
                     if i:

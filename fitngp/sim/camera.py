@@ -20,9 +20,10 @@ if TYPE_CHECKING:  # both import heavy modules (pbr: mitsuba); connect() picks o
 class SimCamera:
     """A :class:`~fitngp.drivers.base.Camera` over a :class:`~fitngp.sim.world.SimWorld`.
 
-    ``capture()`` renders (blocks ~0.1-0.5 s at 640×480) with sensor noise. Injected fault:
-    ``world.sim.faults.camera_timeout_at_view = k`` makes the k-th ``capture()`` call (0-based
-    count of calls) raise :class:`CameraTimeout`, once.
+    ``capture()`` renders (blocks ~0.1-0.5 s at 640×480) with sensor noise seeded by the view.
+    Injected fault: ``world.sim.faults.camera_timeout_at_view = k`` makes the capture of scan view
+    ``k`` (``world.view_index``; outside a scan the k-th ``capture()`` call, 0-based) raise
+    :class:`CameraTimeout`, once.
     """
 
     def __init__(self, world: Any):
@@ -83,7 +84,7 @@ class SimCamera:
         connected, CameraTimeout when the configured fault fires."""
         if not self._connected or self._renderer is None:
             raise CameraDisconnected("simulated camera is not connected")
-        view = self._count
+        view = self._count if self.world.view_index is None else int(self.world.view_index)
         self._count += 1
         k = self.world.sim.faults.camera_timeout_at_view
         if k >= 0 and view == k and not self._timeout_fired:
@@ -96,7 +97,7 @@ class SimCamera:
             err = pose_error(self.world.believed_base_T_cam(), base_T_cam)
             self.world.truth.frame_errors.append({"capture": view, **err})
             t = float(self.world.time)
-            # capture noise: seeded by the sim seed and the capture count (reproducible runs)
+            # capture noise: seeded by the sim seed and the view (a resumed scan renders it alike)
             rng = np.random.default_rng([self.world.sim.seed, 7919, view])
         if self._renderer is None:
             raise CameraDisconnected("the simulated camera is not connected")

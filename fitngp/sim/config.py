@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 from fitngp.options import option
 
@@ -42,12 +42,24 @@ class ArmPoseErrors:
 
 @dataclass(frozen=True)
 class SimFaults:
-    """Faults to rehearse: each triggers once at the given scan view index (-1 = never)."""
+    """Faults to rehearse, each once (-1 = never): the arm's and the camera's at a scan view index
+    (the view's ``view_index`` in transforms.json, not the count of moves), the field's at a
+    global training step, the fit's at a fraction of its work."""
 
     protective_stop_at_view: int = option(-1, "protective stop while moving to this view", ge=-1)
     disconnect_at_view: int = option(-1, "connection lost while moving to this view", ge=-1)
     stall_at_view: int = option(-1, "receive data stops updating (stale) at this view", ge=-1)
     camera_timeout_at_view: int = option(-1, "capture times out at this view", ge=-1)
+    checkpoint_error_at_step: int = option(-1, "the field's first checkpoint write at or after this training "
+                                               "step fails (a full disk)", ge=-1)
+    device_lost_at_step: int = option(-1, "the compute device is lost at this field training step "
+                                          "(reported at the next progress, every 10 steps)", ge=-1)
+    fit_device_lost_at: float = option(-1.0, "the compute device is lost when the fit has done this fraction of "
+                                             "its work (0 = at its start, 1 = before poses.json)", ge=-1, le=1)
+
+    def any(self) -> bool:
+        """Whether a fault is set (a resume switches them all off: they were the rehearsal)."""
+        return any(getattr(self, f.name) != -1 for f in fields(self))
 
 
 @dataclass(frozen=True)

@@ -131,10 +131,15 @@ class SimWorld:
     camera: CameraConfig
     scene: Any = None  # fitngp.sim.scene.Scene
     truth: SimTruth = field(init=False)
-    captures: int = 0  # captures so far (the per-view vibration's seed)
+    view_index: int | None = None
+    """The scan view being visited (announced by the scan before each move, :meth:`begin_view`);
+    None outside a scan. Faults, capture noise, reading noise and vibration are keyed by it, so a
+    resumed scan renders each view exactly as an uninterrupted one does."""
     q: np.ndarray = field(init=False)
     time: float = 0.0  # simulated time, s
     lock: threading.RLock = field(default_factory=threading.RLock, init=False)
+    fired: set = field(default_factory=set, init=False)
+    """The injected field and fit faults that have fired (each fires once per simulated cell)."""
     rng: np.random.Generator = field(init=False)
 
     def __post_init__(self) -> None:
@@ -171,6 +176,13 @@ class SimWorld:
     def believed_base_T_cam(self, q: np.ndarray | None = None) -> np.ndarray:
         """What the cell believes: nominal FK · nominal hand-eye (without the reading noise)."""
         return self.nominal_kin.fk(self.q if q is None else q) @ self.truth.tcp_T_cam_nominal
+
+    def begin_view(self, view_index: int) -> None:
+        """The scan moves to view ``view_index`` next: the view's noise streams start from its own
+        seed (not from a per-process count, which a resumed process would start again at 0)."""
+        with self.lock:
+            self.view_index = int(view_index)
+            self.rng = np.random.default_rng([self.sim.seed, 31, int(view_index)])
 
     def joint_reading(self) -> np.ndarray:
         """What the encoders report now (with reading noise)."""

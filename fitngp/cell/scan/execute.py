@@ -52,14 +52,16 @@ def _notify(progress: Progress | None, k: int, n: int, view_index: int, message:
 
 def run_scan(arm: Arm, camera: Camera, plan: ScanPlan, out_dir: str | Path, *,
              progress: Progress | None = None, should_stop: Callable[[], bool] | None = None,
-             on_frame: Callable[[int, Frame, np.ndarray], None] | None = None) -> ScanResult:
+             on_frame: Callable[[int, Frame, np.ndarray], None] | None = None,
+             before_view: Callable[[int], None] | None = None) -> ScanResult:
     """Execute ``plan`` and write the dataset to ``out_dir`` (resuming what is there).
 
     ``progress(k, n, view_index=..., message=...)`` is called before each move and after each
     capture (k views of n on disk). ``should_stop()`` is polled between views: when it returns
     True the scan returns ``complete=False`` with everything captured so far on disk.
     ``on_frame(view_index, frame, base_T_cam)`` sees each frame after it is written (the
-    simulated cell writes its ground truth there).
+    simulated cell writes its ground truth there). ``before_view(view_index)`` is called before
+    each move (the simulated cell keys its faults and noise by the view).
 
     Raises UnsafePlan / StartMismatch (nothing moved) and the arm's and camera's faults.
     """
@@ -85,6 +87,8 @@ def run_scan(arm: Arm, camera: Camera, plan: ScanPlan, out_dir: str | Path, *,
             _notify(progress, k, n, vi, "scan stopped; resume continues at this view")
             return ScanResult(False, out_dir, sorted(writer.captured_views()), new, plan.skipped, plan)
         _notify(progress, k, n, vi, f"moving to view {vi}")
+        if before_view is not None:
+            before_view(vi)
         arm.execute(move.trajectory)
         frame = camera.capture()
         state = arm.joint_state()

@@ -28,7 +28,7 @@ from fitngp.fitting.field.data import (
     scan_centre,
     texture_magnitude,
 )
-from fitngp.fitting.field.field import Field, read_checkpoint, resolve_device
+from fitngp.fitting.field.field import Field, model_from_spec, read_checkpoint, resolve_device
 from fitngp.fitting.field.grid import Texture2D
 from fitngp.fitting.field.model import FieldModel, RayBundle
 from fitngp.fitting.field.poses import DEG, PoseCorrections, predict_corrections
@@ -473,7 +473,8 @@ def _check_region(region) -> tuple[np.ndarray, np.ndarray]:
 
 def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, progress: ProgressFn | None = None,
                 should_stop: Callable[[], bool] | None = None, region=None, resume: bool = False,
-                keep_snapshots: list | None = None) -> tuple[Field, dict[str, Any]]:
+                keep_snapshots: list | None = None,
+                before_checkpoint: Callable[[int], None] | None = None) -> tuple[Field, dict[str, Any]]:
     """Train the field on ``dataset`` for ``config.max_steps`` global steps (and
     ``config.local_steps`` per local field), within the wall-clock cap ``config.budget_s``.
 
@@ -492,6 +493,10 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
 
     ``keep_snapshots`` (benchmarks): a list that receives, at each held-out evaluation, a dict
     with ``elapsed``, ``step``, ``psnr``, ``model`` (a state for ``FieldModel.load_grid_state``).
+
+    The checkpoint is written at each held-out evaluation, after each local field (a resume keeps
+    the local fields that finished and trains only the rest) and at the end.
+    ``before_checkpoint(step)`` runs before each write (the simulated cell injects its faults there).
     """
     t_start = time.perf_counter()
     out_dir = Path(out_dir)
@@ -525,6 +530,7 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
                   cfg.seed, dev)
     state: dict[str, Any] = {"elapsed": 0.0, "rollbacks": 0, "events": [], "best_psnr": None, "phase": "global",
                              "pose_lr_scale": 1.0, "refine": cfg.refine_poses, "psnr_history": []}
+    restored: list[tuple[FieldModel, dict[str, Any]]] = []
     if resume and (out_dir / "field.pt").is_file():
         doc = read_checkpoint(out_dir)
         ts = doc.get("train_state")
@@ -542,12 +548,19 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
         tr.pose_opt = tr._pose_opt()
         tr.occupied = model.update_occupancy(cfg.occupancy_threshold)
         state["events"].append({"step": tr.step, "event": "resumed"})
+        # the local fields that finished before the interruption: kept, not trained again
+        for d, lrep in zip(doc.get("locals", []), ts.get("local_fields", [])):
+            if lrep.get("stopped_by") == "stopped":
+                break
+            restored.append((model_from_spec(d["spec"], d["state"], dev), lrep))
     elapsed0 = float(state["elapsed"])
 
     def elapsed() -> float:
         return elapsed0 + time.perf_counter() - t_start
 
     def save(final: bool = False) -> None:
+        if before_checkpoint is not None:
+            before_checkpoint(tr.step)
         f = Field(model, [], {"phase": "global", "step": tr.step}, poses.refined())
         ts = {"step": tr.step, "poses": _get_poses(poses),
               **{k: state[k] for k in ("rollbacks", "events", "best_psnr", "pose_lr_scale", "refine",
@@ -684,9 +697,15 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
                     except (FileNotFoundError, ValueError) as e:
                         raise DatasetError(str(e)) from None
         remaining = cfg.budget_s - elapsed()
-        if boxes and remaining > 2.0:
-            per = remaining / len(boxes)
+        if boxes and (remaining > 2.0 or restored):
+            per = remaining / max(len(boxes) - len(restored), 1)
             for bi, (lo, hi) in enumerate(boxes):
+                if restored and np.allclose(restored[0][1]["box_min"], lo) and np.allclose(restored[0][1]["box_max"], hi):
+                    lm, rep = restored.pop(0)  # finished before a resume
+                    field.local_models.append(lm)
+                    local_reports.append(rep)
+                    continue
+                restored = []  # the boxes differ from the interrupted run's: train the rest anew
                 if should_stop is not None and should_stop():
                     stopped_by = "stopped"
                     break
@@ -700,6 +719,13 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
                                             should_stop=should_stop)
                 field.local_models.append(lm)
                 local_reports.append(rep)
+                if rep.get("stopped_by") != "stopped":  # a checkpoint per local field: a resume keeps it
+                    if before_checkpoint is not None:
+                        before_checkpoint(tr.step)
+                    ts = {"step": tr.step, "poses": _get_poses(poses), "local_fields": local_reports,
+                          **{k: state[k] for k in ("rollbacks", "events", "best_psnr", "pose_lr_scale", "refine",
+                                                    "psnr_history")}, "elapsed": elapsed()}
+                    field.save(out_dir, {"train_state": ts})
 
     # ---- outputs
     report: dict[str, Any] = {
@@ -724,13 +750,15 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
         report["camera_error_before"] = _pose_errors(nominal, truth_cams, train_frames, (box_min, box_max))
         report["camera_error_after"] = _pose_errors(refined, truth_cams, train_frames, (box_min, box_max))
     field.meta = {"phase": "done", "steps": tr.step, "held_out_psnr": final_psnr, "dataset": str(dataset.root)}
+    if before_checkpoint is not None:
+        before_checkpoint(tr.step)
     save_final(field, dataset, out_dir, poses, train_frames, report, state, tr.step, elapsed())
     return field, report
 
 
 def save_final(field: Field, dataset: Dataset, out_dir: Path, poses: PoseCorrections, train_frames: list[int],
                report: dict, state: dict, step: int, elapsed: float) -> None:
-    ts = {"step": step, "poses": _get_poses(poses),
+    ts = {"step": step, "poses": _get_poses(poses), "local_fields": report.get("local_fields", []),
           **{k: state[k] for k in ("rollbacks", "events", "best_psnr", "pose_lr_scale", "refine", "psnr_history")},
           "elapsed": elapsed}
     field.save(out_dir, {"train_state": ts})
