@@ -17,6 +17,8 @@ from dataclasses import field as _field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from fitngp.calibration.config import BoardConfig, CalibrationConfig
 from fitngp.cell.config import CellConfig, ScanConfig
 from fitngp.drivers.config import ArmConfig, CameraConfig, GripperConfig
@@ -147,15 +149,86 @@ def check_files(config: Config, layers: list[YamlDoc] | None = None) -> None:
     from fitngp.fitting.catalogue import load_catalogue
 
     try:
-        load_catalogue(catalogue, n_points=64)
+        loaded = load_catalogue(catalogue, n_points=64)
     except InputError as e:
         fail("objects", "catalogue", str(e))
+    bad = catalogue_symmetry_mismatch(loaded, catalogue)
+    if bad:
+        fail("objects", "catalogue", bad)
     from fitngp.sim.scene import scene_names
 
     scene = config.sim.scene
     if scene not in scene_names() and not Path(scene).is_file():
         fail("sim", "scene", f"{scene!r}: unknown scene; built-in scenes: {', '.join(scene_names())}, "
                  "or a scene YAML file")
+
+
+SYMMETRY_TOLERANCE = 0.01
+"""A declared symmetry holds when the part's surface, moved by each of the symmetry's rotations,
+lies on itself to within this fraction of the part's size (its diameter), beyond the gaps of the
+surface samples the check uses."""
+
+
+def symmetry_mismatch(model: Any, tolerance: float = SYMMETRY_TOLERANCE, n: int = 40000) -> str | None:
+    """None when ``model``'s mesh has the symmetry its catalogue declares; else what fails.
+
+    The surface is sampled densely (``n`` points, about its area centroid, which every symmetry
+    keeps: a CAD export's canonical origin is estimated); each generator of the declared group (a
+    turn about the axis, a flip, or for a body of revolution two odd angles) moves 2000 of the
+    samples, and the 99th percentile of their distances to the nearest sample must stay within
+    ``tolerance`` × the diameter of what an independent sample of the same surface shows (the
+    samples' own gaps). Measured on the shipped meshes: a hex nut declared cyclic:5 is 0.49 mm off
+    (allowed 0.31 mm), declared dihedral:6 0.16 mm; every shipped part passes its declared one.
+    A flip may turn about any axis in the part's plane (a CAD frame's x need not be a mirror line)."""
+    import trimesh
+    from scipy.spatial import cKDTree
+
+    sym = model.symmetry
+    gens = sym.generators()
+    if len(gens) == 0:
+        return None
+    mesh = model.mesh
+    centre = mesh.area_faces @ mesh.triangles_center / mesh.area
+    pts = np.asarray(trimesh.sample.sample_surface(mesh, n, seed=0)[0], float) - centre
+    tree = cKDTree(pts)
+    probe = pts[:: max(1, n // 2000)]
+    other = np.asarray(trimesh.sample.sample_surface(mesh, len(probe), seed=1)[0], float) - centre
+    floor = float(np.percentile(tree.query(other)[0], 99))
+    tol = tolerance * float(model.diameter) + floor
+
+    def off(R: np.ndarray) -> float:
+        return float(np.percentile(tree.query(probe @ R.T)[0], 99))
+
+    for R in gens:
+        R = np.asarray(R, float)
+        d = off(R)
+        if d > tol and R[2, 2] < 0:
+            period = 360.0 / max(sym.order, 1) if not sym.continuous else 1.0
+            for psi in np.radians(np.arange(0.25, period, 0.25)):
+                c, s_ = np.cos(psi), np.sin(psi)
+                d = min(d, off(np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]]) @ R))
+                if d <= tol:
+                    break
+        if d > tol:
+            angle = float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
+            what = "flipped" if R[2, 2] < 0 else f"turned {angle:.0f}° about its axis"
+            return (f"the mesh does not have the declared symmetry {sym.name!r}: {what}, its surface lies "
+                    f"{1000 * d:.2f} mm from itself (allowed {1000 * tol:.2f} mm); declare the symmetry the part "
+                    "has (none, cyclic:N, dihedral:N, revolution, revolution_flip)")
+    return None
+
+
+def catalogue_symmetry_mismatch(catalogue: Any, path: Path) -> str | None:
+    """The first catalogue entry whose mesh lacks its declared symmetry, as one line naming the
+    catalogue's file, line and entry (None when every one has it)."""
+    doc = load_yaml(path)
+    for i, model in enumerate(catalogue.models):
+        why = symmetry_mismatch(model)
+        if why:
+            line = doc.line(("objects", str(i), "symmetry")) or doc.line(("objects", str(i)))
+            where = f"{path}:{line}" if line else str(path)
+            return f"{where}: objects[{i}: {model.name}].symmetry: {why}"
+    return None
 
 
 def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None,

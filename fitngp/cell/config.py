@@ -8,6 +8,7 @@ from typing import Literal
 from fitngp.options import option
 
 STAGE_NAMES = ("calibrate", "scan", "field", "propose", "fit", "report")
+JOB_STAGE_NAMES = ("scan", "field", "propose", "fit", "report")
 
 
 @dataclass(frozen=True)
@@ -20,13 +21,18 @@ class CellConfig:
     table_margin: float = option(0.05, "TCP and camera stay this far above the table, m", ge=0, le=1)
     workspace_min: tuple[float, float, float] = option((-0.9, -0.9, -0.05), "workspace box lower corner (base), m")
     workspace_max: tuple[float, float, float] = option((0.9, 0.9, 1.2), "workspace box upper corner (base), m")
-    stages: tuple[str, ...] = option(("scan", "field", "propose", "fit", "report"),
-                                     "stages to run, in order (calibrate may be added first)")
+    stages: tuple[str, ...] = option(JOB_STAGE_NAMES,
+                                     "the job's stages as the UI shows them; the job always runs all of them in "
+                                     "this order, so another list is refused (nothing would read it)")
 
     def check(self) -> None:
         for s in self.stages:
             if s not in STAGE_NAMES:
                 raise ValueError(f"stages: unknown stage {s!r}; allowed: {', '.join(STAGE_NAMES)}")
+        if tuple(self.stages) != JOB_STAGE_NAMES:
+            raise ValueError(f"stages: the job always runs {' → '.join(JOB_STAGE_NAMES)}; nothing reads another "
+                             "list: remove the key (to rerun one stage on saved data: fitngp run --resume RUN; to "
+                             "fit a dataset alone: fitngp fit; to calibrate: fitngp calibrate)")
         for lo, hi in zip(self.workspace_min, self.workspace_max):
             if lo >= hi:
                 raise ValueError("workspace_min: each lower corner must be below workspace_max")
