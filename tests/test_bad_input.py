@@ -295,3 +295,158 @@ def test_out_folder_helper(tmp_path):
         out_folder(tmp_path / "f", "--out")
     with pytest.raises(InputError, match="cannot make the folder"):
         out_folder(tmp_path / "f" / "sub", "--out")
+
+
+# --- declared symmetries the mesh does not have ----------------------------------------------
+
+MESHES = Path(__file__).resolve().parents[1] / "config" / "meshes"
+
+
+@pytest.mark.parametrize("mesh, symmetry, what", [
+    ("m8_nut", "cyclic:5", "turned 72° about its axis"),
+    ("m8_nut", "revolution", "turned 37° about its axis"),
+    ("m8_nut", "dihedral:12", "turned 30° about its axis"),
+    ("m8x25_hex_bolt", "dihedral:6", "flipped"),  # its head is on one side only
+])
+def test_a_symmetry_the_mesh_does_not_have_is_refused(tmp_path, capsys, mesh, symmetry, what):
+    cat = write(tmp_path, f"objects:\n  - name: part\n    mesh: {MESHES / mesh}.ply\n    units: mm\n"
+                          f"    symmetry: {symmetry}\n", "objects.yaml")
+    p = write(tmp_path, f"objects:\n  catalogue: {cat}\n")
+    err = check_refused(capsys, ["config", "--config", str(p)], f"{p}:2: objects.catalogue: {cat}:5: "
+                        "objects[0: part].symmetry:", f"does not have the declared symmetry '{symmetry}'")
+    assert what in err
+
+
+@pytest.mark.parametrize("mesh, symmetry", [("m8_nut", "dihedral:6"), ("m8_nut", "cyclic:3"),
+                                            ("m8x25_hex_bolt", "cyclic:6"), ("m8_washer", "revolution_flip")])
+def test_a_symmetry_the_mesh_has_is_accepted(tmp_path, capsys, mesh, symmetry):
+    cat = write(tmp_path, f"objects:\n  - name: part\n    mesh: {MESHES / mesh}.ply\n    units: mm\n"
+                          f"    symmetry: {symmetry}\n", "objects.yaml")
+    p = write(tmp_path, f"objects:\n  catalogue: {cat}\n")
+    assert main(["config", "--config", str(p)]) == 0, capsys.readouterr().err
+
+
+@pytest.mark.parametrize("text, line, key, words", [
+    ("cell:\n  stages: [scan, field]\n", 2, "cell.stages", "nothing reads another list"),
+    ("cell:\n  stages: [calibrate, scan, field, propose, fit, report]\n", 2, "cell.stages", "always runs"),
+    ("sim:\n  faults:\n    fit_device_lost_at: 1.5\n", 3, "sim.faults.fit_device_lost_at", "1"),
+    ("field:\n  voxel_schedule: [-0.004]\n  schedule_at: [0.0]\n", 2, "field.voxel_schedule", "> 0"),
+])
+def test_more_keys_refused_with_file_line_key(tmp_path, capsys, text, line, key, words):
+    p = write(tmp_path, text)
+    check_refused(capsys, ["config", "--config", str(p)], f"{p}:{line}: {key}:", words)
+
+
+# --- a resume keeps what its unfinished stages depend on --------------------------------------
+
+SIM_YAML = Path(__file__).resolve().parents[1] / "config" / "sim.yaml"
+
+
+def _run_with(tmp_path, done=()):
+    from fitngp.cell.machine import Stage
+    from fitngp.cell.runs import RunFolder
+    from fitngp.config import load_config
+
+    run = RunFolder.create(tmp_path / "runs", load_config(), name="r1")
+    for s in done:
+        run.mark(Stage(s), "done")
+    return run
+
+
+@pytest.mark.parametrize("text, done, line, key, why", [
+    ("scan:\n  radius: 0.35\n", ("scan", "field"), 3, "scan.radius", "the frames on disk were captured with it"),
+    ("sim:\n  scene: m8_2\n", ("scan",), 3, "sim.scene", "the frames on disk were captured with it"),
+    ("field:\n  max_steps: 99\n", ("scan",), 3, "field.max_steps", "the unfinished field stage depends on it"),
+    ("fit:\n  iterations: 7\n", ("scan", "field", "propose"), 3, "fit.iterations",
+     "the unfinished fit stage depends on it"),
+    ("camera:\n  width: 320\n", (), 3, "camera.width", "the unfinished scan stage depends on it"),
+])
+def test_a_resume_config_may_not_change_what_an_unfinished_stage_uses(tmp_path, capsys, text, done, line, key, why):
+    run = _run_with(tmp_path, done)
+    p = write(tmp_path, f"extends: {SIM_YAML}\n{text}", "other.yaml")
+    before = run.config_path.read_text()
+    check_refused(capsys, ["run", "--headless", "--sim", "--resume", str(run.root), "--config", str(p)],
+                  f"{p}:{line}: {key}:", why)
+    assert run.config_path.read_text() == before and not (run.root / "scan").exists()  # nothing ran
+
+
+def test_a_resume_config_applies_only_the_safe_keys_and_says_which(tmp_path, capsys, monkeypatch):
+    import fitngp.cli.run as run_cli
+
+    run = _run_with(tmp_path, ("scan", "field"))
+    # field.budget_s is safe; field.max_steps is only the finished field's: kept, and said so
+    p = write(tmp_path, f"extends: {SIM_YAML}\nfield:\n  budget_s: 42\n  max_steps: 99\n", "other.yaml")
+    seen = {}
+    monkeypatch.setattr(run_cli, "run_headless", lambda cell, resume_dir=None: seen.update(cfg=cell.config) or 0)
+    assert main(["run", "--headless", "--sim", "--resume", str(run.root), "--config", str(p)]) == 0
+    err = capsys.readouterr().err
+    assert "applies only the keys safe to change: field.budget_s: 600.0 → 42.0" in err
+    assert "kept the run's field.max_steps" in err
+    assert seen["cfg"].field.budget_s == 42.0 and seen["cfg"].field.max_steps != 99
+
+
+# --- one job per run folder and per cell ------------------------------------------------------
+
+
+def test_a_resume_of_a_run_another_live_job_holds_is_refused(tmp_path, capsys):
+    run = _run_with(tmp_path, ("scan",))
+    holder = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        (run.root / LOCK_FILE).write_text(json.dumps({"pid": holder.pid, "host": socket.gethostname()}))
+        before = sorted(p.name for p in run.root.iterdir())
+        check_refused(capsys, ["run", "--headless", "--sim", "--resume", str(run.root)], f"pid {holder.pid}",
+                      "this run is held by another job")
+        assert sorted(p.name for p in run.root.iterdir()) == before
+    finally:
+        holder.kill()
+        holder.wait()
+
+
+def test_a_second_job_on_the_same_simulated_cell_is_refused(tmp_path, capsys, monkeypatch):
+    """Two jobs on one cell, each with its own runs folder: the second is refused naming the first."""
+    import fitngp.cli.run as run_cli
+
+    first_out, second_out = tmp_path / "a", tmp_path / "b"
+    seen = {}
+
+    def first_job(cell, resume_dir=None):
+        seen["second"] = main(["run", "--headless", "--sim", "--out", str(second_out)])
+        seen["err"] = capsys.readouterr().err
+        return 0
+
+    monkeypatch.setattr(run_cli, "run_headless", first_job)
+    assert main(["run", "--headless", "--sim", "--out", str(first_out)]) == 0
+    assert seen["second"] == 2
+    err = seen["err"]
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    assert "the cell sim-sim-cell is in use by another job" in err and f"pid {os.getpid()}" in err
+    assert str(first_out) in err  # where the holder writes
+    assert not any(p.is_dir() for p in second_out.iterdir())  # no run folder: nothing moved
+
+
+def test_a_calibration_on_a_cell_a_job_holds_is_refused(tmp_path, capsys):
+    from fitngp.cell.runs import CellLock
+    from fitngp.config import load_config
+
+    lock = CellLock(load_config(), "elsewhere").acquire()
+    try:
+        check_refused(capsys, ["calibrate", "--headless", "--sim", "--out", str(tmp_path / "cal")], None,
+                      "the cell sim-sim-cell is in use by another job")
+        assert not (tmp_path / "cal").exists()
+    finally:
+        lock.release()
+
+
+def test_a_stale_cell_lock_is_taken_over_with_a_note(tmp_path, capsys, monkeypatch):
+    import fitngp.cli.run as run_cli
+    from fitngp.cell.runs import CellLock
+    from fitngp.config import load_config
+
+    lock = CellLock(load_config())
+    dead = _dead_pid()
+    lock.path.parent.mkdir(parents=True, exist_ok=True)
+    lock.path.write_text(json.dumps({"pid": dead, "host": socket.gethostname()}))
+    monkeypatch.setattr(run_cli, "run_headless", lambda cell, resume_dir=None: 0)
+    assert main(["run", "--headless", "--sim", "--out", str(tmp_path / "runs")]) == 0
+    assert f"took over {lock.path} left by pid {dead}, which is gone" in capsys.readouterr().err
+    assert not lock.path.exists()
