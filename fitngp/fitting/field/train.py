@@ -719,13 +719,16 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
                                             should_stop=should_stop)
                 field.local_models.append(lm)
                 local_reports.append(rep)
-                if rep.get("stopped_by") != "stopped":  # a checkpoint per local field: a resume keeps it
-                    if before_checkpoint is not None:
-                        before_checkpoint(tr.step)
-                    ts = {"step": tr.step, "poses": _get_poses(poses), "local_fields": local_reports,
-                          **{k: state[k] for k in ("rollbacks", "events", "best_psnr", "pose_lr_scale", "refine",
-                                                    "psnr_history")}, "elapsed": elapsed()}
-                    field.save(out_dir, {"train_state": ts})
+                if rep.get("stopped_by") == "stopped":  # the field is not finished: a resume trains it again
+                    stopped_by = "stopped"
+                    break
+                # a checkpoint per local field: a resume keeps the ones done
+                if before_checkpoint is not None:
+                    before_checkpoint(tr.step)
+                ts = {"step": tr.step, "poses": _get_poses(poses), "local_fields": local_reports,
+                      **{k: state[k] for k in ("rollbacks", "events", "best_psnr", "pose_lr_scale", "refine",
+                                                "psnr_history")}, "elapsed": elapsed()}
+                field.save(out_dir, {"train_state": ts})
 
     # ---- outputs
     report: dict[str, Any] = {
