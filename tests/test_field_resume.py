@@ -1,6 +1,8 @@
-"""`field train --resume` keeps what was done: the local fields that finished before an
-interruption (or a finished field's, all of them) come back from the checkpoint, not retrained
-and not lost (issue #25: a finished field resumed lost its local fields 5 → 0)."""
+"""`field train --resume` keeps what was done and ends where an uninterrupted run ends: the local
+fields that finished before an interruption (or a finished field's, all of them) come back from
+the checkpoint, not retrained and not lost (issue #25: a finished field resumed lost its local
+fields 5 → 0); a stopped or killed global field resumes to the grids and poses of one never
+interrupted."""
 
 from __future__ import annotations
 
@@ -60,3 +62,40 @@ def test_a_local_field_cut_short_is_trained_again_on_resume(finished, tmp_path):
     assert len(resumed.local_models) == n and rep2["stopped_by"] == "max_steps"
     assert [r["stopped_by"] for r in rep2["local_fields"]] == ["max_steps"] * n  # not kept half-trained
     assert rep2["local_fields"][0]["steps"] == cfg.local_steps
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("how", ["stop", "kill"])
+def test_an_interrupted_field_resumes_to_the_uninterrupted_one(finished, tmp_path, how):
+    """A stop (checkpoint at the stop) or a kill -9 (the last periodic checkpoint) then --resume:
+    the same grids and poses as a run never interrupted (random streams, optimiser moments and the
+    loop's state are in the checkpoint)."""
+    ds = finished[0]
+    cfg = tiny_config(max_steps=30, voxel_schedule=(0.004,), schedule_at=(0.0,), eval_every_steps=10,
+                      warmup_steps=8, refine_poses=True, pose_start=0.2)
+    clean, _ = train_field(ds, cfg, tmp_path / "clean")
+    polls = [0]
+
+    def stop_at_13():
+        polls[0] += 1
+        return polls[0] > 13
+
+    if how == "stop":
+        _f, rep = train_field(ds, cfg, tmp_path / "cut", should_stop=stop_at_13)
+        assert rep["stopped_by"] == "stopped" and rep["steps"] == 13
+    else:  # the process dies between checkpoints: the one of step 20 is what is on disk
+        class Killed(Exception):
+            pass
+
+        def die_before_the_checkpoint_of_step_30(p):
+            if p.step >= 30:
+                raise Killed
+
+        with pytest.raises(Killed):
+            train_field(ds, cfg, tmp_path / "cut", progress=die_before_the_checkpoint_of_step_30)
+    resumed, rep2 = train_field(ds, cfg, tmp_path / "cut", resume=True)
+    assert rep2["steps"] == 30
+    a, b = clean.model.grid_state()["state"], resumed.model.grid_state()["state"]
+    for k in a:
+        assert torch.allclose(a[k].float(), b[k].float(), atol=1e-6), k
+    assert abs(clean.refined_poses - resumed.refined_poses).max() < 1e-7

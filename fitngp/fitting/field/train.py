@@ -531,6 +531,7 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
     state: dict[str, Any] = {"elapsed": 0.0, "rollbacks": 0, "events": [], "best_psnr": None, "phase": "global",
                              "pose_lr_scale": 1.0, "refine": cfg.refine_poses, "psnr_history": []}
     restored: list[tuple[FieldModel, dict[str, Any]]] = []
+    restored_loop: dict[str, Any] | None = None
     if resume and (out_dir / "field.pt").is_file():
         doc = read_checkpoint(out_dir)
         ts = doc.get("train_state")
@@ -546,7 +547,12 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
         tr.refine = bool(state["refine"])
         tr.pose_lr_scale = float(state["pose_lr_scale"])
         tr.pose_opt = tr._pose_opt()
-        tr.occupied = model.update_occupancy(cfg.occupancy_threshold)
+        exact = ts.get("exact")
+        restored_loop = None if exact is None else exact["loop"]
+        if exact is not None:  # the trainer as it was: the resumed field equals an uninterrupted one
+            _set_trainer_state(tr, exact)
+        else:
+            tr.occupied = model.update_occupancy(cfg.occupancy_threshold)
         state["events"].append({"step": tr.step, "event": "resumed"})
         # the local fields that finished before the interruption: kept, not trained again
         for d, lrep in zip(doc.get("locals", []), ts.get("local_fields", [])):
@@ -562,9 +568,11 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
         if before_checkpoint is not None:
             before_checkpoint(tr.step)
         f = Field(model, [], {"phase": "global", "step": tr.step}, poses.refined())
+        loop = {"loss_ema": loss_ema, "last_eval_step": last_eval_step, "grace_until": grace_until,
+                "snapshot": snapshot, "snapshot_has_pose_steps": snapshot_has_pose_steps, "align_next": align_next}
         ts = {"step": tr.step, "poses": _get_poses(poses),
               **{k: state[k] for k in ("rollbacks", "events", "best_psnr", "pose_lr_scale", "refine",
-                                        "psnr_history")}, "elapsed": elapsed()}
+                                        "psnr_history")}, "elapsed": elapsed(), "exact": _trainer_state(tr, loop)}
         f.save(out_dir, {"train_state": ts})
 
     snapshot: dict[str, Any] | None = None
@@ -578,6 +586,11 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
     t_loop0 = time.perf_counter()
     steps0 = tr.step
     align_next = sum(1 for a in cfg.pose_align_at if tr.step / cfg.max_steps > a)  # a resumed run skips done rounds
+    if restored_loop is not None:
+        loss_ema, last_eval_step, grace_until = (restored_loop["loss_ema"], restored_loop["last_eval_step"],
+                                                 restored_loop["grace_until"])
+        snapshot, snapshot_has_pose_steps = restored_loop["snapshot"], restored_loop["snapshot_has_pose_steps"]
+        align_next = restored_loop["align_next"]
     samples_total = 0.0
     while True:
         frac = max(tr.step / cfg.max_steps, elapsed() / global_budget) if global_budget > 0 else 1.0
@@ -588,6 +601,7 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
             break
         if should_stop is not None and should_stop():
             stopped_by = "stopped"
+            save()  # the trainer at this step: a resume continues exactly here
             break
         if tr.set_level(frac) and tr.step > 0:
             # a new resolution: the PSNR baseline starts again here; the rollback snapshot takes
@@ -753,10 +767,40 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
         report["camera_error_before"] = _pose_errors(nominal, truth_cams, train_frames, (box_min, box_max))
         report["camera_error_after"] = _pose_errors(refined, truth_cams, train_frames, (box_min, box_max))
     field.meta = {"phase": "done", "steps": tr.step, "held_out_psnr": final_psnr, "dataset": str(dataset.root)}
+    if stopped_by == "stopped" and not field.local_models:
+        # stopped in the global phase: field.pt keeps the trainer's state at the stop (save() above)
+        atomic_write_json(out_dir / "report.json", report)
+        return field, report
     if before_checkpoint is not None:
         before_checkpoint(tr.step)
     save_final(field, dataset, out_dir, poses, train_frames, report, state, tr.step, elapsed())
     return field, report
+
+
+def _trainer_state(tr: _Trainer, loop: dict[str, Any]) -> dict[str, Any]:
+    """What a resume needs beyond the grids and the poses to continue exactly as an uninterrupted
+    run would: the random streams, the optimisers' moments, the pose gradients waiting for their
+    update, the occupancy bookkeeping and the training loop's own state."""
+    grads = {k: (None if getattr(tr.poses, k).grad is None else getattr(tr.poses, k).grad.detach().cpu().clone())
+             for k in ("rho", "phi", "rho_shared", "phi_shared")}
+    return {"gen": tr.gen.get_state(), "torch_rng": torch.get_rng_state(), "opt": tr.opt.state_dict(),
+            "pose_opt": tr.pose_opt.state_dict(), "app_opt": None if tr.app_opt is None else tr.app_opt.state_dict(),
+            "pose_grads": grads, "pending_pose_steps": tr._pose_grads, "level": tr.level, "pruned": tr.pruned,
+            "occupied": tr.occupied, "losses": tr.losses[-50:], "loop": copy.deepcopy(loop)}
+
+
+def _set_trainer_state(tr: _Trainer, st: dict[str, Any]) -> None:
+    tr.gen.set_state(st["gen"])
+    torch.set_rng_state(st["torch_rng"])
+    tr.opt.load_state_dict(st["opt"])
+    tr.pose_opt.load_state_dict(st["pose_opt"])
+    if tr.app_opt is not None and st.get("app_opt") is not None:
+        tr.app_opt.load_state_dict(st["app_opt"])
+    for k, g in st["pose_grads"].items():
+        getattr(tr.poses, k).grad = None if g is None else g.to(tr.poses.rho.device)
+    tr._pose_grads = int(st["pending_pose_steps"])
+    tr.level, tr.pruned, tr.occupied = int(st["level"]), bool(st["pruned"]), float(st["occupied"])
+    tr.losses = list(st["losses"])
 
 
 def save_final(field: Field, dataset: Dataset, out_dir: Path, poses: PoseCorrections, train_frames: list[int],
