@@ -29,8 +29,9 @@ forward  # torch.nn.Module.forward, called through __call__
 GSTA_ACTIVATING, GSTA_RESET, GOBJ_AT_POSITION, going, current_ma
 CMD_GET_STEPTIME, CMD_SERVO_STOP, CMD_SET_PAYLOAD, CMD_IS_JOINTS_WITHIN_SAFETY_LIMITS, CMD_SET_TCP
 
-# sim config fault switches (sim.faults.*_at_view), read through the config by name
+# sim config fault switches (sim.faults.*), read by name (getattr) in sim/arm.py and cell/pipeline.py
 protective_stop_at_view, disconnect_at_view, stall_at_view
+checkpoint_error_at_step, device_lost_at_step, fit_device_lost_at
 
 # render constants kept beside their siblings (METAL_SHININESS is used)
 MATTE_SHININESS

@@ -8,11 +8,11 @@ from __future__ import annotations
 
 import pytest
 import torch
+from test_field_train import tiny_config
 
 from fitngp.dataset import load_dataset
 from fitngp.fitting.field import load_field, train_field
 from fitngp.fitting.field.synthetic import write_scene
-from test_field_train import tiny_config
 
 
 def local_config():

@@ -4,7 +4,7 @@ The job runs in a worker thread; the main thread only watches, so Ctrl-C (Keyboa
 delivered to the main thread) reaches :meth:`Cell.stop` at once: the arm stops first, the stage
 ends at its next safe point and the run folder stays resumable (``fitngp run --resume RUN``).
 SIGTERM does the same (exit 143 instead of 130). A second Ctrl-C within
-:data:`FORCE_WINDOW_S` of the first does not wait for the safe point: run.json is written
+:data:`FORCE_WINDOW_S` of the one before does not wait for the safe point: run.json is written
 "stopped" again and :class:`ForcedExit` ends the process at once (the stage is cut short and
 reruns on resume; a half-written file it leaves is removed then).
 """
@@ -158,7 +158,7 @@ def _wait(cell: Cell, done: threading.Event, console: Any) -> str | None:
                               f"point and the run folder stays resumable (Ctrl-C again within {FORCE_WINDOW_S:g} s: "
                               "exit at once)[/]")
                 cell.stop()
-            elif time.monotonic() - first <= FORCE_WINDOW_S:
+            elif time.monotonic() - first <= FORCE_WINDOW_S:  # within the window of the one before
                 cell.stop()  # again: the arm stays stopped and run.json says "stopped"
                 run = getattr(cell, "run_dir", None)
                 resume = f"; resume with: fitngp run --headless --resume {run}" if run else ""
@@ -166,7 +166,9 @@ def _wait(cell: Cell, done: threading.Event, console: Any) -> str | None:
                               f"the run folder is resumable{resume}[/]")
                 raise ForcedExit(EXIT_TERMINATED if why == "terminate" else EXIT_INTERRUPTED) from None
             else:
-                console.print("[yellow]still stopping: waiting for the stage to reach a safe point[/]")
+                first = time.monotonic()
+                console.print(f"[yellow]still stopping: waiting for the stage to reach a safe point (Ctrl-C again "
+                              f"within {FORCE_WINDOW_S:g} s: exit at once)[/]")
     return why
 
 

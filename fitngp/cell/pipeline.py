@@ -182,11 +182,17 @@ def field_stage(ctx: StageContext) -> bool:
     ctx.log(f"{'continuing' if resume else 'training'} the field on {len(dataset)} views "
             f"(budget {cfg.budget_s:g} s, {cfg.max_steps} steps)")
 
+    seen = {"phase": "global"}
+
     def progress(p: Any) -> None:
         # the step budget: the global field, then the local fields one after another (the
         # wall-clock cap, when it comes first, shows as the larger fraction)
         elapsed, step = float(getattr(p, "elapsed", 0.0)), int(getattr(p, "step", 0))
         phase = str(getattr(p, "phase", ""))
+        if phase != seen["phase"]:
+            seen["phase"] = phase
+            if phase.startswith("local "):
+                ctx.log(f"training the local field {phase.split()[1]}")
         g = 1.0 - (cfg.local_budget_fraction if cfg.local_fields else 0.0)
         by_steps = g * step / cfg.max_steps
         if phase.startswith("local ") and "/" in phase:
@@ -196,7 +202,7 @@ def field_stage(ctx: StageContext) -> bool:
         metrics: dict[str, Any] = {"step": step, "loss": getattr(p, "loss", None), "psnr": getattr(p, "psnr", None),
                    "occupied": getattr(p, "occupied", None)}
         ctx.progress(int(round(1000 * frac)), 1000, str(getattr(p, "phase", "")),
-                     **{k: v for k, v in metrics.items() if v is not None})
+                     **{k: v for k, v in metrics.items() if v is not None and v == v})  # NaN: no loss yet
         if phase == "global" and _injected(ctx, "device_lost_at_step", step, f"device lost at step {step}"):
             raise ComputeDeviceLost(f"the compute device was lost at training step {step} (simulated)")
 
@@ -255,6 +261,7 @@ def fit_stage(ctx: StageContext) -> bool:
     overlays and the report."""
     from fitngp.cell.report import write_report
     from fitngp.dataset import load_dataset
+    from fitngp.errors import ComputeDeviceLost
     from fitngp.fitting.catalogue import load_catalogue
     from fitngp.fitting.field import load_field
     from fitngp.fitting.results import load_truth, write_poses_json

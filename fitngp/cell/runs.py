@@ -27,7 +27,7 @@ import socket
 import threading
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import yaml
 
@@ -279,6 +279,9 @@ def _alive(pid: int) -> bool:
     return True
 
 
+_Lock = TypeVar("_Lock", bound="JobLock")
+
+
 class JobLock:
     """One job at a time on a resource: ``acquire`` creates the lock file (owner pid and host, JSON)
     atomically or raises InputError naming the job that holds it; a lock left by a process that
@@ -305,7 +308,7 @@ class JobLock:
         return (f"{self.path.parent}: another job is running here (pid {pid}{where}, {self.path}); wait for it "
                 "to end, or use another --out")
 
-    def acquire(self, reentrant: bool = False) -> JobLock:
+    def acquire(self: _Lock, reentrant: bool = False) -> _Lock:
         """Take the lock; ``reentrant``: a lock this process already holds is fine (and stays its
         first holder's to release)."""
         from fitngp.errors import InputError
@@ -327,7 +330,7 @@ class JobLock:
                 if holder is None:
                     continue  # released in between: try again
                 pid, host = holder.get("pid"), holder.get("host")
-                if pid == self.owner["pid"] and host == self.owner["host"]:
+                if isinstance(pid, int) and pid == self.owner["pid"] and host == self.owner["host"]:
                     raise InputError(self.refusal(pid, " (this process)", holder))
                 if isinstance(pid, int) and host and (host != self.owner["host"] or _alive(pid)):
                     raise InputError(self.refusal(pid, "" if host == self.owner["host"] else f" on {host}", holder))

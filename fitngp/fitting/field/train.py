@@ -714,7 +714,8 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
         if boxes and (remaining > 2.0 or restored):
             per = remaining / max(len(boxes) - len(restored), 1)
             for bi, (lo, hi) in enumerate(boxes):
-                if restored and np.allclose(restored[0][1]["box_min"], lo) and np.allclose(restored[0][1]["box_max"], hi):
+                done_box = restored[0][1] if restored else None
+                if done_box and np.allclose(done_box["box_min"], lo) and np.allclose(done_box["box_max"], hi):
                     lm, rep = restored.pop(0)  # finished before a resume
                     field.local_models.append(lm)
                     local_reports.append(rep)
@@ -927,6 +928,9 @@ def train_local_field(dataset: Dataset, box_min, box_max, config: FieldConfig, p
         tr.pruned = True
     steps = max_steps or cfg.max_steps
     samples = 0.0
+    if progress is not None:  # the local field starts (its steps report every 10)
+        progress(FieldProgress(phase, 0, steps, float("nan"), None, t0 + time.perf_counter() - t_start,
+                               tr.samples_per_ray, tr.occupied))
     while True:
         el = time.perf_counter() - t_start
         frac = max(tr.step / steps, el / budget_s)
