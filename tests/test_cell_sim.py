@@ -79,6 +79,7 @@ def same_dataset(a: Path, b: Path) -> None:
     # the sim's ground truth lists the same views
     ta = json.loads((a / "truth.json").read_text())
     assert [c["view_index"] for c in ta["cameras"]] == [f.view_index for f in da.frames]
+    assert (ta["frame"], ta["units"], ta["camera_axes"]) == ("base", "m", "opencv")  # truth states its frame
 
 
 @pytest.fixture(scope="module")

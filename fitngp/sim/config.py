@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 
 from fitngp.options import option
 
@@ -56,10 +56,6 @@ class SimFaults:
                                           "(reported at the next progress, every 10 steps)", ge=-1)
     fit_device_lost_at: float = option(-1.0, "the compute device is lost when the fit has done this fraction of "
                                              "its work (0 = at its start, 1 = before poses.json)", ge=-1, le=1)
-
-    def any(self) -> bool:
-        """Whether a fault is set (a resume switches them all off: they were the rehearsal)."""
-        return any(getattr(self, f.name) != -1 for f in fields(self))
 
 
 @dataclass(frozen=True)

@@ -2,7 +2,8 @@
 
 ``DATASET/truth.json`` (docs/dev/CONTRACTS.md)::
 
-    {"scene": name, "objects": [{"name", "model", "base_T_obj", "symmetry", "material"}],
+    {"frame": "base", "units": "m", "camera_axes": "opencv",
+     "scene": name, "objects": [{"name", "model", "base_T_obj", "symmetry", "material"}],
      "cameras": [{"view_index", "base_T_cam"}],   # TRUE poses, OpenCV axes
      "table_z": z, "centre": [x, y], "seed": s, "sim": {...}}
 
@@ -57,7 +58,7 @@ class TruthWriter:
         self.flush()
 
     def flush(self) -> None:
-        doc = {**self.scene.as_truth(),
+        doc = {"frame": "base", "units": "m", "camera_axes": "opencv", **self.scene.as_truth(),
                "cameras": [{"view_index": k, "base_T_cam": self.cameras[k]} for k in sorted(self.cameras)],
                "sim": self.sim}
         atomic_write_json(self.root / "truth.json", doc)
