@@ -69,3 +69,32 @@ def test_sigterm_ends_a_job_with_exit_143_and_a_resumable_run(tmp_path):
     text = out.getvalue()
     assert "SIGTERM: stopping the arm" in text and "--resume" in text
     assert '"state": "stopped"' in (cell.run_dir / "run.json").read_text()
+
+
+@pytest.mark.parametrize("sig, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_a_second_signal_within_3_s_forces_the_exit_without_waiting_for_the_stage(sig, code):
+    cell = StubCell()
+    release = threading.Event()
+
+    def stage() -> str:  # a stage that would take its time to reach its safe point
+        release.wait(10)
+        return "ok"
+
+    old_int = signal.signal(signal.SIGINT, signal.default_int_handler)
+    old_term = signal.signal(signal.SIGTERM, headless._on_sigterm)
+    out = io.StringIO()
+    try:
+        _t, box, done = headless._in_worker(stage)
+        _signal_after(0.2, sig)
+        _signal_after(0.6, sig)
+        t0 = time.monotonic()
+        with pytest.raises(headless.ForcedExit) as forced:
+            headless._wait(cell, done, Console(file=out, width=200))
+        assert time.monotonic() - t0 < 5  # it did not wait for the stage
+    finally:
+        release.set()
+        signal.signal(signal.SIGINT, old_int)
+        signal.signal(signal.SIGTERM, old_term)
+    assert forced.value.code == code
+    assert cell.stopped_at is not None
+    assert "second interrupt: exiting now" in out.getvalue()

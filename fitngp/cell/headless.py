@@ -144,31 +144,43 @@ def _wait(cell: Cell, done: threading.Event, console: Any) -> str | None:
     stopped, and the devices would then be closed under a running stage."""
     why: str | None = None
     first = 0.0
+
+    def on_interrupt(e: KeyboardInterrupt) -> None:
+        nonlocal why, first
+        if why is None:
+            first = time.monotonic()
+            why = "terminate" if isinstance(e, Terminated) else "interrupt"
+            what = "SIGTERM" if why == "terminate" else "Ctrl-C"
+            cell.stop()  # the arm first, before any printing
+            state = getattr(cell, "state", None)
+            stage = f" ({state.value})" if state is not None else ""
+            console.print(f"[bold yellow]{what}: stopping the arm{stage}; the stage stops at its next safe "
+                          f"point and the run folder stays resumable (Ctrl-C again within {FORCE_WINDOW_S:g} s: "
+                          "exit at once)[/]")
+        elif time.monotonic() - first <= FORCE_WINDOW_S:  # within the window of the one before
+            cell.stop()  # again: the arm stays stopped and run.json says "stopped"
+            run = getattr(cell, "run_dir", None)
+            resume = f"; resume with: fitngp run --headless --resume {run}" if run else ""
+            console.print(f"[bold yellow]second interrupt: exiting now without waiting for the safe point; "
+                          f"the run folder is resumable{resume}[/]")
+            raise ForcedExit(EXIT_TERMINATED if why == "terminate" else EXIT_INTERRUPTED)
+        else:
+            first = time.monotonic()
+            console.print(f"[yellow]still stopping: waiting for the stage to reach a safe point (Ctrl-C again "
+                          f"within {FORCE_WINDOW_S:g} s: exit at once)[/]")
+
     while not done.is_set():
         try:
             done.wait(0.2)
-        except KeyboardInterrupt as e:
-            if why is None:
-                first = time.monotonic()
-                why = "terminate" if isinstance(e, Terminated) else "interrupt"
-                what = "SIGTERM" if why == "terminate" else "Ctrl-C"
-                state = getattr(cell, "state", None)
-                stage = f" ({state.value})" if state is not None else ""
-                console.print(f"[bold yellow]{what}: stopping the arm{stage}; the stage stops at its next safe "
-                              f"point and the run folder stays resumable (Ctrl-C again within {FORCE_WINDOW_S:g} s: "
-                              "exit at once)[/]")
-                cell.stop()
-            elif time.monotonic() - first <= FORCE_WINDOW_S:  # within the window of the one before
-                cell.stop()  # again: the arm stays stopped and run.json says "stopped"
-                run = getattr(cell, "run_dir", None)
-                resume = f"; resume with: fitngp run --headless --resume {run}" if run else ""
-                console.print(f"[bold yellow]second interrupt: exiting now without waiting for the safe point; "
-                              f"the run folder is resumable{resume}[/]")
-                raise ForcedExit(EXIT_TERMINATED if why == "terminate" else EXIT_INTERRUPTED) from None
-            else:
-                first = time.monotonic()
-                console.print(f"[yellow]still stopping: waiting for the stage to reach a safe point (Ctrl-C again "
-                              f"within {FORCE_WINDOW_S:g} s: exit at once)[/]")
+            continue
+        except KeyboardInterrupt as first_signal:
+            pending: KeyboardInterrupt | None = first_signal
+        while pending is not None:  # a signal while one is handled is the next one, not an escape
+            handling, pending = pending, None
+            try:
+                on_interrupt(handling)
+            except KeyboardInterrupt as again:
+                pending = again
     return why
 
 
