@@ -126,7 +126,9 @@ def _render(args) -> int:
                 if message.startswith("captured"):
                     print(f"[{k:3d}/{n}] {message}", flush=True)
 
-            result = run_scan(arm, camera, plan, out, progress=progress, on_frame=on_frame)
+            # the views key the sim's noise and faults (sim.faults.*_at_view), as in fitngp run
+            result = run_scan(arm, camera, plan, out, progress=progress, on_frame=on_frame,
+                              before_view=world.begin_view)
         finally:
             camera.close()
     finally:
