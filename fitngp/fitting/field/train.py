@@ -28,7 +28,7 @@ from fitngp.fitting.field.data import (
     scan_centre,
     texture_magnitude,
 )
-from fitngp.fitting.field.field import Field, read_checkpoint, resolve_device
+from fitngp.fitting.field.field import Field, model_from_spec, read_checkpoint, resolve_device
 from fitngp.fitting.field.grid import Texture2D
 from fitngp.fitting.field.model import FieldModel, RayBundle
 from fitngp.fitting.field.poses import DEG, PoseCorrections, predict_corrections
@@ -473,7 +473,8 @@ def _check_region(region) -> tuple[np.ndarray, np.ndarray]:
 
 def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, progress: ProgressFn | None = None,
                 should_stop: Callable[[], bool] | None = None, region=None, resume: bool = False,
-                keep_snapshots: list | None = None) -> tuple[Field, dict[str, Any]]:
+                keep_snapshots: list | None = None,
+                before_checkpoint: Callable[[int], None] | None = None) -> tuple[Field, dict[str, Any]]:
     """Train the field on ``dataset`` for ``config.max_steps`` global steps (and
     ``config.local_steps`` per local field), within the wall-clock cap ``config.budget_s``.
 
@@ -492,6 +493,10 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
 
     ``keep_snapshots`` (benchmarks): a list that receives, at each held-out evaluation, a dict
     with ``elapsed``, ``step``, ``psnr``, ``model`` (a state for ``FieldModel.load_grid_state``).
+
+    The checkpoint is written at each held-out evaluation, after each local field (a resume keeps
+    the local fields that finished and trains only the rest) and at the end.
+    ``before_checkpoint(step)`` runs before each write (the simulated cell injects its faults there).
     """
     t_start = time.perf_counter()
     out_dir = Path(out_dir)
@@ -525,6 +530,8 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
                   cfg.seed, dev)
     state: dict[str, Any] = {"elapsed": 0.0, "rollbacks": 0, "events": [], "best_psnr": None, "phase": "global",
                              "pose_lr_scale": 1.0, "refine": cfg.refine_poses, "psnr_history": []}
+    restored: list[tuple[FieldModel, dict[str, Any]]] = []
+    restored_loop: dict[str, Any] | None = None
     if resume and (out_dir / "field.pt").is_file():
         doc = read_checkpoint(out_dir)
         ts = doc.get("train_state")
@@ -540,18 +547,32 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
         tr.refine = bool(state["refine"])
         tr.pose_lr_scale = float(state["pose_lr_scale"])
         tr.pose_opt = tr._pose_opt()
-        tr.occupied = model.update_occupancy(cfg.occupancy_threshold)
+        exact = ts.get("exact")
+        restored_loop = None if exact is None else exact["loop"]
+        if exact is not None:  # the trainer as it was: the resumed field equals an uninterrupted one
+            _set_trainer_state(tr, exact)
+        else:
+            tr.occupied = model.update_occupancy(cfg.occupancy_threshold)
         state["events"].append({"step": tr.step, "event": "resumed"})
+        # the local fields that finished before the interruption: kept, not trained again
+        for d, lrep in zip(doc.get("locals", []), ts.get("local_fields", [])):
+            if lrep.get("stopped_by") == "stopped":
+                break
+            restored.append((model_from_spec(d["spec"], d["state"], dev), lrep))
     elapsed0 = float(state["elapsed"])
 
     def elapsed() -> float:
         return elapsed0 + time.perf_counter() - t_start
 
     def save(final: bool = False) -> None:
+        if before_checkpoint is not None:
+            before_checkpoint(tr.step)
         f = Field(model, [], {"phase": "global", "step": tr.step}, poses.refined())
+        loop = {"loss_ema": loss_ema, "last_eval_step": last_eval_step, "grace_until": grace_until,
+                "snapshot": snapshot, "snapshot_has_pose_steps": snapshot_has_pose_steps, "align_next": align_next}
         ts = {"step": tr.step, "poses": _get_poses(poses),
               **{k: state[k] for k in ("rollbacks", "events", "best_psnr", "pose_lr_scale", "refine",
-                                        "psnr_history")}, "elapsed": elapsed()}
+                                        "psnr_history")}, "elapsed": elapsed(), "exact": _trainer_state(tr, loop)}
         f.save(out_dir, {"train_state": ts})
 
     snapshot: dict[str, Any] | None = None
@@ -565,6 +586,11 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
     t_loop0 = time.perf_counter()
     steps0 = tr.step
     align_next = sum(1 for a in cfg.pose_align_at if tr.step / cfg.max_steps > a)  # a resumed run skips done rounds
+    if restored_loop is not None:
+        loss_ema, last_eval_step, grace_until = (restored_loop["loss_ema"], restored_loop["last_eval_step"],
+                                                 restored_loop["grace_until"])
+        snapshot, snapshot_has_pose_steps = restored_loop["snapshot"], restored_loop["snapshot_has_pose_steps"]
+        align_next = restored_loop["align_next"]
     samples_total = 0.0
     while True:
         # every schedule (resolution, pose windows, alignment rounds) follows the steps alone, so
@@ -576,6 +602,7 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
             break
         if should_stop is not None and should_stop():
             stopped_by = "stopped"
+            save()  # the trainer at this step: a resume continues exactly here
             break
         if tr.set_level(frac) and tr.step > 0:
             # a new resolution: the PSNR baseline starts again here; the rollback snapshot takes
@@ -685,9 +712,16 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
                     except (FileNotFoundError, ValueError) as e:
                         raise DatasetError(str(e)) from None
         remaining = cfg.budget_s - elapsed()
-        if boxes and remaining > 2.0:
-            per = remaining / len(boxes)
+        if boxes and (remaining > 2.0 or restored):
+            per = remaining / max(len(boxes) - len(restored), 1)
             for bi, (lo, hi) in enumerate(boxes):
+                done_box = restored[0][1] if restored else None
+                if done_box and np.allclose(done_box["box_min"], lo) and np.allclose(done_box["box_max"], hi):
+                    lm, rep = restored.pop(0)  # finished before a resume
+                    field.local_models.append(lm)
+                    local_reports.append(rep)
+                    continue
+                restored = []  # the boxes differ from the interrupted run's: train the rest anew
                 if should_stop is not None and should_stop():
                     stopped_by = "stopped"
                     break
@@ -701,6 +735,16 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
                                             should_stop=should_stop)
                 field.local_models.append(lm)
                 local_reports.append(rep)
+                if rep.get("stopped_by") == "stopped":  # the field is not finished: a resume trains it again
+                    stopped_by = "stopped"
+                    break
+                # a checkpoint per local field: a resume keeps the ones done
+                if before_checkpoint is not None:
+                    before_checkpoint(tr.step)
+                ts = {"step": tr.step, "poses": _get_poses(poses), "local_fields": local_reports,
+                      **{k: state[k] for k in ("rollbacks", "events", "best_psnr", "pose_lr_scale", "refine",
+                                                "psnr_history")}, "elapsed": elapsed()}
+                field.save(out_dir, {"train_state": ts})
 
     # ---- outputs
     report: dict[str, Any] = {
@@ -725,13 +769,45 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
         report["camera_error_before"] = _pose_errors(nominal, truth_cams, train_frames, (box_min, box_max))
         report["camera_error_after"] = _pose_errors(refined, truth_cams, train_frames, (box_min, box_max))
     field.meta = {"phase": "done", "steps": tr.step, "held_out_psnr": final_psnr, "dataset": str(dataset.root)}
+    if stopped_by == "stopped" and not field.local_models:
+        # stopped in the global phase: field.pt keeps the trainer's state at the stop (save() above)
+        atomic_write_json(out_dir / "report.json", report)
+        return field, report
+    if before_checkpoint is not None:
+        before_checkpoint(tr.step)
     save_final(field, dataset, out_dir, poses, train_frames, report, state, tr.step, elapsed())
     return field, report
 
 
+def _trainer_state(tr: _Trainer, loop: dict[str, Any]) -> dict[str, Any]:
+    """What a resume needs beyond the grids and the poses to continue exactly as an uninterrupted
+    run would: the random streams, the optimisers' moments, the pose gradients waiting for their
+    update, the occupancy bookkeeping and the training loop's own state."""
+    grads = {k: (None if getattr(tr.poses, k).grad is None else getattr(tr.poses, k).grad.detach().cpu().clone())
+             for k in ("rho", "phi", "rho_shared", "phi_shared")}
+    return {"gen": tr.gen.get_state(), "torch_rng": torch.get_rng_state(), "opt": tr.opt.state_dict(),
+            "pose_opt": tr.pose_opt.state_dict(), "app_opt": None if tr.app_opt is None else tr.app_opt.state_dict(),
+            "pose_grads": grads, "pending_pose_steps": tr._pose_grads, "level": tr.level, "pruned": tr.pruned,
+            "occupied": tr.occupied, "losses": tr.losses[-50:], "loop": copy.deepcopy(loop)}
+
+
+def _set_trainer_state(tr: _Trainer, st: dict[str, Any]) -> None:
+    tr.gen.set_state(st["gen"])
+    torch.set_rng_state(st["torch_rng"])
+    tr.opt.load_state_dict(st["opt"])
+    tr.pose_opt.load_state_dict(st["pose_opt"])
+    if tr.app_opt is not None and st.get("app_opt") is not None:
+        tr.app_opt.load_state_dict(st["app_opt"])
+    for k, g in st["pose_grads"].items():
+        getattr(tr.poses, k).grad = None if g is None else g.to(tr.poses.rho.device)
+    tr._pose_grads = int(st["pending_pose_steps"])
+    tr.level, tr.pruned, tr.occupied = int(st["level"]), bool(st["pruned"]), float(st["occupied"])
+    tr.losses = list(st["losses"])
+
+
 def save_final(field: Field, dataset: Dataset, out_dir: Path, poses: PoseCorrections, train_frames: list[int],
                report: dict, state: dict, step: int, elapsed: float) -> None:
-    ts = {"step": step, "poses": _get_poses(poses),
+    ts = {"step": step, "poses": _get_poses(poses), "local_fields": report.get("local_fields", []),
           **{k: state[k] for k in ("rollbacks", "events", "best_psnr", "pose_lr_scale", "refine", "psnr_history")},
           "elapsed": elapsed}
     field.save(out_dir, {"train_state": ts})
@@ -853,6 +929,9 @@ def train_local_field(dataset: Dataset, box_min, box_max, config: FieldConfig, p
         tr.pruned = True
     steps = max_steps or cfg.max_steps
     samples = 0.0
+    if progress is not None:  # the local field starts (its steps report every 10)
+        progress(FieldProgress(phase, 0, steps, float("nan"), None, t0 + time.perf_counter() - t_start,
+                               tr.samples_per_ray, tr.occupied))
     while True:
         el = time.perf_counter() - t_start
         frac = tr.step / steps  # the schedule follows the steps; the cap only ends training
