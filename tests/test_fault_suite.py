@@ -8,10 +8,9 @@ the resumed job's camera poses and fitted object poses equal the clean run's wit
 
 - the arm's and the camera's faults (protective stop, disconnect, stall, camera timeout) and the
   field's and the fit's (a checkpoint write error, the compute device lost in the field or in the
-  fit), in this process through ``fitngp.cli.main`` (``sim.faults``). Every kind runs once, and
-  the first, a middle and the last point (the view the scan visits, the training step, the
-  fraction of the fit) are each covered, but not every point for every kind: the full 4 × 3 +
-  3 × 3 would take ~10 min more on two shared cores;
+  fit), in this process through ``fitngp.cli.main`` (``sim.faults``), each at the first, a middle
+  and the last point (the view the scan visits, the training step, the fraction of the fit):
+  4 × 3 + 3 × 3 cases;
 - SIGINT, SIGTERM and kill -9 in each stage (scan, field, local fields, fit), and a second Ctrl-C
   that forces the exit: ``fitngp run --headless --sim`` in a subprocess, resumed with
   ``fitngp run --headless --resume RUN`` (in this process: one process start less per case).
@@ -24,6 +23,7 @@ local-fields stage only.
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import signal
@@ -177,8 +177,11 @@ ARM_FAULTS = {"protective_stop": "ProtectiveStop", "disconnect": "ArmDisconnecte
               "camera_timeout": "CameraTimeout"}
 
 
-@pytest.mark.parametrize("fault, point", [("protective_stop", "first"), ("disconnect", "middle"), ("stall", "last"),
-                                          ("camera_timeout", "middle")])
+POINTS = ("first", "middle", "last")
+
+
+@pytest.mark.parametrize("fault, point", list(itertools.product(("protective_stop", "disconnect", "stall",
+                                                                  "camera_timeout"), POINTS)))
 def test_an_arm_or_camera_fault_then_resume(tmp_path, capsys, monkeypatch, clean, scan_views, fault, point):
     k = {"first": 0, "middle": len(scan_views) // 2, "last": len(scan_views) - 1}[point]
     view = scan_views[k]
@@ -208,8 +211,8 @@ FIELD_FAULTS = {"checkpoint_error_at_step": ("field", "OSError", "no space left 
                 "fit_device_lost_at": ("fit", "ComputeDeviceLost", "compute device was lost")}
 
 
-@pytest.mark.parametrize("fault, point", [("checkpoint_error_at_step", "first"), ("device_lost_at_step", "middle"),
-                                          ("fit_device_lost_at", "last")])
+@pytest.mark.parametrize("fault, point", list(itertools.product(("checkpoint_error_at_step", "device_lost_at_step",
+                                                                  "fit_device_lost_at"), POINTS)))
 def test_a_field_or_fit_fault_then_resume(tmp_path, capsys, monkeypatch, clean, fault, point):
     from fitngp.config import load_config
 
