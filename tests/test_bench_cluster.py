@@ -21,7 +21,6 @@ def _table(md: str, heading: str) -> str:
 
 @pytest.mark.slow
 def test_ray_local_runs_the_cases_and_matches_jobs_1(tmp_path, capsys):
-    pytest.importorskip("ray")
     import torch
 
     threads = torch.get_num_threads()   # --jobs 1 runs the cases here, with the config's one thread
@@ -89,8 +88,6 @@ def test_ray_flags_are_checked_and_a_missing_ray_says_how_to_install_it(tmp_path
 
 @pytest.mark.slow
 def test_realistic_on_a_local_ray_equals_the_same_case_run_here(tmp_path):
-    pytest.importorskip("ray")
-    pytest.importorskip("mitsuba")
     from dataclasses import replace
 
     import torch

@@ -69,7 +69,6 @@ def test_score_realistic(tmp_path):
 
 @pytest.mark.slow
 def test_smoke_run_end_to_end(tmp_path):
-    pytest.importorskip("mitsuba")
     from fitngp.bench.realistic import REALISTIC_CONFIG, SMOKE, run_realistic
     from fitngp.config import load_config, with_overrides
 

@@ -30,9 +30,11 @@ def _block(tmp_path: Path, modules: tuple[str, ...]) -> str:
 
 
 def _script(tmp_path: Path, *args: str, block: tuple[str, ...] = (), out: Path | None = None,
-            timeout: float = 600) -> subprocess.CompletedProcess:
+            timeout: float = 600, hide_gpus: bool = False) -> subprocess.CompletedProcess:
     env = {k: v for k, v in os.environ.items() if k not in ("OUT", "PYTHONPATH")}
     env["PYTHON"] = sys.executable
+    if hide_gpus:  # torch then sees no CUDA device, on a GPU machine too
+        env["CUDA_VISIBLE_DEVICES"] = ""
     if out is not None:
         env["OUT"] = str(out)
     if block:
@@ -80,11 +82,7 @@ def test_gpu_check_runs_end_to_end_on_cpu_and_on_a_stored_scan_without_the_arm_s
 
 
 def test_gpu_check_refuses_cuda_where_torch_sees_none(tmp_path):
-    import torch
-
-    if torch.cuda.is_available():
-        pytest.skip("this machine has a CUDA GPU")
-    p = _script(tmp_path, out=tmp_path / "out")
+    p = _script(tmp_path, out=tmp_path / "out", hide_gpus=True)
     assert p.returncode == 4, p.stdout + p.stderr
     assert "torch.cuda.is_available() = False" in p.stdout
     assert "--device cuda asked for, but this torch sees no CUDA GPU: nothing run" in p.stdout

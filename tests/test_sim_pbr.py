@@ -9,8 +9,6 @@ from fitngp.sim.scene import World, random_scene
 from fitngp.sim.truth import hemisphere_look_at_poses
 from fitngp.sim.world import sim_intrinsics
 
-mi = pytest.importorskip("mitsuba")
-
 
 def _coverage_raycast(scene, T, K, factor=4):
     """Per-object pixel coverage (n, H, W) from the ray caster's mask at ``factor``× resolution."""

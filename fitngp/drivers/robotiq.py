@@ -24,6 +24,8 @@ request both surface as :class:`GripperTimeout`; a reply whose CRC does not matc
 
 from __future__ import annotations
 
+import abc
+import contextlib
 import logging
 import struct
 import threading
@@ -159,7 +161,7 @@ def _to_byte(x: float, name: str) -> int:
     return int(round(x * 255))
 
 
-class RobotiqBase:
+class RobotiqBase(abc.ABC):
     """What every Robotiq 2F transport shares: activation, moves, faults and the keep-alive.
 
     A subclass provides the transport: ``_open()`` / ``_close_transport()``, ``status()`` (the
@@ -183,22 +185,26 @@ class RobotiqBase:
 
     # --- what a transport implements ---------------------------------------------------------
 
+    @abc.abstractmethod
     def _open(self) -> None:
-        raise NotImplementedError
+        """Open the transport (serial port, socket)."""
 
+    @abc.abstractmethod
     def _close_transport(self) -> None:
-        raise NotImplementedError
+        """Close the transport; never raises."""
 
     @property
+    @abc.abstractmethod
     def is_connected(self) -> bool:
-        raise NotImplementedError
+        """Whether the transport is open."""
 
+    @abc.abstractmethod
     def status(self) -> GripperStatus:
         """Read and decode the status; never raises for a fault code (see ``fault``)."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def _write(self, action: int, position: int = 0, speed: int = 0, force: int = 0) -> None:
-        raise NotImplementedError
+        """Send the action request (rACT/rGTO/rATR, position, speed, force)."""
 
     # --- lifecycle --------------------------------------------------------------------------
 
@@ -415,10 +421,8 @@ class RobotiqGripper(RobotiqBase):
             except _link_errors(serial) as e:
                 self._ser = None  # the keep-alive ends on its own (it never joins itself or this call)
                 self._closing.set()
-                try:
+                with contextlib.suppress(Exception):
                     ser.close()
-                except Exception:
-                    pass
                 hint = ("check the network and that the controller still forwards its tool communication interface, "
                         "then reconnect") if "://" in self.cfg.port else None
                 raise GripperDisconnected(f"the link to the gripper on {self.cfg.port} is lost: {e}", hint=hint) from e

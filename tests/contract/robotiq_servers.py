@@ -14,6 +14,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import os
 import select
 import socket
@@ -73,11 +74,19 @@ class PtyPair:
         self._stop = threading.Event()
         self._thread = threading.Thread(target=_pump, args=([(self._ma, self._mb)], self._stop), daemon=True)
         self._thread.start()
+        self._unplugged = False
+
+    def unplug(self) -> None:
+        """Pull the cable at the driver's end: its pty's master closes, as a USB adapter that is gone."""
+        self._unplugged = True
+        self._stop.set()
+        self._thread.join(timeout=1.0)
+        os.close(self._ma)
 
     def close(self) -> None:
         self._stop.set()
         self._thread.join(timeout=1.0)
-        for f in (self._ma, self._sa, self._mb, self._sb):
+        for f in (self._sa, self._mb, self._sb) if self._unplugged else (self._ma, self._sa, self._mb, self._sb):
             os.close(f)
 
 
@@ -172,10 +181,8 @@ class TcpBridge:
     def drop(self) -> None:
         """Close the client's connection (the controller rebooted, the cable pulled)."""
         for c in self._clients:
-            try:
+            with contextlib.suppress(OSError):
                 c.shutdown(socket.SHUT_RDWR)
-            except OSError:
-                pass
 
     def close(self) -> None:
         self._stop.set()
@@ -261,10 +268,8 @@ class UrcapServer:
 
     def drop(self) -> None:
         for c in self._conns:
-            try:
+            with contextlib.suppress(OSError):
                 c.shutdown(socket.SHUT_RDWR)
-            except OSError:
-                pass
 
     def close(self) -> None:
         self._stop.set()

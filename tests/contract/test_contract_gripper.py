@@ -38,7 +38,7 @@ class Rig:
     gripper: object
     model: GripperModel | None = None
     drop: Callable[[], None] | None = None
-    """Pull the link (the cable, the controller's socket)."""
+    """Pull the link (the cable, the controller's socket); every Robotiq rig has one."""
     cleanups: list[Callable[[], None]] = field(default_factory=list)
     urcap: bool = False
 
@@ -88,7 +88,7 @@ def _pymodbus_pty(model_kw: dict, **kw) -> Rig:
     pair = PtyPair()
     model = GripperModel(**model_kw)
     server = PymodbusGripper(pair.b, model)
-    return Rig(RobotiqGripper(_cfg(port=pair.a, **kw)), model, None, [pair.close, server.close])
+    return Rig(RobotiqGripper(_cfg(port=pair.a, **kw)), model, pair.unplug, [pair.close, server.close])
 
 
 def _pymodbus_socket(model_kw: dict, **kw) -> Rig:
@@ -257,8 +257,6 @@ def test_move_before_activation_is_refused(robotiq):
 
 
 def test_a_pulled_link_is_disconnected(robotiq):
-    if robotiq.drop is None:
-        pytest.skip("a pty pair has no cable to pull here (the emulator's unplug covers it)")
     robotiq.gripper.activate()
     robotiq.drop()
     with pytest.raises(GripperDisconnected) as err:
