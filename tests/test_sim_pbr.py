@@ -68,3 +68,34 @@ def test_pbr_render_output_and_sensor_variation():
     assert a.mask.max() >= 1 and np.isfinite(a.depth[a.mask > 0]).all()
     assert 40 < a.rgb.mean() < 230
     assert np.abs(a.rgb.astype(float) - b.rgb).mean() > 1.0  # per-image exposure, white balance, noise
+
+
+def test_denoised_low_sample_renders_are_closer_to_the_converged_image():
+    """The denoiser removes the path tracer's speckle (which a camera does not have) without
+    moving the picture: a denoised 16-sample render is as near a 512-sample reference as the raw
+    one would be at many times the samples, and the mat's print survives (most of the reference's
+    edge energy is still there; 4 samples keep about half of it)."""
+    from fitngp.sim.pbr import PbrRenderer
+
+    scene = random_scene({"m8_nut": 1, "m8x30_hex_bolt": 1}, seed=2, radius=0.04)
+    scene.world = World()
+    K = sim_intrinsics(128, 96)
+    T = hemisphere_look_at_poses(scene.centre3, 0.3, 4, seed=0)[1]
+    raw = PbrRenderer(scene, RenderConfig(engine="pbr", pbr_threads=2, pbr_denoise=False))
+    den = PbrRenderer(scene, RenderConfig(engine="pbr", pbr_threads=2, pbr_denoise=True))
+    try:
+        ref = raw.render_linear(T, K, spp=512, seed=7)
+        noisy = raw.render_linear(T, K, spp=16, seed=1)
+        clean = den.render_linear(T, K, spp=16, seed=1)
+    finally:
+        raw.close()
+        den.close()
+    err_noisy = float(np.sqrt(np.mean((noisy - ref) ** 2)))
+    err_clean = float(np.sqrt(np.mean((clean - ref) ** 2)))
+    assert err_clean < 0.4 * err_noisy, (err_clean, err_noisy)
+    assert abs(float(clean.mean()) - float(ref.mean())) < 0.02 * float(ref.mean()) + 1e-3  # no shift in brightness
+    # detail kept: the reference's gradient energy is mostly still there
+    def grad(x):
+        g = x.mean(2)
+        return np.abs(np.diff(g, axis=0)).mean() + np.abs(np.diff(g, axis=1)).mean()
+    assert grad(clean) > 0.65 * grad(ref)

@@ -71,6 +71,8 @@ class RenderConfig:
     engine: str = option("raycast", "raycast (fast, the tests') or pbr (Mitsuba path tracer: pip install "
                          "-e '.[pbr]')", choices=("raycast", "pbr"))
     pbr_spp: int = option(16, "pbr: samples per pixel", ge=1, le=4096)
+    pbr_denoise: bool = option(True, "pbr: remove the path tracer's Monte Carlo noise (Intel Open Image Denoise) "
+                                     "before the sensor model adds a camera's own noise")
     pbr_max_depth: int = option(3, "pbr: path length (3: direct light and one indirect bounce)", ge=2, le=64)
     pbr_mat_filter_mm: float = option(0.6, "pbr: the mat print's pre-filter (≈ a pixel's footprint), mm", ge=0, le=10)
     pbr_threads: int = option(0, "pbr: render threads (0 = all cores)", ge=0, le=256)

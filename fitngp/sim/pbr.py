@@ -270,6 +270,7 @@ class PbrRenderer:
         self._tmp = tempfile.TemporaryDirectory(prefix="fitngp_pbr_")
         self.scene_dict = mitsuba_scene_dict(scene, Path(self._tmp.name), self.cfg)
         self._mi_scene = self.mi.load_dict(self.scene_dict)
+        self._aov: Any = None  # the path tracer with albedo and normal beside it (pbr_denoise), built on first use
         # truth from the exact ray caster over the objects and the distractors
         truth_scene = Scene(scene.name, [*scene.objects, *scene.distractors], scene.table_z, scene.centre,
                             list(scene.lights), scene.paper)
@@ -319,7 +320,17 @@ class PbrRenderer:
         """The noise-free (Monte Carlo noise aside) linear image (H, W, 3) float32 at ``K``."""
         view = _render_geometry(K)
         sensor = self._sensor(base_T_cam, view, spp or self.cfg.pbr_spp, seed)
-        img = np.asarray(self.mi.render(self._mi_scene, sensor=sensor, seed=int(seed)), np.float32)[..., :3]
+        if self.cfg.pbr_denoise:
+            # the same path tracing, with the first hit's albedo and shading normal beside it: the
+            # denoiser keeps the mat's print and the parts' edges where those say they are
+            if self._aov is None:
+                path = {"type": "path", "max_depth": int(self.cfg.pbr_max_depth)}
+                self._aov = self.mi.load_dict({"type": "aov", "aovs": "albedo:albedo,nn:sh_normal", "integrator": path})
+            buf = np.asarray(self.mi.render(self._mi_scene, sensor=sensor, integrator=self._aov, seed=int(seed)),
+                             np.float32)
+            img = denoise(buf[..., :3], buf[..., 3:6], buf[..., 6:9])
+        else:
+            img = np.asarray(self.mi.render(self._mi_scene, sensor=sensor, seed=int(seed)), np.float32)[..., :3]
         if view.remap is not None:
             import cv2
 
@@ -343,6 +354,27 @@ class PbrRenderer:
         if rng is not None:
             rgb = rgb + rng.uniform(-0.5, 0.5, rgb.shape).astype(np.float32)  # dither before quantising
         return RenderOutput(np.clip(np.rint(rgb), 0, 255).astype(np.uint8), truth.depth, mask, truth.normals, lin)
+
+
+def denoise(img: np.ndarray, albedo: np.ndarray | None = None, normal: np.ndarray | None = None) -> np.ndarray:
+    """The path tracer's Monte Carlo noise removed from a linear (HDR) image (H, W, 3) float32,
+    guided by the first hit's ``albedo`` and ``normal`` when given (so texture and edges stay).
+
+    A camera has no Monte Carlo noise: at the sample counts a suite can afford (6-16 a pixel) the
+    speckle is 3-18 % of the signal, several times a real sensor's shot and read noise, and it
+    starves both the field and any feature matcher. Intel Open Image Denoise (``pyoidn``, the
+    denoiser production renderers ship) removes it; :func:`sensor_model` then adds the camera's
+    own noise."""
+    try:
+        import pyoidn
+    except ImportError as exc:  # pragma: no cover - pyoidn is in the pbr and dev extras
+        raise InputError("sim.render.pbr_denoise needs Intel Open Image Denoise: pip install -e \".[pbr]\" "
+                         "(or set sim.render.pbr_denoise: false)") from exc
+    def arr(x, lo, hi):
+        return None if x is None else np.ascontiguousarray(np.clip(x, lo, hi), np.float32)
+
+    out = pyoidn.denoise(arr(img, 0.0, None), arr(albedo, 0.0, 1.0), arr(normal, -1.0, 1.0), hdr=True)
+    return np.asarray(out, np.float32)
 
 
 def sensor_model(lin: np.ndarray, rng: np.random.Generator, cfg: RenderConfig) -> np.ndarray:
