@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from fitngp.calibration.config import BoardConfig, CalibrationConfig
-from fitngp.cell.config import CellConfig, ScanConfig
+from fitngp.cell.config import CellConfig, RescanConfig, ScanConfig
 from fitngp.drivers.config import ArmConfig, CameraConfig, GripperConfig
 from fitngp.fitting.config import FieldConfig, FitConfig, ObjectsConfig
 from fitngp.options import ConfigError, YamlDoc, build, load_yaml, merge, with_overrides
@@ -43,6 +43,7 @@ class Config:
     scan: ScanConfig = _field(default_factory=ScanConfig)
     field: FieldConfig = _field(default_factory=FieldConfig)
     fit: FitConfig = _field(default_factory=FitConfig)
+    rescan: RescanConfig = _field(default_factory=RescanConfig)
     objects: ObjectsConfig = _field(default_factory=ObjectsConfig)
     sim: SimConfig = _field(default_factory=SimConfig)
     board: BoardConfig = _field(default_factory=BoardConfig)
@@ -63,7 +64,7 @@ class Config:
 
 SECTION_TYPES = {
     "cell": CellConfig, "arm": ArmConfig, "camera": CameraConfig, "gripper": GripperConfig,
-    "scan": ScanConfig, "field": FieldConfig, "fit": FitConfig, "objects": ObjectsConfig,
+    "scan": ScanConfig, "field": FieldConfig, "fit": FitConfig, "rescan": RescanConfig, "objects": ObjectsConfig,
     "sim": SimConfig, "board": BoardConfig, "calibration": CalibrationConfig,
 }
 
@@ -287,7 +288,8 @@ RESUME_NEVER = ("sim.scene", "scan.")
 """Keys a resume never changes: the scene and the scan plan (the frames on disk came from them)."""
 
 STAGE_KEYS = {"scan": ("cell.", "arm.", "camera.", "gripper.", "scan.", "sim."), "field": ("field.",),
-              "propose": ("fit.proposal_", "fit.search_", "cell.table_z"), "fit": ("fit.", "objects.")}
+              "propose": ("fit.proposal_", "fit.search_", "cell.table_z"), "fit": ("fit.", "objects."),
+              "rescan": ("rescan.", "fit.", "field.", "objects.")}
 """What each job stage depends on (prefixes)."""
 
 

@@ -7,8 +7,8 @@ from typing import Literal
 
 from fitngp.options import option
 
-STAGE_NAMES = ("calibrate", "scan", "field", "propose", "fit", "report")
-JOB_STAGE_NAMES = ("scan", "field", "propose", "fit", "report")
+STAGE_NAMES = ("calibrate", "scan", "field", "propose", "fit", "rescan", "report")
+JOB_STAGE_NAMES = ("scan", "field", "propose", "fit", "rescan", "report")
 
 
 @dataclass(frozen=True)
@@ -81,3 +81,35 @@ class ScanConfig:
         if 0 < self.views < self.min_views:
             raise ValueError(f"views: {self.views} is below min_views = {self.min_views}; use at least "
                              f"{self.min_views} (0 = all) or lower min_views")
+
+
+@dataclass(frozen=True)
+class RescanConfig:
+    """Look again where the fit is unsure: next-best-view rescans after the fit (docs/cell.md)."""
+
+    rounds: int = option(0, "at most this many rescan rounds after the fit (0 = off, the default: a rescan "
+                            "moves the arm again and adds minutes to the job)", ge=0, le=10)
+    budget_s: float = option(900.0, "no new round starts after this many seconds of rescanning", gt=0)
+    confidence_threshold: float = option(0.9, "objects whose confidence is below this are looked at again",
+                                         ge=0, le=1)
+    max_views: int = option(12, "views added per round at most", ge=1, le=60)
+    max_total_views: int = option(20, "views added per job at most (all rounds)", ge=1, le=200)
+    views_per_target: int = option(4, "views per unsure object or region per round at most", ge=1)
+    min_gain: float = option(0.05, "a view is added only where it covers this share of what its target lacks",
+                             ge=0, le=1)
+    elevations_deg: tuple[float, ...] = option((30.0, 45.0, 60.0, 75.0, 88.0),
+                                               "candidate view elevations around each target, deg")
+    azimuths: int = option(12, "candidate azimuths per elevation", ge=1, le=72)
+    radii_m: tuple[float, ...] = option((0.30, 0.22), "candidate camera distances from the target, m")
+    unexplained: bool = option(True, "a cluster no model explains is a reason to look")
+    region_min_views: int = option(2, "search-box floor cells seen well by fewer views are a reason to look "
+                                      "(0 = ignore the floor)", ge=0)
+    region_cell_m: float = option(0.02, "size of the floor cells of the search box, m", gt=0.002, le=0.1)
+    max_regions: int = option(2, "badly seen regions looked at per round at most", ge=0)
+
+    def check(self) -> None:
+        for e in self.elevations_deg:
+            if not 5 <= e <= 90:
+                raise ValueError("elevations_deg: each elevation must be in [5, 90] degrees")
+        if not self.radii_m or any(not 0.1 <= r <= 1.0 for r in self.radii_m):
+            raise ValueError("radii_m: give at least one distance, each in [0.1, 1.0] m")

@@ -39,6 +39,9 @@ class State(str, enum.Enum):
     """Finding where objects are (proposals) from the field."""
     FITTING = "fitting"
     """Fitting object models; writing results and the report."""
+    RESCANNING = "rescanning"
+    """Looking again where the fit is unsure: next best views, capture, local field update, refit
+    (moves the arm; does nothing when ``rescan.rounds`` is 0)."""
     DONE = "done"
     """The job finished; results are in the run folder."""
     FAULT = "fault"
@@ -56,6 +59,7 @@ class Stage(str, enum.Enum):
     FIELD = "field"
     PROPOSE = "propose"
     FIT = "fit"
+    RESCAN = "rescan"
 
 
 STAGE_STATE = {
@@ -65,9 +69,11 @@ STAGE_STATE = {
     Stage.FIELD: State.RECONSTRUCTING,
     Stage.PROPOSE: State.PROPOSING,
     Stage.FIT: State.FITTING,
+    Stage.RESCAN: State.RESCANNING,
 }
 STATE_STAGE = {v: k for k, v in STAGE_STATE.items()}
-ACTIVE = frozenset({State.CALIBRATING, State.SCANNING, State.RECONSTRUCTING, State.PROPOSING, State.FITTING})
+ACTIVE = frozenset({State.CALIBRATING, State.SCANNING, State.RECONSTRUCTING, State.PROPOSING, State.FITTING,
+                    State.RESCANNING})
 """States in which a stage is running (pause, abort and fault apply)."""
 # after a stage finishes, the next state
 AFTER = {
@@ -76,7 +82,8 @@ AFTER = {
     Stage.SCAN: State.RECONSTRUCTING,
     Stage.FIELD: State.PROPOSING,
     Stage.PROPOSE: State.FITTING,
-    Stage.FIT: State.DONE,
+    Stage.FIT: State.RESCANNING,
+    Stage.RESCAN: State.DONE,
 }
 
 

@@ -297,6 +297,9 @@ def fit_stage(ctx: StageContext) -> bool:
     results, report = fit(fld, catalogue, proposals, fc, doc.get("table_z"), views=views, progress=progress)
     if ctx.should_stop():
         return False
+    from fitngp.fitting.workflow import assess
+
+    assess(results, catalogue.models, dataset, getattr(fld, "refined_poses", None), fc, doc.get("table_z"), report)
     fault_at(1.0)
     truth_path = ctx.run.scan_dir / "truth.json"
     if truth_path.is_file():
@@ -308,7 +311,8 @@ def fit_stage(ctx: StageContext) -> bool:
         err = (f"  error {e['translation_mm']:.2f} mm {e['rotation_deg']:.2f}°" if "translation_mm" in e else "")
         spin = ("  (spin about its axis not observable)" if r.spin_observable is False
                 else f"  (spin from the {r.spin_from})" if r.spin_from else "")
-        ctx.log(f"  {r.name}: fitness {r.fitness:.3f} margin {r.margin:.3f}{err}{spin}")
+        conf = f" confidence {r.confidence:.2f}" if r.confidence is not None else ""
+        ctx.log(f"  {r.name}: fitness {r.fitness:.3f} margin {r.margin:.3f}{conf}{err}{spin}")
     for u in report.get("unexplained", []):
         ctx.log(f"  unexplained cluster at {[round(1000 * v, 1) for v in u['centre_m']]} mm "
                 f"(best {u['best_model']} fitness {u['best_fitness']})", "warning")
@@ -330,12 +334,21 @@ def fit_stage(ctx: StageContext) -> bool:
     return True
 
 
+def rescan_stage(ctx: StageContext) -> bool:
+    """Look again where the fit is unsure (``rescan.rounds`` rounds, off by default): next best views,
+    capture, local field update, refit of the affected objects (:func:`fitngp.cell.rescan.run_rescan`)."""
+    from fitngp.cell.rescan import run_rescan
+
+    return run_rescan(ctx)
+
+
 DEFAULT_STAGES: dict[Stage, StageFn] = {
     Stage.CONNECT: connect_stage,
     Stage.SCAN: scan_stage,
     Stage.FIELD: field_stage,
     Stage.PROPOSE: propose_stage,
     Stage.FIT: fit_stage,
+    Stage.RESCAN: rescan_stage,
 }
 
 

@@ -34,7 +34,7 @@ import yaml
 from fitngp.cell.machine import Stage
 from fitngp.io import atomic_write_json, atomic_write_text
 
-JOB_STAGES = (Stage.SCAN, Stage.FIELD, Stage.PROPOSE, Stage.FIT)
+JOB_STAGES = (Stage.SCAN, Stage.FIELD, Stage.PROPOSE, Stage.FIT, Stage.RESCAN)
 """The stages a job runs, in order, each reading what the previous one wrote."""
 
 RUN_FILE = "run.json"

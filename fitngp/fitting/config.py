@@ -231,10 +231,23 @@ class FitConfig:
     search_height_m: float = option(0.08, "height of the proposal search box above the table, m", gt=0)
     table_from_density: bool = option(True, "estimate the table plane from the density (near cell.table_z)")
     overlay_views: int = option(4, "captured views to draw the fitted silhouettes on (0 = none)", ge=0)
+    # confidence (fitting/confidence.py, docs/fit.md "Confidence")
+    confidence_weights: tuple[float, ...] = option(
+        (-4.0, 1.5, 4.0, 1.5, 3.0, 2.0),
+        "weights of the confidence's logistic model on (bias, margin / 0.01 capped at 5, fitness, spin observable, "
+        "coverage, discriminating coverage); calibrated on simulated runs against the truth (docs/fit.md)")
+    coverage_views: int = option(3, "views that must see a surface sample well for it to count as covered", ge=1)
+    coverage_max_angle_deg: float = option(70.0, "a view sees a sample well within this angle of its normal, deg",
+                                           gt=0, lt=90)
+    coverage_max_mm_per_px: float = option(1.0, "a view sees a sample well where a pixel spans at most this, mm",
+                                           gt=0)
 
     def check(self) -> None:
         if not _DEVICE.fullmatch(self.device):
             raise ValueError(f"device: got {self.device!r}; allowed: auto, cpu, cuda, cuda:N (N = a GPU index)")
+        if len(self.confidence_weights) != 6:
+            raise ValueError(f"confidence_weights: needs 6 numbers (bias, margin, fitness, spin, coverage, "
+                             f"discriminating coverage), got {len(self.confidence_weights)}")
 
 
 

@@ -54,6 +54,10 @@ class FitResult:
     runner_up_model: int = -1
     runner_up_T: np.ndarray | None = field(default=None, repr=False)
     model_from: str = "field"  # "field", or "views" where they overruled the field's choice
+    # how sure the fit is (fitting/confidence.py): P(within 5 mm / 5°), and what it was read from
+    confidence: float | None = None
+    confidence_features: dict | None = None
+    extra: dict = field(default_factory=dict, repr=False)  # more keys for poses.json (the rescan's record)
 
     @property
     def canonical_T(self) -> np.ndarray:
@@ -77,6 +81,9 @@ class FitResult:
             d["spin_from"] = self.spin_from
         if self.model_from != "field":
             d["model_from"] = self.model_from
+        if self.confidence is not None:
+            d["confidence"] = self.confidence
+            d["confidence_features"] = self.confidence_features
         if self.error is not None:
             d["error"] = self.error
         return d
@@ -180,7 +187,23 @@ def select(cands: list[Candidate], names: list[str], counts: list[int | None], m
     return results, unexplained
 
 
-def write_poses_json(path: str | Path, results: list[FitResult], models: dict | None = None) -> None:
+def result_from_json(d: dict, names: list[str]) -> FitResult:
+    """A result of poses.json (:meth:`FitResult.to_json`) again; raises InputError naming the field."""
+    try:
+        r = FitResult(name=str(d["name"]), model=str(d["model"]), model_index=names.index(str(d["model"])),
+                      base_T_obj=np.asarray(d["base_T_obj"], float), fitness=float(d["fitness"]),
+                      margin=float(d["margin"]), symmetry=parse_symmetry(d.get("symmetry", "none")),
+                      spin_observable=d.get("spin_observable"), spin_from=d.get("spin_from", ""),
+                      model_from=d.get("model_from", "field"), confidence=d.get("confidence"),
+                      confidence_features=d.get("confidence_features"), error=d.get("error"))
+    except (KeyError, ValueError, TypeError) as e:
+        raise InputError(f"poses.json: object {d.get('name', '?')}: {e} (rerun the fit stage to rewrite it)") from None
+    r.extra = {k: d[k] for k in ("rescan",) if k in d}
+    return r
+
+
+def write_poses_json(path: str | Path, results: list[FitResult], models: dict | None = None,
+                     extra: dict | None = None) -> None:
     """poses.json; with ``models`` (name → ObjectModel), each pose of a model whose mesh file is not
     in its canonical frame also gets ``base_T_file``: the pose of the mesh FILE's own frame."""
     objs = []
@@ -190,8 +213,9 @@ def write_poses_json(path: str | Path, results: list[FitResult], models: dict | 
         F = getattr(m, "file_T_model", None)
         if m is not None and F is not None and not np.array_equal(F, np.eye(4)):
             d["base_T_file"] = m.to_file_frame(np.asarray(d["base_T_obj"], float)).tolist()
+        d.update(getattr(r, "extra", None) or {})
         objs.append(d)
-    atomic_write_json(path, {"frame": "base", "units": "m", "objects": objs})
+    atomic_write_json(path, {"frame": "base", "units": "m", "objects": objs, **(extra or {})})
 
 
 def write_bop_csv(path: str | Path, results: list[FitResult], base_T_cam: np.ndarray | None = None,

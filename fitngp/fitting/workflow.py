@@ -123,6 +123,19 @@ def fit(field: Any, catalogue: Any, proposals: list[Proposal], cfg: FitConfig, t
     return results, report
 
 
+def assess(results: list, models: list, dataset: Any, poses: Any, cfg: FitConfig, table_z: float | None,
+           report: dict[str, Any]) -> dict[str, Any]:
+    """Each result's confidence (:mod:`fitngp.fitting.confidence`) from its margin, fitness, spin and
+    how well the dataset's views (at ``poses``, the field's refined ones, or the dataset's) cover
+    its discriminating surface; ``report["confidence"]`` gets them. Returns each one's coverage."""
+    from fitngp.fitting.confidence import score_confidence
+
+    P = dataset.poses() if poses is None or len(poses) != len(dataset) else np.asarray(poses, float)
+    covs = score_confidence(results, models, P, [f.intrinsics for f in dataset.frames], cfg, table_z)
+    report["confidence"] = {r.name: {"confidence": r.confidence, **(r.confidence_features or {})} for r in results}
+    return covs
+
+
 def overlay_views(dataset: Any, count: int) -> list[int]:
     """The ``count`` views the overlays are drawn on: the most top-down one and others spread evenly
     over the scan (fewer when the scan has fewer views)."""

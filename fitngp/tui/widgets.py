@@ -59,7 +59,7 @@ class ExplainsDisabledKeys(_MixedInto):
 
 
 STAGE_TITLES = {"calibrate": "calibrate", "scan": "scan", "field": "field", "propose": "propose",
-                "fit": "fit", "report": "report"}
+                "fit": "fit", "rescan": "rescan", "report": "report"}
 """Stage rows in the order shown; a stage not named here gets a row when it first reports."""
 
 LOGGED_STAGES = ("report",)
@@ -68,7 +68,8 @@ LOGGED_STAGES = ("report",)
 STATE_STYLE = {
     State.IDLE: "dim", State.CONNECTING: "yellow", State.READY: "green", State.CALIBRATING: "cyan",
     State.SCANNING: "cyan", State.PAUSED: "yellow", State.RECONSTRUCTING: "cyan", State.PROPOSING: "cyan",
-    State.FITTING: "cyan", State.DONE: "bold green", State.FAULT: "bold red", State.STOPPED: "bold red",
+    State.FITTING: "cyan", State.RESCANNING: "cyan", State.DONE: "bold green", State.FAULT: "bold red",
+    State.STOPPED: "bold red",
 }
 
 

@@ -53,7 +53,7 @@ def _notify(progress: Progress | None, k: int, n: int, view_index: int, message:
 def run_scan(arm: Arm, camera: Camera, plan: ScanPlan, out_dir: str | Path, *,
              progress: Progress | None = None, should_stop: Callable[[], bool] | None = None,
              on_frame: Callable[[int, Frame, np.ndarray], None] | None = None,
-             before_view: Callable[[int], None] | None = None) -> ScanResult:
+             before_view: Callable[[int], None] | None = None, meta_key: str = "scan") -> ScanResult:
     """Execute ``plan`` and write the dataset to ``out_dir`` (resuming what is there).
 
     ``progress(k, n, view_index=..., message=...)`` is called before each move and after each
@@ -61,14 +61,15 @@ def run_scan(arm: Arm, camera: Camera, plan: ScanPlan, out_dir: str | Path, *,
     True the scan returns ``complete=False`` with everything captured so far on disk.
     ``on_frame(view_index, frame, base_T_cam)`` sees each frame after it is written (the
     simulated cell writes its ground truth there). ``before_view(view_index)`` is called before
-    each move (the simulated cell keys its faults and noise by the view).
+    each move (the simulated cell keys its faults and noise by the view). ``meta_key``: the
+    dataset extra that records the plan (``scan``; a rescan round adds its own beside it).
 
     Raises UnsafePlan / StartMismatch (nothing moved) and the arm's and camera's faults.
     """
     out_dir = Path(out_dir)
     intr = camera.intrinsics()
     meta = {"tcp_T_cam": np.asarray(plan.tcp_T_cam, float).tolist(),
-            "scan": {"views_planned": sorted({w.view.index for w in plan.waypoints}),
+            meta_key: {"views_planned": sorted({w.view.index for w in plan.waypoints}),
                      "skipped": [{"view_index": s.index, "reason": s.reason} for s in plan.skipped]}}
     writer = DatasetWriter(out_dir, intr, meta=meta)
     have = writer.captured_views()
