@@ -31,9 +31,11 @@ WAITING = (State.PAUSED, State.FAULT, State.STOPPED)
 def expected(state: State, resume_to: State | None, event) -> State | None:
     """The documented table; None = rejected."""
     stage_state = {Stage.CONNECT: State.CONNECTING, Stage.CALIBRATE: State.CALIBRATING, Stage.SCAN: State.SCANNING,
-                   Stage.FIELD: State.RECONSTRUCTING, Stage.PROPOSE: State.PROPOSING, Stage.FIT: State.FITTING}
+                   Stage.FIELD: State.RECONSTRUCTING, Stage.PROPOSE: State.PROPOSING, Stage.FIT: State.FITTING,
+                   Stage.RESCAN: State.RESCANNING}
     after = {Stage.CONNECT: State.READY, Stage.CALIBRATE: State.READY, Stage.SCAN: State.RECONSTRUCTING,
-             Stage.FIELD: State.PROPOSING, Stage.PROPOSE: State.FITTING, Stage.FIT: State.DONE}
+             Stage.FIELD: State.PROPOSING, Stage.PROPOSE: State.FITTING, Stage.FIT: State.RESCANNING,
+             Stage.RESCAN: State.DONE}
     if isinstance(event, Stop):
         return state if state in (State.IDLE, State.STOPPED) else State.STOPPED
     if isinstance(event, Connect):
@@ -107,11 +109,11 @@ def test_whole_job_reaches_done_and_listeners_see_every_transition():
     m.handle(Connect())
     m.handle(StageFinished(Stage.CONNECT))
     m.handle(Start())
-    for st in (Stage.SCAN, Stage.FIELD, Stage.PROPOSE, Stage.FIT):
+    for st in (Stage.SCAN, Stage.FIELD, Stage.PROPOSE, Stage.FIT, Stage.RESCAN):
         m.handle(StageFinished(st))
     assert m.state is State.DONE
     assert seen == [State.CONNECTING, State.READY, State.SCANNING, State.RECONSTRUCTING, State.PROPOSING,
-                    State.FITTING, State.DONE]
+                    State.FITTING, State.RESCANNING, State.DONE]
 
 
 def test_not_an_event_is_a_type_error():

@@ -153,7 +153,7 @@ def run_rescan(ctx: Any) -> bool:
         n_obj = len(entry["unsure"])
         what = (f"rescanning {n_obj} object{'s' if n_obj != 1 else ''}" if n_obj else "rescanning")
         extra = len(entry["targets"]) - n_obj
-        label = f"round {rno}: {what}{f' and {extra} region(s)' if extra else ''}: {len(views)} views"
+        label = f"round {rno}: {what}{f' and {extra} other place(s)' if extra else ''}: {len(views)} views"
         if not entry.get("captured"):
             ctx.log(label + " (" + "; ".join(f"{t['name']}: {t['reason']}" for t in entry["targets"]) + ")")
             if not _capture(ctx, views, label, run_scan, plan_rescan, _truth_recorder, _sim_world, rno):
@@ -180,10 +180,11 @@ def run_rescan(ctx: Any) -> bool:
             save_state()
         ctx.progress(1, 2, f"{label}: refitting")
         before = {r.name: r for r in results}
-        results = _refit(ctx, cfg, catalogue, results, entry, run, table_z)
-        if results is None:
+        refit = _refit(ctx, cfg, catalogue, results, entry, run, table_z)
+        if refit is None:
             save_state()
             return False
+        results = refit
         entry["after"] = {r.name: r.confidence for r in results}
         entry["refit"] = True
         save_state()
