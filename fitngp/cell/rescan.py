@@ -280,8 +280,9 @@ def _refit(ctx: Any, cfg: Any, catalogue: Any, results: list, entry: dict, run: 
                                  > 0.5 * min(models[r.model_index].diameter, models[k.model_index].diameter)
                                  for k in keep)]
     dropped = [r for r in results if r.name in unsure]
+    # an unsure object whose place the refit left empty keeps its pose: a rescan never loses one
     lost = [r for r in dropped if all(np.linalg.norm(r.base_T_obj[:3, 3] - n.base_T_obj[:3, 3]) > 0.01 for n in new)]
-    merged = keep + new
+    merged = keep + new + lost
     seq: dict[str, int] = {}
     for r in merged:  # names again: model_k in the order of the list
         seq[r.model] = seq.get(r.model, 0) + 1
@@ -290,13 +291,15 @@ def _refit(ctx: Any, cfg: Any, catalogue: Any, results: list, entry: dict, run: 
     assess(merged, models, dataset, fld.refined_poses, fc, found.table_z, fit_report)
     truth_path = run.scan_dir / "truth.json"
     if truth_path.is_file():
+        for r in merged:
+            r.error = None  # scored again below: a result that matches no true object has none
         score(merged, load_truth(truth_path)[0], fit_report, {m.name: m for m in models})
     fit_report["unexplained"] = [u for u in fit_report.get("unexplained", [])
                                  if min(np.linalg.norm(np.asarray(u["centre_m"])[:2] - c[:2]) for c in centres) > 0.015
                                  ] + report.get("unexplained", [])
     fit_report.setdefault("rescan_rounds", []).append(
         {"round": entry["round"], "refit_proposals": len(near), "refit_results": len(new),
-         "kept": [r.name for r in keep], "lost": [r.name for r in lost]})
+         "kept": [r.name for r in keep], "not_refitted": [r.name for r in lost]})
     atomic_write_json(run.root / "fit_report.json", fit_report)
     write_poses_json(run.poses_path, merged, {m.name: m for m in models})
     return merged
