@@ -44,7 +44,8 @@ def find_targets(cfg: Any, results: list, models: list, dataset: Any, poses: np.
     rc, fc = cfg.rescan, cfg.fit
     intr = [f.intrinsics for f in dataset.frames]
     targets: list[Target] = []
-    unsure = [r for r in results if r.confidence is not None and r.confidence < rc.confidence_threshold]
+    unsure = sorted((r for r in results if r.confidence is not None and r.confidence < rc.confidence_threshold),
+                    key=lambda r: r.confidence)  # the least sure first: they get views first
     for r in unsure:
         cov = object_coverage(models[r.model_index], r.base_T_obj, poses, intr, fc, table_z)
         d = cov.deficits()

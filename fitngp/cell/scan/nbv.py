@@ -7,9 +7,12 @@ candidate cameras look at its centre from a hemisphere around it (``rescan.eleva
 ``rescan.azimuths`` at ``rescan.radii_m``, so lower and closer than the scan where the arm reaches).
 A candidate is kept only where IK reaches it from the arm's home on the scan's branch and the pose
 clears the table and the workspace box (the scan's own :func:`~fitngp.cell.scan.plan.solve_waypoints`
-checks); it is scored by the deficit of the samples it sees well (the fit's own
-:func:`~fitngp.fitting.confidence.seen_well`). Views are picked greedily, each pick lowering the
-deficits it covers, at most ``rescan.views_per_target`` per target and ``rescan.max_views`` per round.
+checks); it is scored by the share of the target's deficit it covers (the samples it sees well,
+by the fit's own :func:`~fitngp.fitting.confidence.seen_well`). Views are picked round robin over the
+targets in the caller's order (unsure objects first, least confident first; then unexplained
+clusters; then badly seen floor), each target's best view per turn while it adds
+``rescan.min_gain``; each pick lowers the deficits of every target it sees; at most
+``rescan.views_per_target`` per target and ``rescan.max_views`` per round.
 
 The tour is then planned by :func:`~fitngp.cell.scan.plan.plan_scan` with these views: the same
 IK chain, ordering, ruckig segments and safety checks on every 2 ms sample as the scan, so a
@@ -126,22 +129,35 @@ def choose_views(config, targets: list[Target], intr: Intrinsics, round_no: int)
     per: dict[str, list[int]] = {t.name: [] for t in targets}
     picked: list[Viewpoint] = []
     used: set[int] = set()
-    while len(picked) < rescan.max_views:
-        best, best_gain = -1, 0.0
-        for k, (ti, _v) in enumerate(pool):
-            if k in used or len(per[targets[ti].name]) >= rescan.views_per_target:
+    # round robin in the targets' order (the caller's priority: unsure objects first), each turn
+    # the target's best view by what it adds; a view may serve several targets, and each pick
+    # lowers the deficits of every target it sees
+    progress = True
+    while len(picked) < rescan.max_views and progress:
+        progress = False
+        for ti, t in enumerate(targets):
+            if len(picked) >= rescan.max_views or len(per[t.name]) >= rescan.views_per_target:
                 continue
-            g = float(np.minimum(deficit[ti], seen[k] / targets[ti].need).sum())
-            g /= max(targets[ti].deficit.sum(), 1e-9)  # a share of what the target lacked
-            if g > best_gain:
-                best, best_gain = k, g
-        if best < 0 or best_gain < rescan.min_gain:
-            break
-        ti, v = pool[best]
-        used.add(best)
-        deficit[ti] = np.clip(deficit[ti] - seen[best] / targets[ti].need, 0.0, None)
-        per[targets[ti].name].append(v.index)
-        picked.append(v)
+            best, best_gain = -1, 0.0
+            for k, (tj, _v) in enumerate(pool):
+                if k in used or tj != ti:
+                    continue
+                g = float(np.minimum(deficit[ti], seen[k] / t.need).sum()) / max(t.deficit.sum(), 1e-9)
+                if g > best_gain:
+                    best, best_gain = k, g
+            if best < 0 or best_gain < rescan.min_gain:
+                continue
+            v = pool[best][1]
+            used.add(best)
+            for tj, u in enumerate(targets):  # what this view shows of the other targets counts too
+                if tj == ti:
+                    deficit[tj] = np.clip(deficit[tj] - seen[best] / u.need, 0.0, None)
+                else:
+                    also = view_gain(v, u, intr, fit.coverage_max_angle_deg, fit.coverage_max_mm_per_px / 1000.0)
+                    deficit[tj] = np.clip(deficit[tj] - also / u.need, 0.0, None)
+            per[t.name].append(v.index)
+            picked.append(v)
+            progress = True
     # ring by elevation for the tour's order (highest first, as the scan)
     rings = sorted({v.elevation_deg for v in picked}, reverse=True)
     picked = [replace(v, ring=rings.index(v.elevation_deg)) for v in picked]
