@@ -289,7 +289,7 @@ RESUME_NEVER = ("sim.scene", "scan.")
 
 STAGE_KEYS = {"scan": ("cell.", "arm.", "camera.", "gripper.", "scan.", "sim."), "field": ("field.",),
               "propose": ("fit.proposal_", "fit.search_", "cell.table_z"), "fit": ("fit.", "objects."),
-              "rescan": ("rescan.", "fit.", "field.", "objects.")}
+              "rescan": ("rescan.", "fit.", "field.local_", "field.refine_poses", "field.pose_align_", "objects.")}
 """What each job stage depends on (prefixes)."""
 
 

@@ -246,11 +246,12 @@ def test_full_job_writes_the_run_folder(make_cell):
     # the config written reloads to the same config
     assert load_config(RunFolder.open(run).config_path).scan == cell.config.scan
     meta = json.loads((run / "run.json").read_text())
-    assert {s: meta["stages"][s]["status"] for s in ("scan", "field", "propose", "fit")} == dict.fromkeys(
-        ("scan", "field", "propose", "fit"), "done")
+    assert {s: meta["stages"][s]["status"] for s in ("scan", "field", "propose", "fit", "rescan")} == dict.fromkeys(
+        ("scan", "field", "propose", "fit", "rescan"), "done")
     log = RunFolder.open(run).read_log()
     after = [r["after"] for r in log if r.get("kind") == "transition"]
-    assert after == ["scanning", "reconstructing", "proposing", "fitting", "done"]
+    # the rescan stage runs (and, with rescan.rounds 0, does nothing) between the fit and done
+    assert after == ["scanning", "reconstructing", "proposing", "fitting", "rescanning", "done"]
     assert any(r.get("kind") == "progress" and r["stage"] == "field" and "psnr" in r["metrics"] for r in log)
     report = (run / "report.md").read_text()
     assert "nut_1" in report and "| fit | done |" in report
