@@ -176,7 +176,8 @@ def run_rescan(ctx: Any) -> bool:
             if rep.get("stopped"):
                 save_state()
                 return False
-            entry["field"] = {"poses": rep["poses"], "boxes": len(rep["boxes"])}
+            entry["field"] = {"poses": rep["poses"], "boxes": [{k: b.get(k) for k in ("seconds", "steps", "rays")}
+                                                               for b in rep["boxes"]]}
             entry["updated"] = True
             save_state()
         ctx.progress(1, 2, f"{label}: refitting")
