@@ -49,9 +49,10 @@ def rescan_case(src: Path, config, rounds: int) -> tuple[Path, float]:
     dst = src.with_name(src.name + "-rescan")
     if dst.is_dir() and RunFolder.open(dst).is_done(Stage.RESCAN) and (dst / "rescan" / "state.json").is_file():
         return dst, json.loads((dst / "rescan" / "state.json").read_text()).get("elapsed_s", 0.0)
-    if dst.exists():
-        shutil.rmtree(dst)
-    shutil.copytree(src, dst, ignore=shutil.ignore_patterns(".fitngp.lock"))
+    if not (dst / "rescan" / "state.json").is_file():  # else an interrupted rescan: the stage resumes it
+        if dst.exists():
+            shutil.rmtree(dst)
+        shutil.copytree(src, dst, ignore=shutil.ignore_patterns(".fitngp.lock"))
     scene = json.loads((src / "scan" / "truth.json").read_text())["scene"]
     scene = scene.get("name", scene) if isinstance(scene, dict) else scene
     cfg = with_overrides(config, rescan={"rounds": rounds})

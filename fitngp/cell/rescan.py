@@ -92,6 +92,10 @@ def run_rescan(ctx: Any) -> bool:
     run = ctx.run
     if rc.rounds <= 0:
         return True
+    if cfg.field.threads > 0:  # a resumed job starts here: the field stage did not set them in this process
+        import torch
+
+        torch.set_num_threads(cfg.field.threads)
     folder = run.root / "rescan"
     folder.mkdir(exist_ok=True)
     state_path = folder / "state.json"

@@ -66,6 +66,8 @@ def update_local_fields(field: Field, dataset: Dataset, boxes: list[tuple[np.nda
     ``out_dir`` (its checkpoint and ``refined_poses`` grow by the new frames). Returns a report."""
     from fitngp.fitting.field.train import train_local_field
 
+    if cfg.threads > 0:  # as train_field: two threads on two busy cores were ~10× slower (docs/field.md)
+        torch.set_num_threads(cfg.threads)
     n = len(dataset)
     poses = dataset.poses()
     old = field.refined_poses
