@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
-import time
 from pathlib import Path
 
 
@@ -58,13 +57,13 @@ def rescan_case(src: Path, config, rounds: int) -> tuple[Path, float]:
     cfg = with_overrides(config, rescan={"rounds": rounds})
     run = RunFolder.open(dst)
     cell = Cell.from_config(cfg, sim=True, scene=scene, runs_dir=dst.parent)
-    t0 = time.time()
     try:
         cell.connect()
         _run_stages(cell, run, (Stage.RESCAN,))
     finally:
         cell.close()
-    return dst, time.time() - t0
+    # the stage's own clock: every interrupted attempt included
+    return dst, float(json.loads((dst / "rescan" / "state.json").read_text()).get("elapsed_s", 0.0))
 
 
 def main(argv=None) -> int:
