@@ -109,6 +109,19 @@ def run_rescan(ctx: Any) -> bool:
         state["elapsed_s"] = round(time.time() - t_start, 2)
         atomic_write_json(state_path, state)
 
+    if state["before"] is None:
+        # the fit stage's confidence read again with this config's weights (a run fitted before a
+        # recalibration, or with other weights, is judged as this one would be)
+        from fitngp.dataset import load_dataset as _load
+        from fitngp.fitting.field import load_field as _field
+        from fitngp.fitting.workflow import assess
+
+        ds = _load(run.scan_dir)
+        found = [result_from_json(o, names) for o in _read(run.poses_path, {"objects": []})["objects"]]
+        props = _read(run.proposals_path, {})
+        assess(found, models, ds, _poses(_field(run.field_dir, device=cfg.field.device), ds), cfg.fit,
+               props.get("table_z", cfg.cell.table_z), {})
+        write_poses_json(run.poses_path, found, {m.name: m for m in models})
     poses_doc = _read(run.poses_path, {"objects": []})
     if state["before"] is None:  # what the fit stage left, for the record
         state["before"] = {o["name"]: {"confidence": o.get("confidence"), "error": o.get("error"),

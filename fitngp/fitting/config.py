@@ -233,9 +233,10 @@ class FitConfig:
     overlay_views: int = option(4, "captured views to draw the fitted silhouettes on (0 = none)", ge=0)
     # confidence (fitting/confidence.py, docs/fit.md "Confidence")
     confidence_weights: tuple[float, ...] = option(
-        (-4.0, 1.5, 4.0, 1.5, 3.0, 2.0),
+        (-0.19, 0.92, -0.01, 0.61, 0.12, 0.27),
         "weights of the confidence's logistic model on (bias, margin / 0.01 capped at 5, fitness, spin observable, "
-        "coverage, discriminating coverage); calibrated on simulated runs against the truth (docs/fit.md)")
+        "coverage, discriminating coverage); fitted on 44 simulated M8 results against the truth "
+        "(bench/confidence_calibrate.py, docs/bench/confidence.md)")
     coverage_views: int = option(3, "views that must see a surface sample well for it to count as covered", ge=1)
     coverage_max_angle_deg: float = option(70.0, "a view sees a sample well within this angle of its normal, deg",
                                            gt=0, lt=90)
