@@ -62,7 +62,7 @@ def test_coverage_falls_with_fewer_views_and_a_chosen_view_adds_to_it(config, nu
     cfg = with_overrides(config, rescan={"max_views": 2, "views_per_target": 2})
     pick = choose_views(cfg, [t], K, round_no=1)
     assert 1 <= len(pick.views) <= 2 and pick.per_target["m8_nut_1"] == [v.index for v in pick.views]
-    assert all(v.index >= 1000 for v in pick.views)    # rescan views are numbered apart from the scan's
+    assert all(v.index >= 10000 for v in pick.views)    # rescan views are numbered apart from the scan's
     more = object_coverage(nut, T, np.concatenate([P_one, [v.base_T_cam for v in pick.views]]),
                            K_one + [K] * len(pick.views), config.fit, 0.0)
     assert more.fraction() > few.fraction() + 0.1
@@ -130,6 +130,7 @@ def test_the_rescan_tour_passes_the_scans_safety_checks_on_every_sample(config, 
         assert np.abs(q[-1] - m.waypoint.q).max() < 1e-12 and np.all(m.trajectory.qd[-1] == 0)
         prev = q[-1]
     assert {m.view_index for m in plan.moves} <= {v.index for v in pick.views}
+    assert len({v.index for v in pick.views}) == len(pick.views)  # one name per view, across targets
 
 
 def test_a_tour_the_safety_checks_refuse_is_not_run(config):
@@ -184,7 +185,7 @@ def test_stop_during_a_rescan_halts_the_arm_and_resume_finishes_the_round(tmp_pa
         run = cell.run_dir
         q_stopped = np.array(cell.arm.joint_positions())
         ds = load_dataset(run / "scan")
-        rescanned = [f.view_index for f in ds.frames if f.view_index >= 1000]
+        rescanned = [f.view_index for f in ds.frames if f.view_index >= 10000]
         assert len(rescanned) == 1                               # the second view was never captured
         state = json.loads((run / "rescan" / "state.json").read_text())
         planned = [v["index"] for v in state["rounds"][0]["views"]]
@@ -195,7 +196,7 @@ def test_stop_during_a_rescan_halts_the_arm_and_resume_finishes_the_round(tmp_pa
         assert np.allclose(np.array(cell.arm.joint_positions()), q_stopped, atol=1e-3)  # the arm stays halted
         assert cell.resume() is State.DONE
         ds = load_dataset(run / "scan")
-        assert sorted(f.view_index for f in ds.frames if f.view_index >= 1000) == sorted(planned)
+        assert sorted(f.view_index for f in ds.frames if f.view_index >= 10000) == sorted(planned)
         poses = json.loads((run / "poses.json").read_text())
         assert poses["rescan"]["rounds"] == 1 and poses["rescan"]["views_added"] == len(planned)
         assert all("rescan" in o and "confidence" in o for o in poses["objects"])

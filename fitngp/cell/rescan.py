@@ -8,7 +8,7 @@ Each round (docs/cell.md, "Rescans"):
 2. **next best views** for them (:func:`fitngp.cell.scan.nbv.choose_views`), written to
    ``rescan/round_N.json`` before anything moves;
 3. **capture** along the tour planned and checked as the scan is (:func:`~fitngp.cell.scan.nbv.plan_rescan`,
-   :func:`~fitngp.cell.scan.run_scan` into the same ``scan/`` dataset, view indices ``1000·N + k``);
+   :func:`~fitngp.cell.scan.run_scan` into the same ``scan/`` dataset, view indices ``10000·N + k``);
 4. **update the field locally**: the new frames' poses refined against the field, the local fields
    at the targets retrained on old and new rays (:func:`fitngp.fitting.field.update.update_local_fields`);
 5. **refit** the proposals at the targets only; every other object keeps its pose. Confidence is
@@ -229,7 +229,7 @@ def _poses(fld: Any, dataset: Any) -> np.ndarray:
         P = dataset.poses()
         old = getattr(fld, "refined_poses", None)
         if old is not None and len(old) < len(P):
-            P[: len(old)] = old  # the new frames are last (view indices ≥ 1000)
+            P[: len(old)] = old  # the new frames are last (view indices ≥ 10000)
     return np.asarray(P, float)
 
 

@@ -33,9 +33,10 @@ from fitngp.cell.scan.trajectory import motion_limits
 from fitngp.cell.scan.viewpoints import _UP_HINTS, Viewpoint
 from fitngp.geometry import look_at
 
-ROUND_INDEX = 1000
-"""Rescan round r's views are numbered ``ROUND_INDEX · r + k`` (the scan's are below 1000), so the
-dataset, the truth and a resume name each view the same way."""
+ROUND_INDEX = 10000
+"""Rescan round r's views are numbered ``ROUND_INDEX · r + k`` (the scan's are below 10000; k counts the
+round's candidates over all its targets), so the dataset, the truth and a resume name each view the
+same way."""
 
 
 @dataclass
@@ -116,8 +117,11 @@ def choose_views(config, targets: list[Target], intr: Intrinsics, round_no: int)
     pool: list[tuple[int, Viewpoint]] = []   # (target, view) reachable
     n_cand = 0
     for ti, t in enumerate(targets):
-        cands = candidate_views(t, rescan, config.scan.image_up, base + 100 * ti)
+        cands = candidate_views(t, rescan, config.scan.image_up, base + n_cand)
         n_cand += len(cands)
+        if n_cand >= ROUND_INDEX:
+            raise ValueError(f"rescan: {n_cand} candidate views in a round; lower rescan.azimuths, "
+                             "rescan.elevations_deg or rescan.radii_m")
         for v in cands:
             # each candidate alone from the home pose: the tour's chain re-checks them in order
             ok, _ = solve_waypoints([v], ik, tcp_T_cam, home, workspace, config.arm.model)
