@@ -165,8 +165,8 @@ def test_stop_during_a_rescan_halts_the_arm_and_resume_finishes_the_round(tmp_pa
     seen: dict = {}
 
     def on_msg(m):
-        # the first rescan view is on disk and the arm is on its way to the second: stop it
-        if isinstance(m, Progress) and m.stage == "rescan" and "moving to view" in m.message and m.k == 1 \
+        # the arm is on its way to the tour's first view: stop it mid-move
+        if isinstance(m, Progress) and m.stage == "rescan" and "moving to view" in m.message and m.k == 0 \
                 and "t" not in seen:
             def stop_midway():
                 import time
@@ -179,26 +179,31 @@ def test_stop_during_a_rescan_halts_the_arm_and_resume_finishes_the_round(tmp_pa
 
     cell.channel.subscribe(on_msg)
     try:
+        from fitngp.cell.scan.nbv import plan_rescan, views_from_json
+
         cell.connect()
         assert cell.run_job() is State.STOPPED
         seen["t"].join()
         run = cell.run_dir
         q_stopped = np.array(cell.arm.joint_positions())
+        assert np.abs(q_stopped - np.asarray(cfg.arm.home)).max() > 1e-3   # it had left home: stopped mid-move
         ds = load_dataset(run / "scan")
-        rescanned = [f.view_index for f in ds.frames if f.view_index >= 10000]
-        assert len(rescanned) == 1                               # the second view was never captured
+        assert [f.view_index for f in ds.frames if f.view_index >= 10000] == []   # nothing captured yet
         state = json.loads((run / "rescan" / "state.json").read_text())
-        planned = [v["index"] for v in state["rounds"][0]["views"]]
-        assert len(planned) >= 2 and not state["rounds"][0].get("captured")
+        views = views_from_json(state["rounds"][0]["views"])
+        assert views and not state["rounds"][0].get("captured")
+        # the views the round's tour visits (the scan's checks may leave some out: a branch change)
+        tour = plan_rescan(cfg, views, np.asarray(cfg.arm.home, float)).view_indices
+        assert tour
         import time
 
         time.sleep(0.3)
         assert np.allclose(np.array(cell.arm.joint_positions()), q_stopped, atol=1e-3)  # the arm stays halted
         assert cell.resume() is State.DONE
         ds = load_dataset(run / "scan")
-        assert sorted(f.view_index for f in ds.frames if f.view_index >= 10000) == sorted(planned)
+        assert sorted(f.view_index for f in ds.frames if f.view_index >= 10000) == sorted(tour)
         poses = json.loads((run / "poses.json").read_text())
-        assert poses["rescan"]["rounds"] == 1 and poses["rescan"]["views_added"] == len(planned)
+        assert poses["rescan"]["rounds"] == 1 and poses["rescan"]["views_added"] == len(tour)
         assert all("rescan" in o and "confidence" in o for o in poses["objects"])
         assert json.loads((run / "run.json").read_text())["stages"]["rescan"]["status"] == "done"
     finally:

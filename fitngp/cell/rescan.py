@@ -177,10 +177,11 @@ def run_rescan(ctx: Any) -> bool:
             if not _capture(ctx, views, label, run_scan, plan_rescan, _truth_recorder, _sim_world, rno):
                 save_state()
                 return False
-            entry["captured"] = True
-            state["views_added"] += len(views)
-            save_state()
             dataset = load_dataset(run.scan_dir)
+            entry["captured"] = True
+            entry["views_captured"] = len(_frames_of(dataset, {v.index for v in views}))  # the checks may drop some
+            state["views_added"] += entry["views_captured"]
+            save_state()
         if not entry.get("updated"):
             ctx.progress(0, 2, f"{label}: updating the field locally")
             from fitngp.fitting.field.update import update_local_fields
