@@ -88,18 +88,16 @@ def main(argv=None) -> int:
         added = doc.get("rescan", {}).get("views_added", 0)
         s0, s1 = summarise(off, truth_off), summarise(on, truth_on)
         thr = config.rescan.confidence_threshold
-        sure = [o for o in off if (o.get("confidence") or 0) >= thr]
+        # confident before = as the rescan judged them (its own reading of the fit's confidence)
+        sure = [p for p in on if (p.get("rescan", {}).get("confidence_before") or 0) >= thr]
         worst_t = worst_r = 0.0
         views_sure = 0
-        for o in sure:
-            match = next((p for p in on if p.get("rescan", {}).get("error_before") == o.get("error")
-                          and p["model"] == o["model"]), None)
-            if match is None:
-                continue
-            views_sure += match["rescan"]["views_added"]
-            if o.get("error") and match.get("error"):
-                worst_t = max(worst_t, match["error"]["translation_mm"] - o["error"]["translation_mm"])
-                worst_r = max(worst_r, match["error"]["rotation_deg"] - o["error"]["rotation_deg"])
+        for p in sure:
+            views_sure += p["rescan"]["views_added"]
+            b, e = p["rescan"].get("error_before"), p.get("error")
+            if b and e:
+                worst_t = max(worst_t, e["translation_mm"] - b["translation_mm"])
+                worst_r = max(worst_r, e["rotation_deg"] - b["rotation_deg"])
         rows.append(f"| {src.name} | {s0['objects']} | {s0['found']} → {s1['found']} | {s0['within']} → "
                     f"{s1['within']} | {s0['phantoms']} → {s1['phantoms']} | {added} | {len(sure)} objects: "
                     f"{views_sure} views, {worst_t:+.2f} / {worst_r:+.2f} | {secs:.0f} |")
