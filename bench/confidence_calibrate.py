@@ -7,8 +7,8 @@ sample: its features (``confidence_features``) and whether it is within 5 mm / 5
 and reports the reliability of the configured weights and of the fitted ones, in sample and leaving
 each case out in turn.
 
-    .venv/bin/python bench/confidence_calibrate.py /tmp/nbv/cases/*.json docs/bench/rescan.json \
-        --out docs/bench/confidence.md
+    .venv/bin/python bench/confidence_calibrate.py docs/bench/rescan/calib_views10_round1.json \
+        docs/bench/rescan/calib_cov30_round1.json
 """
 
 from __future__ import annotations

@@ -4,9 +4,13 @@ Runs cases of ``fitngp bench paper`` (the same ``run_case``: a subset of a 78-vi
 proposals → fit through the cell's stages) with a step budget, and stores each run folder's
 per-object confidence features and errors in ``OUT/cases/KEY.json``. Resumes (rerun the command).
 
-    .venv/bin/python bench/confidence_cases.py OUT --scan-root OUT/work \
+    .venv/bin/python bench/confidence_cases.py OUT --config config/sim.yaml \
         --cases m8_1:views10:0 m8_1:cov30:0 ...
-    .venv/bin/python bench/confidence_calibrate.py OUT/cases ...   # fit the weights, reliability
+    .venv/bin/python bench/rescan_bench.py OUT/work/m8_1-views10-s0 ...     # rescans on and off
+    .venv/bin/python bench/confidence_calibrate.py docs/bench/rescan/rescan.json ...   # weights, reliability
+
+Each scene is scanned once (78 views, ``OUT/work/scan_SCENE``, as ``fitngp bench paper`` does) unless
+that folder is there already.
 """
 
 from __future__ import annotations
@@ -35,7 +39,15 @@ def main(argv=None) -> int:
     ap.add_argument("--local-steps", type=int, default=60)
     ap.add_argument("--cases", nargs="+", required=True, help="SCENE:KIND:SEED, KIND views10, cov30, all, ...")
     a = ap.parse_args(argv)
-    from fitngp.bench.paper import Protocol, camera_directions, coverage_views, random_views, run_case, view_indices
+    from fitngp.bench.paper import (
+        Protocol,
+        camera_directions,
+        coverage_views,
+        random_views,
+        run_case,
+        scan_scene,
+        view_indices,
+    )
     from fitngp.config import load_config
 
     cfg = load_config(a.config)
@@ -49,7 +61,7 @@ def main(argv=None) -> int:
         dst = a.out / "cases" / f"{key}.json"
         if dst.is_file():
             continue
-        scan_root = work / f"scan_{scene}"
+        scan_root = scan_scene(cfg, proto, scene, work)
         views = view_indices(scan_root / "scan")
         if kind == "all":
             keep = views
