@@ -15,9 +15,10 @@ replace stages with small fakes through :class:`Pipeline`).
 from __future__ import annotations
 
 import json
+import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 from fitngp.cell.machine import Stage
@@ -140,13 +141,99 @@ def scan_stage(ctx: StageContext) -> bool:
         ctx.progress(k, n, message, image, view_index=view_index)
 
     world = _sim_world(ctx)
+    # field.stream: the field trains while the scan runs, on each view as it lands (a fresh scan
+    # only: a resumed one, or a field already begun, train after the scan as usual)
+    stream = (FieldStream.start(ctx, len(plan.moves))
+              if cfg.field.stream and not have and plan.moves and not (ctx.run.field_dir / "field.pt").exists()
+              else None)
+    complete = False
     try:
-        result = run_scan(ctx.arm, ctx.camera, plan, scan_dir, progress=progress, should_stop=ctx.should_stop,
+        if stream is not None:
+            def progress_and_feed(k: int, n: int, view_index: int | None = None, message: str = "") -> None:
+                progress(k, n, view_index, message)
+                if message.startswith("captured"):
+                    stream.feed.landed()
+        result = run_scan(ctx.arm, ctx.camera, plan, scan_dir,
+                          progress=progress if stream is None else progress_and_feed, should_stop=ctx.should_stop,
                           on_frame=on_frame, before_view=getattr(world, "begin_view", None))
+        complete = bool(result.complete)
     finally:
         if world is not None and hasattr(world, "view_index"):
             world.view_index = None  # outside the scan (calibration) faults count moves again
-    return bool(result.complete)
+        if stream is not None:
+            stream.feed.close()
+            if not complete:   # a stopped or faulted scan: the field trains after it, afresh
+                stream.abandon()
+    return complete
+
+
+_STREAMS: dict[str, FieldStream] = {}
+"""The field trainers running beside their job's scan (field.stream), by run folder."""
+
+
+class FieldStream:
+    """The job's field, trained in a thread while the scan runs (``field.stream``,
+    :mod:`fitngp.fitting.field.stream`): started by the scan stage, fed each view as it lands,
+    joined by the field stage. A trainer whose scan did not complete is stopped and its
+    checkpoint removed (:meth:`abandon`), so the field stage trains afresh after a resumed scan."""
+
+    def __init__(self, ctx: StageContext, expected: int):
+        from fitngp.dataset import Dataset, load_dataset
+        from fitngp.fitting.field.stream import ScanFeed
+
+        scan_dir = ctx.run.scan_dir
+
+        def load() -> Dataset:
+            if not (scan_dir / "transforms.json").is_file():
+                return Dataset(scan_dir, [], {})
+            return load_dataset(scan_dir)
+
+        self.ctx = replace(ctx, stage=Stage.FIELD)
+        self.feed = ScanFeed(load, expected)
+        self.stop = threading.Event()
+        self.report: dict[str, Any] | None = None
+        self.error: BaseException | None = None
+        self.thread = threading.Thread(target=self._run, name="field-stream", daemon=True)
+
+    @classmethod
+    def start(cls, ctx: StageContext, expected: int) -> FieldStream:
+        stream = cls(ctx, expected)
+        _STREAMS[str(ctx.run.root)] = stream
+        ctx.log(f"field.stream: the field trains while the scan runs (from {ctx.config.field.stream_min_views} "
+                f"of {expected} views)")
+        stream.thread.start()
+        return stream
+
+    def _run(self) -> None:
+        from fitngp.fitting.field import train_field
+
+        ctx = self.ctx
+        try:
+            _field, report = train_field(self.feed.poll(), ctx.config.field, ctx.run.field_dir,
+                                         progress=_field_progress(ctx),
+                                         should_stop=lambda: self.stop.is_set() or ctx.should_stop(),
+                                         before_checkpoint=_before_field_checkpoint(ctx),
+                                         intake=self.feed.intake())
+            self.report = report if isinstance(report, dict) else dict(getattr(report, "__dict__", {}))
+        except BaseException as e:  # handed to the field stage, which raises it in the cell's thread
+            self.error = e
+
+    def abandon(self) -> None:
+        """Stop the trainer, wait for it, and remove what it wrote (a resume trains afresh)."""
+        import shutil
+
+        self.stop.set()
+        self.thread.join()
+        _STREAMS.pop(str(self.ctx.run.root), None)
+        shutil.rmtree(self.ctx.run.field_dir, ignore_errors=True)
+
+    def join(self) -> dict[str, Any] | None:
+        """Wait for the trainer; its report, or its error raised here."""
+        self.thread.join()
+        _STREAMS.pop(str(self.ctx.run.root), None)
+        if self.error is not None:
+            raise self.error
+        return self.report
 
 
 def _truth_recorder(ctx: StageContext) -> Callable[..., None] | None:
@@ -167,21 +254,12 @@ def _truth_recorder(ctx: StageContext) -> Callable[..., None] | None:
     return on_frame
 
 
-def field_stage(ctx: StageContext) -> bool:
-    """Train the field on the scan; continues from the checkpoint in field/ when there is one
-    (elapsed time and steps count toward the budgets)."""
-    import errno
-
-    from fitngp.dataset import load_dataset
+def _field_progress(ctx: StageContext) -> Callable[[Any], None]:
+    """The field's progress callback: the bar by steps (global, then each local field), the
+    metrics, and the simulated device-lost fault."""
     from fitngp.errors import ComputeDeviceLost
-    from fitngp.fitting.field import train_field
 
-    dataset = load_dataset(ctx.run.scan_dir)
     cfg = ctx.config.field
-    resume = (ctx.run.field_dir / "field.pt").is_file()
-    ctx.log(f"{'continuing' if resume else 'training'} the field on {len(dataset)} views "
-            f"(budget {cfg.budget_s:g} s, {cfg.max_steps} steps)")
-
     seen = {"phase": "global"}
 
     def progress(p: Any) -> None:
@@ -206,14 +284,42 @@ def field_stage(ctx: StageContext) -> bool:
         if phase == "global" and _injected(ctx, "device_lost_at_step", step, f"device lost at step {step}"):
             raise ComputeDeviceLost(f"the compute device was lost at training step {step} (simulated)")
 
+    return progress
+
+
+def _before_field_checkpoint(ctx: StageContext) -> Callable[[int], None]:
+    import errno
+
     def before_checkpoint(step: int) -> None:
         if _injected(ctx, "checkpoint_error_at_step", step, f"checkpoint write fails at step {step}"):
             raise OSError(errno.ENOSPC, f"no space left on device writing {ctx.run.field_dir / 'field.pt'} "
                           f"at training step {step} (simulated)")
 
+    return before_checkpoint
+
+
+def field_stage(ctx: StageContext) -> bool:
+    """Train the field on the scan; continues from the checkpoint in field/ when there is one
+    (elapsed time and steps count toward the budgets). With ``field.stream`` the field began
+    during the scan (:class:`FieldStream`): this stage waits for it to finish."""
+    from fitngp.dataset import load_dataset
+    from fitngp.errors import ComputeDeviceLost
+    from fitngp.fitting.field import train_field
+
+    cfg = ctx.config.field
+    stream = _STREAMS.get(str(ctx.run.root))
     try:
-        _field, report = train_field(dataset, cfg, ctx.run.field_dir, progress=progress,
-                                     should_stop=ctx.should_stop, resume=resume, before_checkpoint=before_checkpoint)
+        if stream is not None:
+            ctx.log("waiting for the field that trains since the scan's first views (field.stream)")
+            report = stream.join()
+        else:
+            dataset = load_dataset(ctx.run.scan_dir)
+            resume = (ctx.run.field_dir / "field.pt").is_file()
+            ctx.log(f"{'continuing' if resume else 'training'} the field on {len(dataset)} views "
+                    f"(budget {cfg.budget_s:g} s, {cfg.max_steps} steps)")
+            _field, report = train_field(dataset, cfg, ctx.run.field_dir, progress=_field_progress(ctx),
+                                         should_stop=ctx.should_stop, resume=resume,
+                                         before_checkpoint=_before_field_checkpoint(ctx))
     except RuntimeError as e:
         if "CUDA error" in str(e) or "device-side" in str(e):  # the GPU went away or broke mid-training
             raise ComputeDeviceLost(f"the field's device failed: {e}") from e
@@ -221,6 +327,11 @@ def field_stage(ctx: StageContext) -> bool:
     rep = report if isinstance(report, dict) else dict(getattr(report, "__dict__", {}))
     ctx.state["field_report"] = rep
     stopped = rep.get("stopped_by") == "stopped"
+    if stopped and stream is not None:
+        # a streamed field is not resumed: the next start trains it afresh on the whole scan
+        import shutil
+
+        shutil.rmtree(ctx.run.field_dir, ignore_errors=True)
     if not stopped:
         psnr = rep.get("held_out_psnr")
         ctx.log(f"field trained: {rep.get('steps')} steps in {rep.get('elapsed_s')} s"

@@ -108,6 +108,17 @@ class FieldConfig:
     max_local_fields: int = option(12, "at most this many local fields", ge=0)
     max_local_box: float = option(0.09, "clusters whose local box would exceed this side, m, keep the global field",
                                   gt=0)
+    # --- training while the scan runs (fitting/field/stream.py)
+    stream: bool = option(False, "the job's field trains while the scan runs, taking each view as it lands "
+                                 "(off: it starts after the scan, and the same seed gives the same field)")
+    stream_min_views: int = option(8, "streaming: views on disk before training starts", ge=2)
+    stream_lead: float = option(0.75, "streaming: with k of n views in, training may run to this × max_steps × k/n "
+                                      "steps (so every view gets the last 1 − this of the steps)", gt=0, le=1)
+    stream_poll_steps: int = option(10, "streaming: look for new views every this many steps", ge=1)
+    stream_align_iterations: int = option(
+        20, "streaming, with per-frame refinement: Adam iterations aligning each late view's pose to the field "
+            "before its rays train it (0: none)", ge=0)
+
 
     def check(self) -> None:
         if not _DEVICE.fullmatch(self.device):

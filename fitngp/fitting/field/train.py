@@ -32,6 +32,14 @@ from fitngp.fitting.field.field import Field, model_from_spec, read_checkpoint, 
 from fitngp.fitting.field.grid import Texture2D
 from fitngp.fitting.field.model import FieldModel, RayBundle
 from fitngp.fitting.field.poses import DEG, PoseCorrections, predict_corrections
+from fitngp.fitting.field.stream import (
+    ViewIntake,
+    align_new_frames,
+    concat_rays,
+    padded_poses,
+    step_cap,
+    trimmed_poses,
+)
 from fitngp.geometry import pose_error
 from fitngp.io import atomic_write_json
 
@@ -474,7 +482,8 @@ def _check_region(region) -> tuple[np.ndarray, np.ndarray]:
 def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, progress: ProgressFn | None = None,
                 should_stop: Callable[[], bool] | None = None, region=None, resume: bool = False,
                 keep_snapshots: list | None = None,
-                before_checkpoint: Callable[[int], None] | None = None) -> tuple[Field, dict[str, Any]]:
+                before_checkpoint: Callable[[int], None] | None = None,
+                intake: ViewIntake | None = None) -> tuple[Field, dict[str, Any]]:
     """Train the field on ``dataset`` for ``config.max_steps`` global steps (and
     ``config.local_steps`` per local field), within the wall-clock cap ``config.budget_s``.
 
@@ -497,9 +506,16 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
     The checkpoint is written at each held-out evaluation, after each local field (a resume keeps
     the local fields that finished and trains only the rest) and at the end.
     ``before_checkpoint(step)`` runs before each write (the simulated cell injects its faults there).
+
+    ``intake`` (:mod:`fitngp.fitting.field.stream`): train while the scan runs; ``dataset`` is
+    then ignored, training starts on the intake's first ``stream_min_views`` views and takes
+    each new one in as it lands (no resume: a streamed field starts afresh).
     """
     t_start = time.perf_counter()
     out_dir = Path(out_dir)
+    if intake is not None:
+        dataset = intake.wait_for(max(2, config.stream_min_views), should_stop)
+        resume = False
     if len(dataset) < 2:
         raise DatasetError(f"{dataset.root}: need at least 2 frames to train a field, found {len(dataset)}")
     cfg = config
@@ -507,11 +523,16 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
-    nominal = dataset.poses()
-    box_min, box_max = _check_region(region) if region is not None else _default_box(nominal, cfg)
+    # streaming: one pose slot per view the scan will deliver (identity until it lands)
+    nominal = dataset.poses() if intake is None else padded_poses(dataset, intake.expected)
+    box_min, box_max = _check_region(region) if region is not None else _default_box(dataset.poses(), cfg)
     box_min = box_min.copy()
     box_min[2] = max(box_min[2], cfg.table_z) if region is None else box_min[2]
-    train_frames, hold_frames = _split(len(dataset), cfg.holdout_every)
+    if intake is not None:
+        intake.landed_at.append((0, len(dataset)))
+    train_all, hold_all = _split(len(nominal), cfg.holdout_every)
+    train_frames = [i for i in train_all if i < len(dataset)]
+    hold_frames = [i for i in hold_all if i < len(dataset)]
     images: dict = {}
     rays = box_rays(dataset, train_frames, nominal, box_min, box_max, cfg.downscale, dev, images=images)
     hold = _HoldOut(dataset, hold_frames, cfg.eval_downscale, dev)
@@ -592,7 +613,51 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
         snapshot, snapshot_has_pose_steps = restored_loop["snapshot"], restored_loop["snapshot_has_pose_steps"]
         align_next = restored_loop["align_next"]
     samples_total = 0.0
+    streaming = intake is not None
+
+    def take_in() -> None:
+        # the views that landed since the last look: their rays join the table, held-out ones
+        # the PSNR check, and (per-frame refinement on) each new pose is aligned to the field
+        nonlocal dataset, rays, hold, train_frames, hold_frames, streaming
+        assert intake is not None
+        done = intake.finished()
+        ds = intake.poll()
+        if len(ds) > len(dataset):
+            new = list(range(len(dataset), min(len(ds), len(nominal))))
+            dataset = ds
+            nominal[new] = ds.poses()[new]
+            poses.nominal[new] = torch.as_tensor(nominal[new], dtype=torch.float32, device=dev)
+            new_train = [i for i in new if i in train_all]
+            new_hold = [i for i in new if i in hold_all]
+            if new_train:
+                tr.rays = rays = concat_rays(rays, box_rays(dataset, new_train, nominal, box_min, box_max,
+                                                            cfg.downscale, dev, images=images))
+                train_frames = train_frames + new_train
+                if (tr.refine and cfg.stream_align_iterations > 0 and tr.step >= cfg.pose_start * cfg.max_steps
+                        and (cfg.per_frame_lr_scale > 0 or cfg.pose_align_at)):
+                    res = align_new_frames(tr, new_train, cfg.stream_align_iterations, cfg.pose_align_rays,
+                                           cfg.pose_align_lr_translation, cfg.pose_align_lr_rotation)
+                    state["events"].append({"step": tr.step, "event": "stream_align", **res})
+            if new_hold:
+                hold_frames = hold_frames + new_hold
+                align, appearance = hold.align, hold.appearance
+                hold = _HoldOut(dataset, hold_frames, cfg.eval_downscale, dev)
+                hold.align, hold.appearance = align, appearance
+            intake.landed_at.append((tr.step, len(dataset)))
+        if done:
+            streaming = False
+
+    expected = intake.expected if intake is not None else len(dataset)
     while True:
+        if streaming:
+            if tr.step % cfg.stream_poll_steps == 0:
+                take_in()
+            # pacing: with part of the views in, only that part of the steps (stream.py)
+            while streaming and tr.step >= step_cap(cfg.max_steps, cfg.stream_lead, len(dataset), expected):
+                if should_stop is not None and should_stop():
+                    break
+                time.sleep(0.05)
+                take_in()
         # every schedule (resolution, pose windows, alignment rounds) follows the steps alone, so
         # the same seed gives the same field on a fast or a busy machine; the wall-clock cap only
         # ends training, and when it ends it first the field is starved and the report says so
@@ -686,6 +751,15 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
             save()
     global_time = time.perf_counter() - t_loop0
     global_steps = tr.step - steps0
+    if intake is not None:
+        if streaming and stopped_by != "stopped":
+            intake.wait_for(intake.expected, should_stop)
+            take_in()
+        if len(dataset) < int(poses.nominal.shape[0]):   # the scan delivered fewer views than planned
+            poses = trimmed_poses(poses, len(dataset))
+            nominal = nominal[:len(dataset)]
+        truth = _load_truth(dataset.root)
+        truth_cams = _truth_cameras(dataset, truth)
     final_psnr = hold.psnr(model, poses, train_frames)
     best = state["best_psnr"]
     if (snapshot is not None and snapshot_has_pose_steps and best is not None and final_psnr is not None
@@ -759,6 +833,9 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
                             "events": state["events"]},
         "local_fields": local_reports, "config": asdict(cfg),
     }
+    if intake is not None:
+        report["stream"] = {"views_at_start": intake.landed_at[0][1],
+                            "expected": intake.expected, "landed": [list(x) for x in intake.landed_at]}
     tmm, rdeg = poses.sizes()
     report["pose_refinement"]["correction_translation_mm_median"] = float(np.median(tmm[train_frames]))
     report["pose_refinement"]["correction_rotation_deg_median"] = float(np.median(rdeg[train_frames]))

@@ -1,0 +1,152 @@
+"""Training while the scan runs: the views as they land, and how the trainer takes them in.
+
+On a real arm the scan takes about a minute (78 views at the UR5e's 1.5 rad/s: 57 s of arm
+time). A field that waits for the last view spends that minute idle. With an intake
+(:class:`ViewIntake`) :func:`~fitngp.fitting.field.train.train_field` starts on the first
+``stream_min_views`` views and, every ``stream_poll_steps`` steps, takes in the views that
+landed since: their rays join the trainer's ray table, held-out views join the PSNR check, and
+each new frame's pose starts from its nominal pose times the correction shared by all frames
+(and, where per-frame refinement is on, is aligned to the field as it stands before its rays
+train it: :func:`align_new_frames`).
+
+Pacing: while the scan runs, the trainer may not pass ``stream_lead`` × ``max_steps`` ×
+(views landed / views expected) steps; it waits for the next view there. So every view is
+trained for at least the last ``1 − stream_lead`` of the global steps, however fast the
+device, and the schedules (resolution, pose windows, alignment rounds) still follow the step
+count alone. A streamed field is not bit-identical to one trained after the scan (the order in
+which rays are drawn differs); the non-streaming path is unchanged (same seed ⇒ same field).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from fitngp.dataset import Dataset
+from fitngp.fitting.field.data import RayTable
+
+
+@dataclass
+class ViewIntake:
+    """Where a streaming trainer gets its views.
+
+    ``poll()``: the dataset as it stands now (frames in the order they landed; a frame once
+    there keeps its place and pose); ``expected``: how many views the scan will deliver (its
+    plan); ``finished()``: True once no more will land (the scan ended, complete or not).
+    ``landed_at``: filled by the trainer, (step, views) each time it took new ones in.
+    """
+
+    poll: Callable[[], Dataset]
+    expected: int
+    finished: Callable[[], bool]
+    landed_at: list[tuple[int, int]] = field(default_factory=list)
+
+    def wait_for(self, n: int, should_stop: Callable[[], bool] | None = None, period_s: float = 0.05) -> Dataset:
+        """The dataset once it has ``n`` views (or the scan finished, or a stop was asked)."""
+        while True:
+            ds = self.poll()
+            if len(ds) >= n or self.finished() or (should_stop is not None and should_stop()):
+                return ds
+            time.sleep(period_s)
+
+
+class ScanFeed:
+    """A :class:`ViewIntake` source fed by the scan itself, thread-safe: the scan calls
+    :meth:`landed` after each view is on disk and :meth:`close` when it ends; the trainer's
+    ``poll`` reads the dataset folder again only when a view landed since its last read."""
+
+    def __init__(self, load: Callable[[], Dataset], expected: int):
+        self._load = load
+        self._lock = threading.Lock()
+        self._count = 0
+        self._read = -1
+        self._closed = False
+        self._ds: Dataset | None = None
+        self.expected = int(expected)
+
+    def landed(self) -> None:
+        with self._lock:
+            self._count += 1
+
+    def close(self) -> None:
+        with self._lock:
+            self._closed = True
+            self._count += 1   # one more read: the final state of the folder
+
+    def finished(self) -> bool:
+        with self._lock:
+            return self._closed
+
+    def poll(self) -> Dataset:
+        with self._lock:
+            count = self._count
+        if self._ds is None or count != self._read:
+            self._ds = self._load()
+            self._read = count
+        return self._ds
+
+    def intake(self) -> ViewIntake:
+        return ViewIntake(self.poll, self.expected, self.finished)
+
+
+def step_cap(max_steps: int, lead: float, landed: int, expected: int) -> int:
+    """The last global step a streaming trainer may take with ``landed`` of ``expected`` views in."""
+    return int(max_steps * lead * min(landed, expected) / max(expected, 1))
+
+
+def concat_rays(a: RayTable, b: RayTable) -> RayTable:
+    """The ray table ``a`` grown by ``b``'s rows."""
+    tex = None if a.texture is None or b.texture is None else torch.cat([a.texture, b.texture])
+    return RayTable(torch.cat([a.frame, b.frame]), torch.cat([a.dirs_cam, b.dirs_cam]), torch.cat([a.rgb, b.rgb]),
+                    torch.cat([a.pixel, b.pixel]), tex)
+
+
+def padded_poses(ds: Dataset, expected: int) -> np.ndarray:
+    """(max(expected, len(ds)), 4, 4) nominal poses: the landed frames', identity for the rest."""
+    n = max(expected, len(ds))
+    P = np.tile(np.eye(4), (n, 1, 1))
+    if len(ds):
+        P[:len(ds)] = ds.poses()
+    return P
+
+
+def trimmed_poses(poses, n: int):
+    """The first ``n`` frames of a :class:`~fitngp.fitting.field.poses.PoseCorrections` (a scan
+    that delivered fewer views than planned), with their corrections and the shared one."""
+    from fitngp.fitting.field.poses import PoseCorrections
+
+    out = PoseCorrections(poses.nominal[:n].cpu().numpy(), device=poses.nominal.device)
+    with torch.no_grad():
+        for k in ("rho", "phi", "gain", "bias"):
+            getattr(out, k).copy_(getattr(poses, k)[:n])
+        for k in ("rho_shared", "phi_shared"):
+            getattr(out, k).copy_(getattr(poses, k))
+    return out
+
+
+def align_new_frames(tr, frames: list[int], iterations: int, rays_per_frame: int, lr_translation: float,
+                     lr_rotation: float) -> dict:
+    """Fit each new frame's own correction to the field as it stands (the field held still), on
+    that frame's rays only: a late frame joins with the pose the field sees, not a pose error the
+    field must absorb. Returns the photometric error of their rays before and after."""
+    from fitngp.fitting.field.train import _get_poses, _set_poses, fit_frame_poses, frame_weights
+
+    rays = tr.rays
+    sel = torch.isin(rays.frame, torch.as_tensor(frames, device=rays.frame.device))
+    w = frame_weights(rays.frame, rays.texture, int(tr.poses.nominal.shape[0])) * sel.float()
+    if float(w.sum()) <= 0:
+        return {"frames": frames, "before": None, "after": None}
+    kept_state = _get_poses(tr.poses)
+    before, after = fit_frame_poses(tr.model, tr.poses, rays.frame, rays.dirs_cam, rays.rgb.float() / 255.0, w,
+                                    iterations, len(frames) * rays_per_frame, lr_translation, lr_rotation, tr.gen,
+                                    shared=False, limits=(tr.cfg.max_pose_translation,
+                                                          tr.cfg.max_pose_rotation_deg * np.pi / 180.0))
+    kept = after < before
+    if not kept:
+        _set_poses(tr.poses, kept_state)
+    return {"frames": frames, "before": before, "after": after, "kept": kept}

@@ -1,0 +1,129 @@
+"""Training while the scan runs (fitting/field/stream.py) on the tiny analytic scene.
+
+The intake reveals the dataset's views one at a time, one more at each look, as a scan would:
+the trainer must start on the first few, take every later one into its ray table, keep to its
+pacing (no more than ``stream_lead`` of the steps before the last view), and a late view whose
+pose is off must get it refined.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+from test_field_train import tiny_config
+
+from fitngp.dataset import Dataset, load_dataset
+from fitngp.fitting.field import train_field
+from fitngp.fitting.field.stream import ScanFeed, step_cap
+from fitngp.fitting.field.synthetic import write_scene
+
+
+class Revealer:
+    """A dataset revealed one view per look (after ``start`` views), closed when all are in."""
+
+    def __init__(self, ds: Dataset, start: int):
+        self.ds, self.k, self.looks = ds, start, 0
+
+    def poll(self) -> Dataset:
+        self.looks += 1
+        if self.looks > 1:
+            self.k = min(len(self.ds), self.k + 1)
+        return Dataset(self.ds.root, self.ds.frames[:self.k], self.ds.meta)
+
+    def finished(self) -> bool:
+        return self.k >= len(self.ds)
+
+
+def _intake(ds: Dataset, start: int):
+    from fitngp.fitting.field.stream import ViewIntake
+
+    r = Revealer(ds, start)
+    return ViewIntake(r.poll, len(ds), r.finished), r
+
+
+@pytest.mark.slow
+def test_the_streaming_trainer_sees_every_view_and_keeps_its_pacing(tmp_path):
+    torch.set_num_threads(1)
+    ds = load_dataset(write_scene(tmp_path / "ds", n_views=14, width=64, height=48))
+    cfg = tiny_config(max_steps=120, refine_poses=False, stream_min_views=4, stream_poll_steps=5, stream_lead=0.75)
+    intake, _ = _intake(ds, 4)
+    field, rep = train_field(ds, cfg, tmp_path / "stream", intake=intake)
+    _, ref = train_field(ds, cfg, tmp_path / "after")
+    st = rep["stream"]
+    assert st["views_at_start"] == 4 and st["landed"][-1][1] == len(ds) == st["expected"]
+    # every training view's rays are in the table: as many as the field trained after the scan
+    assert rep["train_rays"] == ref["train_rays"] and rep["train_frames"] == ref["train_frames"]
+    assert rep["held_out_frames"] == ref["held_out_frames"]
+    assert rep["steps"] == 120 and rep["stopped_by"] == "max_steps"
+    # pacing: each view landed while the trainer was within its allowance for the views before
+    for (step, _n), (_, before) in zip(st["landed"][1:], st["landed"]):
+        assert step <= step_cap(120, 0.75, before, len(ds)) + cfg.stream_poll_steps
+    last_step = st["landed"][-1][0]
+    assert last_step <= 0.75 * 120
+    # the field is as good as one trained after the scan
+    assert rep["held_out_psnr"] > ref["held_out_psnr"] - 1.5, (rep["held_out_psnr"], ref["held_out_psnr"])
+
+
+@pytest.mark.slow
+def test_a_late_view_with_a_wrong_pose_gets_it_refined(tmp_path):
+    """The last view lands after pose refinement started, turned 1.5° off (about 2 px of this
+    tiny camera): it is aligned to the field before its rays train it, and ends nearer its true
+    pose than it came, as the field's box sees it (how far the box's points move in its camera)."""
+    from fitngp.fitting.field.synthetic import BOX_MAX, BOX_MIN, hemisphere_poses
+
+    torch.set_num_threads(1)
+    ds = load_dataset(write_scene(tmp_path / "ds", n_views=14, width=64, height=48))
+    true = hemisphere_poses(14)
+    late = len(ds) - 1
+    T = ds.frames[late].base_T_cam.copy()
+    c, s = np.cos(np.radians(1.5)), np.sin(np.radians(1.5))
+    T[:3, :3] = T[:3, :3] @ np.array([[1.0, 0, 0], [0, c, -s], [0, s, c]])
+    ds.frames[late] = replace(ds.frames[late], base_T_cam=T)
+    cfg = tiny_config(max_steps=160, stream_min_views=6, stream_poll_steps=5, stream_lead=0.75,
+                      per_frame_lr_scale=1.0, pose_start=0.2, pose_accumulate=8, stream_align_iterations=40,
+                      holdout_every=0)
+    intake, _ = _intake(ds, 6)
+    field, rep = train_field(ds, cfg, tmp_path / "out", intake=intake)
+    aligned = [e for e in rep["pose_refinement"]["events"] if e["event"] == "stream_align" and late in e["frames"]]
+    assert aligned and aligned[0]["step"] >= 0.2 * 160 and aligned[0]["kept"], rep["pose_refinement"]["events"]
+    g = np.stack(np.meshgrid(*[np.linspace(a, b, 4) for a, b in zip(BOX_MIN, BOX_MAX)]), -1).reshape(-1, 3)
+
+    def workspace_mm(P):
+        def cam(M):
+            Mi = np.linalg.inv(M)
+            return g @ Mi[:3, :3].T + Mi[:3, 3]
+        return float(np.median(np.linalg.norm(cam(P) - cam(true[late]), axis=1)) * 1000)
+
+    before, after = workspace_mm(T), workspace_mm(field.refined_poses[late])
+    assert after < 0.5 * before, (before, after)
+
+
+def test_scan_feed_reads_the_folder_again_only_when_a_view_landed():
+    reads = []
+
+    def load():
+        reads.append(1)
+        return Dataset(None, [], {})  # type: ignore[arg-type]
+
+    feed = ScanFeed(load, expected=3)
+    intake = feed.intake()
+    intake.poll()
+    intake.poll()
+    assert len(reads) == 1 and not intake.finished()
+    feed.landed()
+    intake.poll()
+    assert len(reads) == 2
+    feed.close()
+    assert intake.finished()
+    intake.poll()
+    assert len(reads) == 3
+
+
+def test_step_cap_paces_by_views():
+    assert step_cap(800, 0.75, 0, 78) == 0
+    assert step_cap(800, 0.75, 39, 78) == 300
+    assert step_cap(800, 0.75, 78, 78) == 600
+    assert step_cap(800, 1.0, 90, 78) == 800
