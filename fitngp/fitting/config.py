@@ -119,7 +119,6 @@ class FieldConfig:
         20, "streaming, with per-frame refinement: Adam iterations aligning each late view's pose to the field "
             "before its rays train it (0: none)", ge=0)
 
-
     def check(self) -> None:
         if not _DEVICE.fullmatch(self.device):
             raise ValueError(f"device: got {self.device!r}; allowed: auto, cpu, cuda, cuda:N (N = a GPU index)")
@@ -144,6 +143,8 @@ class FitConfig:
     """The Fit-NGP fit."""
 
     hypotheses: int = option(216, "rotation hypotheses per proposal and model", ge=1)
+    symmetric_hypotheses: bool = option(True, "thin each model's hypotheses by its symmetry to the same covering "
+                                              "radius (216 -> 36 for a hex bolt, 16 for a nut; False: all of them)")
     iterations: int = option(200, "Adam iterations", ge=1)
     lr_rotation: float = option(2.5e-2, "Adam learning rate on the rotation tangent", gt=0)
     lr_translation: float = option(1e-3, "Adam learning rate on the translation, m", gt=0)
@@ -181,6 +182,10 @@ class FitConfig:
     polish_iterations: int = option(40, "fast fit: polishing steps (0 = none)", ge=0)
     polish_keep: int = option(4, "fast fit: hypotheses of each (proposal, model) group that are polished", ge=1)
     polish_lr_scale: float = option(0.2, "fast fit: polishing learning rates as a fraction of lr_*", gt=0, le=1)
+    polish_margin_m: float = option(0.001, "fast fit: the fine bake covers the polished hypotheses' band samples "
+                                           "and this much more, m", gt=0)
+    polish_gap: float = option(0.1, "fast fit: only (proposal, model) groups whose best fitness is within this of "
+                                    "the proposal's best are polished (the others keep their best unpolished)", ge=0)
     spin_refine: bool = option(True, "refine each result's spin about its symmetry axis on the spin-sensitive "
                                      "surface only (fitting/spin.py; not for continuous symmetries)")
     spin_samples: int = option(40000, "surface samples drawn to find the spin-sensitive ones", ge=1000)

@@ -36,3 +36,57 @@ def covering_radius_deg(R: np.ndarray, probes: int = 4000, seed: int = 0) -> flo
     tr = np.einsum("pji,hji->ph", Q, R)  # trace(Qᵀ R) for every pair
     c = np.clip((tr.max(axis=1) - 1.0) / 2.0, -1.0, 1.0)
     return float(np.degrees(np.arccos(c)).max())
+
+
+def symmetric_distance_deg(symmetry, A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """(len A, len B) symmetry-aware angles between rotations A (a, 3, 3) and B (b, 3, 3), deg:
+    min over the group's elements S of ∠(A S, B); for a continuous symmetry the angle between the
+    z axes (as lines where it has the flip), as :meth:`~fitngp.fitting.symmetry.Symmetry.rotation_error_deg`."""
+    A = np.asarray(A, float)
+    B = np.asarray(B, float)
+    if symmetry.continuous:
+        c = np.einsum("ai,bi->ab", A[:, :, 2], B[:, :, 2])
+        c = np.abs(c) if symmetry.has_flip else c
+        return np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
+    G = symmetry.elements()
+    # trace(Bᵀ A S) = Σ_kj B_kj (A S)_kj: one matrix product over the flattened 3×3s
+    AS = np.einsum("akj,gjl->agkl", A, G).reshape(len(A) * len(G), 9)
+    tr = (AS @ B.reshape(len(B), 9).T).reshape(len(A), len(G), len(B)).max(1)
+    return np.degrees(np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0)))
+
+
+_SYMMETRIC: dict[tuple[int, str], np.ndarray] = {}
+
+
+def symmetric_hypotheses(n: int, symmetry, probes: int = 4000) -> np.ndarray:
+    """(H', 3, 3) the ``n`` super-Fibonacci rotations thinned for a model with ``symmetry``.
+
+    A pose and its turns by the model's symmetry are the same pose, so of ``n`` rotations evenly
+    over SO(3) a symmetric model needs only those that are far apart *up to the symmetry*. The
+    set is thinned greedily (in spiral order) with the largest spacing whose symmetry-aware
+    covering radius is still at most the full set's: the farthest any pose is from a hypothesis is
+    not larger than before. 216 → 36 for a hex bolt (cyclic:6), 16 for a nut (dihedral:6), 23
+    for a revolution solid; unchanged without symmetry. Deterministic (cached per process).
+    """
+    key = (int(n), str(symmetry.name))
+    if key in _SYMMETRIC:
+        return _SYMMETRIC[key]
+    R = rotation_hypotheses(n)
+    if symmetry.kind == "none" or (symmetry.order <= 1 and not symmetry.continuous and not symmetry.has_flip):
+        _SYMMETRIC[key] = R
+        return R
+    probe = Rotation.random(probes, random_state=0).as_matrix()
+    plain = np.degrees(np.arccos(np.clip((np.einsum("pji,hji->ph", probe, R).max(1) - 1.0) / 2.0, -1.0, 1.0))).max()
+    D = symmetric_distance_deg(symmetry, R, R)
+    to_probe = symmetric_distance_deg(symmetry, probe, R)
+    chosen = R
+    for spacing in np.arange(45.0, 0.0, -1.0):
+        keep: list[int] = []
+        for i in range(len(R)):
+            if not keep or D[i, keep].min() >= spacing:
+                keep.append(i)
+        if to_probe[:, keep].min(1).max() <= plain + 1e-9:
+            chosen = R[keep]
+            break
+    _SYMMETRIC[key] = chosen
+    return chosen

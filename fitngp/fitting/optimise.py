@@ -301,7 +301,7 @@ def fit_objects(density_field, catalogue, proposals: list, config: FitConfig | N
     """
     from fitngp.fitting.bake import bake_occupancy_boxes, proposal_boxes
     from fitngp.fitting.fitness import beta_length
-    from fitngp.fitting.hypotheses import rotation_hypotheses
+    from fitngp.fitting.hypotheses import rotation_hypotheses, symmetric_hypotheses
     from fitngp.fitting.results import Candidate, select
 
     cfg = _bands_for(density_field, config or FitConfig())
@@ -333,16 +333,21 @@ def fit_objects(density_field, catalogue, proposals: list, config: FitConfig | N
                             None if table_z is None else table_z - cfg.voxel_m * 2)
     grids = bake_occupancy_boxes(density_field, lo, hi, cfg.voxel_m, beta_length(cfg), device=dev, floor_z=floor)
     t_bake = time.perf_counter()
-    R_h = torch.as_tensor(rotation_hypotheses(cfg.hypotheses), dtype=torch.float32, device=dev)
+    # each model's rotations: the even set over SO(3), thinned by its symmetry to the same
+    # covering radius (a hex bolt's 216 are 36 distinct poses: hypotheses.symmetric_hypotheses)
+    R_of = [torch.as_tensor(symmetric_hypotheses(cfg.hypotheses, m.symmetry) if cfg.symmetric_hypotheses
+                            else rotation_hypotheses(cfg.hypotheses), dtype=torch.float32, device=dev)
+            for m in models]
     Rs, ts, ms, gs, grs = [], [], [], [], []
     group = 0
     for p, prop in enumerate(proposals):
         for k in plausible_models(models, prop):
-            Rs.append(R_h)
-            ts.append(torch.as_tensor(centres[p], dtype=torch.float32, device=dev).expand(cfg.hypotheses, 3))
-            ms.append(torch.full((cfg.hypotheses,), k, dtype=torch.int64, device=dev))
-            gs.append(torch.full((cfg.hypotheses,), p, dtype=torch.int64, device=dev))
-            grs.append(torch.full((cfg.hypotheses,), group, dtype=torch.int64, device=dev))
+            H = int(R_of[k].shape[0])
+            Rs.append(R_of[k])
+            ts.append(torch.as_tensor(centres[p], dtype=torch.float32, device=dev).expand(H, 3))
+            ms.append(torch.full((H,), k, dtype=torch.int64, device=dev))
+            gs.append(torch.full((H,), p, dtype=torch.int64, device=dev))
+            grs.append(torch.full((H,), group, dtype=torch.int64, device=dev))
             group += 1
     too_small = [p for p, prop in enumerate(proposals) if not plausible_models(models, prop)]
     report["unexplained"] = [{"proposal": p, "centre_m": [float(v) for v in centres[p]],
@@ -396,6 +401,8 @@ def fit_objects(density_field, catalogue, proposals: list, config: FitConfig | N
             if not models[r.model_index].symmetry.continuous:
                 r.spin_observable = turn is not None
                 r.spin_from = "field" if turn is not None else ""
+    t_spin = time.perf_counter() - t_spin
+    t_views = time.perf_counter()
     if cfg.spin_views and views is not None:
         from fitngp.fitting.spin_views import refine_spin_views
 
@@ -415,7 +422,7 @@ def fit_objects(density_field, catalogue, proposals: list, config: FitConfig | N
                 r.spin_from = "views"
         if cfg.views_model_margin > 0:
             results = _models_from_views(views, results, models, counts, cfg, report)
-    t_spin = time.perf_counter() - t_spin
+    t_views = time.perf_counter() - t_views
     report["results"] = len(results)
     report["hypotheses"] = len(batch)
     report["groups"] = group
@@ -424,7 +431,7 @@ def fit_objects(density_field, catalogue, proposals: list, config: FitConfig | N
                               "best_model": models[c.model_index].name, "best_fitness": round(c.fitness, 4)}
                              for c in unexplained] + withdrawn
     report["seconds"] = {"bake": t_bake - t_start, "optimise": res.seconds - t_polish, "polish": t_polish,
-                         "spin": t_spin, "total": time.perf_counter() - t_start}
+                         "spin": t_spin, "spin_views": t_views, "total": time.perf_counter() - t_start}
     if progress:
         progress("fit", 1.0)
     return results
@@ -477,11 +484,14 @@ def _models_from_views(views, results: list, models: list, counts: list, cfg: Fi
 
 def _polish(density_field, res: Optimised, batch: Batch, lo: np.ndarray, hi: np.ndarray, samples: SampleSet,
             cfg: FitConfig, dev: torch.device, floor: float | None) -> Optimised:
-    """The fittest ``polish_keep`` hypotheses of every group, refined on a finer bake of their
-    proposal's box (one proposal at a time, so the fine bake's memory stays one box's)."""
+    """The fittest ``polish_keep`` hypotheses of every group that can still win its proposal
+    (best within ``polish_gap`` of the proposal's best), refined together in one batch on a finer
+    bake of a tight box around each proposal's polished hypotheses (their band samples plus the
+    room a polish can move them). Groups farther behind keep their best hypothesis unpolished
+    (the runner-up that sets a result's margin)."""
     from dataclasses import replace
 
-    from fitngp.fitting.bake import bake_occupancy_boxes
+    from fitngp.fitting.bake import bake_occupancy_boxes, shell_mask
     from fitngp.fitting.fitness import beta_length
 
     t0 = time.perf_counter()
@@ -490,29 +500,51 @@ def _polish(density_field, res: Optimised, batch: Batch, lo: np.ndarray, hi: np.
                    lr_translation=cfg.lr_translation * cfg.polish_lr_scale, prune=False)
     groups = batch.group.cpu().numpy()[res.ids]
     grids_of = batch.grid.cpu().numpy()[res.ids]
-    R_out, t_out, f_out, id_out = [], [], [], []
-    lookups = res.point_lookups
+    models_of = batch.model.cpu().numpy()[res.ids]
+    rows: list[int] = []
+    kept: list[int] = []
     for p in np.unique(grids_of):
-        rows = []
-        for g in np.unique(groups[grids_of == p]):
+        here = np.nonzero(grids_of == p)[0]
+        best = res.fitness[here].max()
+        for g in np.unique(groups[here]):
             r = np.nonzero(groups == g)[0]
-            rows.extend(r[np.argsort(-res.fitness[r])[:cfg.polish_keep]].tolist())
-        rows_a = np.asarray(rows)
-        fine = bake_occupancy_boxes(density_field, lo[p:p + 1], hi[p:p + 1], cfg.polish_voxel_m, beta_length(cfg),
-                                    device=dev, floor_z=floor)
-        ids = torch.as_tensor(res.ids[rows_a], device=dev)
-        sub = Batch(torch.as_tensor(res.R[rows_a], dtype=torch.float32, device=dev),
-                    torch.as_tensor(res.t[rows_a], dtype=torch.float32, device=dev),
-                    batch.model[ids], torch.zeros(len(rows_a), dtype=torch.int64, device=dev), batch.group[ids])
-        out = optimise_fast(fine, samples, sub, pcfg, prune=False, prune_models=False)
-        R_out.append(out.R)
-        t_out.append(out.t)
-        f_out.append(out.fitness)
-        id_out.append(res.ids[rows_a])
-        lookups += out.point_lookups
-        del fine
-    return Optimised(np.concatenate(R_out), np.concatenate(t_out), np.concatenate(f_out), np.concatenate(id_out),
-                     res.seconds + time.perf_counter() - t0, lookups, res.pruned_at)
+            order = r[np.argsort(-res.fitness[r])]
+            if res.fitness[order[0]] >= best - cfg.polish_gap:
+                rows.extend(order[:cfg.polish_keep].tolist())
+            else:
+                kept.append(int(order[0]))
+    rows_a = np.asarray(rows)
+    # one fine box per proposal: where the polished hypotheses' band samples are, grown by the
+    # room a polish needs (it moves a pose by tenths of a mm) and the zero layer of cells at the
+    # box's edge; a few times fewer nodes than the proposal's box (the fine bake was most of the
+    # polish's time)
+    pts = samples.points.cpu().numpy()
+    props = np.unique(grids_of[rows_a])
+    grow = cfg.polish_margin_m + 2 * cfg.polish_voxel_m
+    flo: list[np.ndarray] = []
+    fhi: list[np.ndarray] = []
+    masks: list[np.ndarray] = []
+    for p in props:
+        mine = rows_a[grids_of[rows_a] == p]
+        Y = np.concatenate([pts[models_of[k]].reshape(-1, 3) @ res.R[k].T + res.t[k] for k in mine])
+        flo.append(np.maximum(Y.min(0) - grow, lo[p]))
+        fhi.append(np.minimum(Y.max(0) + grow, hi[p]))
+        # within the box only the shell around those samples is queried (~4x fewer nodes again)
+        masks.append(shell_mask(Y, flo[-1], fhi[-1], cfg.polish_voxel_m, cfg.polish_margin_m))
+    fine = bake_occupancy_boxes(density_field, np.array(flo), np.array(fhi), cfg.polish_voxel_m, beta_length(cfg),
+                                device=dev, floor_z=floor, masks=masks)
+    slot = {int(p): k for k, p in enumerate(props)}
+    ids = torch.as_tensor(res.ids[rows_a], device=dev)
+    sub = Batch(torch.as_tensor(res.R[rows_a], dtype=torch.float32, device=dev),
+                torch.as_tensor(res.t[rows_a], dtype=torch.float32, device=dev), batch.model[ids],
+                torch.as_tensor([slot[int(p)] for p in grids_of[rows_a]], dtype=torch.int64, device=dev),
+                batch.group[ids])
+    out = optimise_fast(fine, samples, sub, pcfg, prune=False, prune_models=False)
+    del fine
+    k_a = np.asarray(kept, dtype=np.int64)
+    return Optimised(np.concatenate([out.R, res.R[k_a]]), np.concatenate([out.t, res.t[k_a]]),
+                     np.concatenate([out.fitness, res.fitness[k_a]]), np.concatenate([res.ids[rows_a], res.ids[k_a]]),
+                     res.seconds + time.perf_counter() - t0, res.point_lookups + out.point_lookups, res.pruned_at)
 
 
 def make_pose(R: np.ndarray, t: np.ndarray) -> np.ndarray:
