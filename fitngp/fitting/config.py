@@ -208,6 +208,8 @@ class FitConfig:
                                                  "spin-sensitive surface", gt=0, le=1)
     spin_views_max: int = option(24, "at most this many views (those that see the most)", ge=1)
     spin_views_min: int = option(3, "the spin is read from the views only where this many see it", ge=1)
+    spin_views_coarse: int = option(8, "the coarse grid of spins is scored on this many of the views (those "
+                                       "that see the most); the 1-degree steps on all", ge=1)
     spin_views_step_deg: float = option(5.0, "coarse grid of spins over the symmetry period, deg", gt=0, le=15)
     spin_views_min_contrast: float = option(0.05, "the views' score must vary by this fraction of its minimum "
                                                   "over the period (else the spin is not observable there)", gt=0)

@@ -234,27 +234,39 @@ class _Scorer:
         c = np.pad(onehot.cumsum(0).cumsum(1), ((1, 0), (1, 0), (0, 0)))
         block = (c[S:, S:] - c[:-S, S:] - c[S:, :-S] + c[:-S, :-S]) / (S * S)
         n_shift = 2 * self.pad * S + 1
+        eye = 1e-9 * np.eye(len(present))
+
+        def residuals(shifts: list[tuple[int, int]]) -> np.ndarray:
+            A = np.stack([block[dy: dy + H * S: S, dx: dx + W * S: S].reshape(H * W, -1) for dy, dx in shifts])
+            At = A.transpose(0, 2, 1)
+            b = At @ view.rgb
+            mu = np.linalg.solve(At @ A + eye, b)
+            return view.rr - np.einsum("klc,klc->k", b, mu)
+
+        def around(cy: int, cx: int, r: int) -> list[tuple[int, int]]:
+            return [(dy, dx) for dy in range(max(0, cy - r), min(n_shift, cy + r + 1))
+                    for dx in range(max(0, cx - r), min(n_shift, cx + r + 1))]
+
         if view.index in self.shift:
-            cy, cx = self.shift[view.index]
-            shifts = [(dy, dx) for dy in range(max(0, cy - 2), min(n_shift, cy + 3))
-                      for dx in range(max(0, cx - 2), min(n_shift, cx + 3))]
+            shifts = around(*self.shift[view.index], 2)
         else:
-            shifts = [(dy, dx) for dy in range(n_shift) for dx in range(n_shift)]
-        A = np.stack([block[dy: dy + H * S: S, dx: dx + W * S: S].reshape(H * W, -1) for dy, dx in shifts])
-        At = A.transpose(0, 2, 1)
-        G = At @ A + 1e-9 * np.eye(len(present))
-        b = At @ view.rgb
-        mu = np.linalg.solve(G, b)
-        res = view.rr - np.einsum("klc,klc->k", b, mu)
+            # the first search: whole pixels, then the supersamples around the best (the
+            # residual is smooth in the shift: 50 least-squares solves instead of 169)
+            whole = [(dy, dx) for dy in range(0, n_shift, S) for dx in range(0, n_shift, S)]
+            best = whole[int(np.argmin(residuals(whole)))]
+            shifts = around(*best, S - 1)
+        res = residuals(shifts)
         k = int(np.argmin(res))
         if view.index not in self.shift:
             self.shift[view.index] = shifts[k]
         return float(res[k]) / view.yy
 
-    def score(self, theta: float) -> float:
+    def score(self, theta: float, views: int | None = None) -> float:
+        """Mean score at a spin ``theta`` (rad) over the first ``views`` views (those that see the
+        most; all by default)."""
         T = self.T.copy()
         T[:3, :3] = T[:3, :3] @ _rot_z(theta)
-        return float(np.mean([self._view_score(v, self._label_image(v, T)) for v in self.views]))
+        return float(np.mean([self._view_score(v, self._label_image(v, T)) for v in self.views[:views]]))
 
 
 def refine_spin_views(views: PosedViews, model: ObjectModel, base_T_obj: np.ndarray, cfg: FitConfig,
@@ -277,17 +289,25 @@ def refine_spin_views(views: PosedViews, model: ObjectModel, base_T_obj: np.ndar
     half = min(180.0 / max(sym.order, 1), cfg.spin_search_deg)
     step = cfg.spin_views_step_deg
     grid = np.arange(-half, half + 1e-9, step)
-    scores = {0.0: sc.score(0.0)}   # first at the fitted spin: it fixes each view's shift
-    scores.update({float(a): sc.score(np.radians(a)) for a in grid if float(a) not in scores})
+    # the coarse grid on the views that see the most (it only has to find the basin), then the
+    # fine steps on all of them
+    nc = max(cfg.spin_views_min, cfg.spin_views_coarse)
+    scores = {0.0: sc.score(0.0, nc)}   # first at the fitted spin: it fixes each view's shift
+    scores.update({float(a): sc.score(np.radians(a), nc) for a in grid if float(a) not in scores})
     best = min(scores, key=lambda a: scores[a])
     coarse = dict(scores)
     # each view's shift again, at the coarse optimum (a start 15° off biases the first one)
     sc.shift.clear()
     scores = {best: sc.score(np.radians(best))}
-    for a_grid in np.arange(best - step + 1.0, best + step - 0.5, 1.0):
-        a = float(round(a_grid, 6))
-        if a not in scores:
+    # 1° steps from the coarse optimum, downhill, until a step is worse (the optimum lies within
+    # half a coarse step of it: 3-5 scores where a full sweep of ±(step − 1)° took 9)
+    for d in (-1.0, 1.0):
+        a = best
+        while abs(a + d - best) <= step - 1.0 + 1e-9:
+            a = float(round(a + d, 6))
             scores[a] = sc.score(np.radians(a))
+            if scores[a] >= scores[float(round(a - d, 6))]:
+                break
     best = min(scores, key=lambda a: scores[a])
     lo_s, hi_s = scores.get(round(best - 1.0, 6)), scores.get(round(best + 1.0, 6))
     turn = best
