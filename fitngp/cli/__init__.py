@@ -195,6 +195,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "start one here); needs the cluster extra (pip install -e \".[cluster]\")")
     p.add_argument("--report", action="store_true",
                    help="paper: run nothing; write the report from the cases stored so far")
+    p.add_argument("--runs", metavar="RUN", nargs="+",
+                   help="fit: refit these finished run folders on their stored fields and proposals and print each "
+                        "stage's seconds (bake, optimise, polish, spin from the field and from the views), per object, "
+                        "and the errors against the truth (default --config: each run's own config.yaml)")
+    p.add_argument("--threads", metavar="N", type=int, default=0, help="fit --runs: torch threads (0: torch's default)")
     p.add_argument("--device", metavar="D[,D]",
                    help="speed: cpu, cuda, cuda:N or a comma list (default: cpu, and cuda when torch sees a GPU)")
     p.add_argument("--scan", metavar="DIR",

@@ -52,6 +52,17 @@ def cmd_bench(args) -> int:
                        cap_s=float(args.budget) if args.budget else None)
         print(md.read_text())
         return 0
+    if args.suite == "fit" and getattr(args, "runs", None):
+        from fitngp.bench.fit_runs import run_fit_runs
+
+        for r in args.runs:
+            if not Path(r).is_dir():
+                raise InputError(f"--runs {r}: no such folder")
+        # the config: --config where given, else each run's own config.yaml
+        md = run_fit_runs(config if getattr(args, "config", None) else None, [Path(r) for r in args.runs], out,
+                          threads=int(getattr(args, "threads", 0) or 0))
+        print(md.read_text())
+        return 0
     script = SCRIPTS / f"{args.suite}_bench.py"
     if not script.is_file():
         raise InputError(f"{script}: the {args.suite} benchmark script is missing from this checkout")
