@@ -201,16 +201,20 @@ class FitConfig:
     spin_views: bool = option(True, "then read each result's spin from the captured views around its "
                                     "spin-sensitive surface, where the fit has them (fitting/spin_views.py)")
     spin_views_supersample: int = option(3, "rays per pixel side when the model's facets are ray cast into a "
-                                            "view", ge=1, le=6)
+                                            "view (2 loses a socket screw's 6 mm socket, docs/fit.md)", ge=1, le=6)
     spin_views_shift_px: float = option(2.0, "each view's facet image may shift this many pixels (the fit's and "
                                              "the camera's translation error)", ge=0, le=6)
     spin_views_min_visible: float = option(0.15, "a view is used where it sees this fraction of the "
                                                  "spin-sensitive surface", gt=0, le=1)
-    spin_views_max: int = option(24, "at most this many views (those that see the most)", ge=1)
+    spin_views_max: int = option(16, "at most this many views (those that see the most; 24 before, docs/fit.md)",
+                                 ge=1)
     spin_views_min: int = option(3, "the spin is read from the views only where this many see it", ge=1)
     spin_views_coarse: int = option(8, "the coarse grid of spins is scored on this many of the views (those "
                                        "that see the most); the 1-degree steps on all", ge=1)
     spin_views_step_deg: float = option(5.0, "coarse grid of spins over the symmetry period, deg", gt=0, le=15)
+    spin_views_window_deg: float = option(10.0, "where the field already read a part's spin, the views search only "
+                                                "+- this about it (the whole period where the optimum is at its edge; "
+                                                "0: always the whole period), deg", ge=0)
     spin_views_min_contrast: float = option(0.05, "the views' score must vary by this fraction of its minimum "
                                                   "over the period (else the spin is not observable there)", gt=0)
     views_model_margin: float = option(0.01, "where a result's runner-up is another model within this fitness "

@@ -414,7 +414,10 @@ def fit_objects(density_field, catalogue, proposals: list, config: FitConfig | N
             # the views see finer than the field (a 6 mm hex socket): where they see the spin
             # they have the last word (docs/fit.md: 43 instances, field then views)
             others = _others(results, models, r)
-            T, turn, info = refine_spin_views(views, m, r.base_T_obj, cfg, others)
+            # a spin the field already read needs only a window about it (the whole period where
+            # the optimum lies at its edge): 5 coarse spins instead of 13
+            window = cfg.spin_views_window_deg if r.spin_from == "field" and cfg.spin_views_window_deg > 0 else None
+            T, turn, info = refine_spin_views(views, m, r.base_T_obj, cfg, others, window_deg=window)
             report["spin_views"][r.name] = {"turn_deg": None if turn is None else round(turn, 2), **info}
             if turn is not None:
                 r.base_T_obj = T

@@ -107,6 +107,10 @@ def _project(K, pc: np.ndarray) -> np.ndarray:
     return uv[:, 0]
 
 
+_VISIBILITY_POINTS = 800
+"""At most this many of the surface points decide a view's visibility and crop."""
+
+
 @dataclass
 class _View:
     index: int
@@ -147,6 +151,12 @@ class _Scorer:
                 crop_world: np.ndarray | None = None) -> list[_View]:
         cfg, T, S, pad = self.cfg, self.T, self.S, self.pad
         mesh = self.model.mesh
+        if len(P) > _VISIBILITY_POINTS:
+            # which views see the surface, and where its crop lies, from an even subset of its
+            # points: the fractions to ±3%, the crops' edges to a fraction of a pixel (ray casts
+            # of every point of every view were a third of the step's time)
+            keep = np.linspace(0, len(P) - 1, _VISIBILITY_POINTS).round().astype(np.int64)
+            P, N = P[keep], N[keep]
         Pw = P @ T[:3, :3].T + T[:3, 3]
         Nw = N @ T[:3, :3].T
         # concatenating meshes gives a mesh (trimesh types it as the Geometry base)
@@ -229,18 +239,21 @@ class _Scorer:
         u0, v0, u1, v1 = view.box
         H, W = v1 - v0, u1 - u0
         present, inv = np.unique(lab, return_inverse=True)
-        onehot = np.eye(len(present), dtype=np.float64)[inv.reshape(lab.shape)]      # (Hs, Ws, Lp)
+        # float32 throughout the products (exact for these areas; half the time of float64),
+        # the small normal equations solved in float64
+        onehot = np.eye(len(present), dtype=np.float32)[inv.reshape(lab.shape)]      # (Hs, Ws, Lp)
         # area of each label in every S×S block, for every top-left supersample (integral image)
         c = np.pad(onehot.cumsum(0).cumsum(1), ((1, 0), (1, 0), (0, 0)))
         block = (c[S:, S:] - c[:-S, S:] - c[S:, :-S] + c[:-S, :-S]) / (S * S)
         n_shift = 2 * self.pad * S + 1
         eye = 1e-9 * np.eye(len(present))
+        rgb32 = view.rgb.astype(np.float32)
 
         def residuals(shifts: list[tuple[int, int]]) -> np.ndarray:
             A = np.stack([block[dy: dy + H * S: S, dx: dx + W * S: S].reshape(H * W, -1) for dy, dx in shifts])
             At = A.transpose(0, 2, 1)
-            b = At @ view.rgb
-            mu = np.linalg.solve(At @ A + eye, b)
+            b = (At @ rgb32).astype(np.float64)
+            mu = np.linalg.solve((At @ A).astype(np.float64) + eye, b)
             return view.rr - np.einsum("klc,klc->k", b, mu)
 
         def around(cy: int, cx: int, r: int) -> list[tuple[int, int]]:
@@ -270,13 +283,15 @@ class _Scorer:
 
 
 def refine_spin_views(views: PosedViews, model: ObjectModel, base_T_obj: np.ndarray, cfg: FitConfig,
-                      others: list[tuple[trimesh.Trimesh, np.ndarray]] | None = None
-                      ) -> tuple[np.ndarray, float | None, dict]:
+                      others: list[tuple[trimesh.Trimesh, np.ndarray]] | None = None,
+                      window_deg: float | None = None) -> tuple[np.ndarray, float | None, dict]:
     """(the pose with its spin read from the views, the turn in degrees or None, details).
 
     ``others``: (mesh in metres, ``base_T_obj``) of the other fitted objects, which may hide the
     part in some views. The turn is None (pose unchanged) where the spin is not observable in the
     views (module doc); details: ``views`` used, ``contrast`` of the score over the period.
+    ``window_deg``: search only ±this about the given spin (a spin the field already read);
+    where the optimum lies at the window's edge the whole period is searched after all.
     """
     T0 = np.asarray(base_T_obj, float)
     sym = model.symmetry
@@ -287,6 +302,19 @@ def refine_spin_views(views: PosedViews, model: ObjectModel, base_T_obj: np.ndar
     if len(sc.views) < cfg.spin_views_min:
         return T0.copy(), None, info
     half = min(180.0 / max(sym.order, 1), cfg.spin_search_deg)
+    if window_deg is not None and window_deg < half:
+        T, turn, info = _search(sc, T0, cfg, min(half, window_deg), half)
+        if not info.get("at_edge"):
+            return T, turn, {**info, "window_deg": window_deg}
+        sc.shift.clear()
+    return _search(sc, T0, cfg, half, half)
+
+
+def _search(sc: _Scorer, T0: np.ndarray, cfg: FitConfig, half: float, period_half: float
+            ) -> tuple[np.ndarray, float | None, dict]:
+    """The spin search of :func:`refine_spin_views` over ±``half`` degrees (``period_half``: half
+    the symmetry period, beyond which an optimum at the edge is no edge)."""
+    info: dict = {"views": len(sc.views), "contrast": None}
     step = cfg.spin_views_step_deg
     grid = np.arange(-half, half + 1e-9, step)
     # the coarse grid on the views that see the most (it only has to find the basin), then the
@@ -318,7 +346,8 @@ def refine_spin_views(views: PosedViews, model: ObjectModel, base_T_obj: np.ndar
     contrast = (max(coarse.values()) - min(coarse.values())) / max(min(coarse.values()), 1e-9)
     info["contrast"] = round(float(contrast), 4)
     info["score"] = round(float(scores[best]), 5)
-    at_edge = half < 180.0 / max(sym.order, 1) - 1e-6 and abs(best) >= half - 1e-6
+    at_edge = half < period_half - 1e-6 and abs(best) >= half - 1e-6
+    info["at_edge"] = bool(at_edge)
     if contrast < cfg.spin_views_min_contrast or at_edge:   # flat, or the optimum lies beyond the search
         return T0.copy(), None, info
     T = T0.copy()
