@@ -196,6 +196,8 @@ class FitConfig:
     spin_min_found: float = option(0.6, "the spin is refined only where the field shows an edge at this "
                                         "fraction of the sensitive points (else it is not observable)", gt=0, le=1)
     spin_iterations: int = option(8, "Gauss-Newton steps of the spin refinement", ge=1, le=50)
+    spin_field_points: int = option(2500, "the spin refinement reads the field at most at this many of the "
+                                          "spin-sensitive points (an even subset)", ge=16)
     spin_search_deg: float = option(30.0, "the spin refinement turns a fit at most +-min(180/N, this) degrees", gt=0,
                                     le=180)
     spin_views: bool = option(True, "then read each result's spin from the captured views around its "

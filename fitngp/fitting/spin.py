@@ -93,6 +93,11 @@ def refine_spin(density_field, model: ObjectModel, base_T_obj: np.ndarray, cfg: 
     P, N = spin_points(model, cfg)
     if sym.continuous or len(P) < 16:
         return T, None
+    if len(P) > cfg.spin_field_points:
+        # an even subset: the least-squares spin of 13 580 nut points needs a few thousand (each
+        # point costs a profile of ~25 field queries per iteration: 4.5 s per nut on a trained field)
+        keep = np.linspace(0, len(P) - 1, cfg.spin_field_points).round().astype(np.int64)
+        P, N = P[keep], N[keep]
     lever = N[:, 1] * P[:, 0] - N[:, 0] * P[:, 1]   # signed: d(normal offset)/d(spin), m/rad
     w = cfg.spin_window_m
     offs = np.linspace(-w, w, int(round(2 * w / 1e-4)) + 1)
