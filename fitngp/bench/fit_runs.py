@@ -60,6 +60,9 @@ def refit_run(config: Any, run: Path) -> dict[str, Any]:
     if truth_path.is_file():
         score(results, load_truth(truth_path)[0], report, {m.name: m for m in catalogue.models})
     report["run"] = str(run)
+    report["scene"] = str(getattr(getattr(cfg, "sim", None), "scene", "") or "")
+    if (run / "config.yaml").is_file():   # the scene the run scanned (a --config may name another)
+        report["scene"] = str(load_config(run / "config.yaml").sim.scene)
     report["objects_fitted"] = len(results)
     return report
 
@@ -92,7 +95,7 @@ def fit_runs_table(reports: list[dict[str, Any]]) -> str:
                 found, med, pair]
 
     for r in reports:
-        rows.append(row(Path(r["run"]).name if Path(r["run"]).name not in ("cpu", "cuda") else r["run"], [r]))
+        rows.append(row(f"{r.get('scene') or '?'} ({Path(r['run']).name})", [r]))
     if len(reports) > 1:
         rows.append(row("all", reports))
     return markdown_table(headers, rows)
