@@ -22,25 +22,29 @@ from fitngp.fitting.field.synthetic import write_scene
 
 
 class Revealer:
-    """A dataset revealed one view per look (after ``start`` views), closed when all are in."""
+    """A dataset revealed one view per look (after ``start`` views), in the order ``order``, but
+    listed as the scan's writer lists them (by view index, so a new view may come first);
+    closed when all are in."""
 
-    def __init__(self, ds: Dataset, start: int):
+    def __init__(self, ds: Dataset, start: int, order: list[int] | None = None):
         self.ds, self.k, self.looks = ds, start, 0
+        self.order = list(range(len(ds))) if order is None else order
 
     def poll(self) -> Dataset:
         self.looks += 1
         if self.looks > 1:
             self.k = min(len(self.ds), self.k + 1)
-        return Dataset(self.ds.root, self.ds.frames[:self.k], self.ds.meta)
+        shown = sorted(self.order[:self.k])
+        return Dataset(self.ds.root, [self.ds.frames[i] for i in shown], self.ds.meta)
 
     def finished(self) -> bool:
         return self.k >= len(self.ds)
 
 
-def _intake(ds: Dataset, start: int):
+def _intake(ds: Dataset, start: int, order: list[int] | None = None):
     from fitngp.fitting.field.stream import ViewIntake
 
-    r = Revealer(ds, start)
+    r = Revealer(ds, start, order)
     return ViewIntake(r.poll, len(ds), r.finished), r
 
 
@@ -49,9 +53,14 @@ def test_the_streaming_trainer_sees_every_view_and_keeps_its_pacing(tmp_path):
     torch.set_num_threads(1)
     ds = load_dataset(write_scene(tmp_path / "ds", n_views=14, width=64, height=48))
     cfg = tiny_config(max_steps=120, refine_poses=False, stream_min_views=4, stream_poll_steps=5, stream_lead=0.75)
-    intake, _ = _intake(ds, 4)
+    # the scan visits the views in another order than their indices (as the planner does)
+    order = list(np.random.default_rng(5).permutation(len(ds)))
+    intake, _ = _intake(ds, 4, order)
     field, rep = train_field(ds, cfg, tmp_path / "stream", intake=intake)
     _, ref = train_field(ds, cfg, tmp_path / "after")
+    # the field's poses are the dataset's, frame for frame, in the dataset's order (no refinement)
+    assert field.refined_poses.shape == ds.poses().shape
+    assert np.allclose(field.refined_poses, ds.poses(), atol=1e-5)
     st = rep["stream"]
     assert st["views_at_start"] == 4 and st["landed"][-1][1] == len(ds) == st["expected"]
     # every training view's rays are in the table: as many as the field trained after the scan
@@ -77,7 +86,7 @@ def test_a_late_view_with_a_wrong_pose_gets_it_refined(tmp_path):
     torch.set_num_threads(1)
     ds = load_dataset(write_scene(tmp_path / "ds", n_views=14, width=64, height=48))
     true = hemisphere_poses(14)
-    late = len(ds) - 1
+    late = 2                      # view 2 is turned off and lands last (the trainer's slot 13)
     T = ds.frames[late].base_T_cam.copy()
     c, s = np.cos(np.radians(1.5)), np.sin(np.radians(1.5))
     T[:3, :3] = T[:3, :3] @ np.array([[1.0, 0, 0], [0, c, -s], [0, s, c]])
@@ -85,9 +94,11 @@ def test_a_late_view_with_a_wrong_pose_gets_it_refined(tmp_path):
     cfg = tiny_config(max_steps=160, stream_min_views=6, stream_poll_steps=5, stream_lead=0.75,
                       per_frame_lr_scale=1.0, pose_start=0.2, pose_accumulate=8, stream_align_iterations=40,
                       holdout_every=0)
-    intake, _ = _intake(ds, 6)
+    order = [4, 0, 9, 13, 7, 1, 12, 3, 10, 5, 8, 11, 6, late]
+    intake, _ = _intake(ds, 6, order)
     field, rep = train_field(ds, cfg, tmp_path / "out", intake=intake)
-    aligned = [e for e in rep["pose_refinement"]["events"] if e["event"] == "stream_align" and late in e["frames"]]
+    slot = len(ds) - 1
+    aligned = [e for e in rep["pose_refinement"]["events"] if e["event"] == "stream_align" and slot in e["frames"]]
     assert aligned and aligned[0]["step"] >= 0.2 * 160 and aligned[0]["kept"], rep["pose_refinement"]["events"]
     g = np.stack(np.meshgrid(*[np.linspace(a, b, 4) for a, b in zip(BOX_MIN, BOX_MAX)]), -1).reshape(-1, 3)
 

@@ -35,16 +35,36 @@ from fitngp.fitting.field.data import RayTable
 class ViewIntake:
     """Where a streaming trainer gets its views.
 
-    ``poll()``: the dataset as it stands now (frames in the order they landed; a frame once
-    there keeps its place and pose); ``expected``: how many views the scan will deliver (its
-    plan); ``finished()``: True once no more will land (the scan ended, complete or not).
-    ``landed_at``: filled by the trainer, (step, views) each time it took new ones in.
+    ``source()``: the dataset as it stands on disk now, in its own order (the scan's writer keeps
+    frames sorted by view index, so a view that lands may come before others); ``expected``: how
+    many views the scan will deliver (its plan); ``finished()``: True once no more will land (the
+    scan ended, complete or not). ``landed_at``: filled by the trainer, (step, views) each time it
+    took new ones in.
     """
 
-    poll: Callable[[], Dataset]
+    source: Callable[[], Dataset]
     expected: int
     finished: Callable[[], bool]
     landed_at: list[tuple[int, int]] = field(default_factory=list)
+    _order: list[str] = field(default_factory=list, repr=False)
+    _last: Dataset | None = field(default=None, repr=False)
+
+    def poll(self) -> Dataset:
+        """The views landed so far, in the order they landed: a frame once there keeps its place
+        (the trainer's pose slot and rays refer to it by position)."""
+        raw = self.source()
+        self._last = raw
+        by_path = {f.file_path: f for f in raw.frames}
+        seen = set(self._order)
+        self._order += [f.file_path for f in raw.frames if f.file_path not in seen]
+        return Dataset(raw.root, [by_path[k] for k in self._order if k in by_path], raw.meta)
+
+    def canonical(self) -> tuple[Dataset, list[int]]:
+        """(the dataset as on disk at the last look, for each of its frames the position it
+        landed at in :meth:`poll`'s order)."""
+        raw = self._last if self._last is not None else self.source()
+        slot = {k: i for i, k in enumerate(self._order)}
+        return raw, [slot[f.file_path] for f in raw.frames]
 
     def wait_for(self, n: int, should_stop: Callable[[], bool] | None = None, period_s: float = 0.05) -> Dataset:
         """The dataset once it has ``n`` views (or the scan finished, or a stop was asked)."""
@@ -94,6 +114,26 @@ class ScanFeed:
         return ViewIntake(self.poll, self.expected, self.finished)
 
 
+def reorder_frames(poses, rays: RayTable, order: list[int]):
+    """The trainer's frames put back in the dataset's own order: ``order[c]`` is the slot (the
+    landing position) of the dataset's frame c. Returns (the corrections of those frames in that
+    order, the rays with their frame indices renumbered, slot → frame index map). Slots never
+    filled (a scan that delivered fewer views than planned) are dropped."""
+    from fitngp.fitting.field.poses import PoseCorrections
+
+    idx = torch.as_tensor(order, dtype=torch.int64, device=poses.nominal.device)
+    out = PoseCorrections(poses.nominal[idx].cpu().numpy(), device=poses.nominal.device)
+    with torch.no_grad():
+        for k in ("rho", "phi", "gain", "bias"):
+            getattr(out, k).copy_(getattr(poses, k)[idx])
+        for k in ("rho_shared", "phi_shared"):
+            getattr(out, k).copy_(getattr(poses, k))
+    to_frame = torch.full((int(poses.nominal.shape[0]),), -1, dtype=torch.int64, device=rays.frame.device)
+    to_frame[idx.to(rays.frame.device)] = torch.arange(len(order), device=rays.frame.device)
+    moved = RayTable(to_frame[rays.frame], rays.dirs_cam, rays.rgb, rays.pixel, rays.texture)
+    return out, moved, to_frame.cpu().tolist()
+
+
 def step_cap(max_steps: int, lead: float, landed: int, expected: int) -> int:
     """The last global step a streaming trainer may take with ``landed`` of ``expected`` views in."""
     return int(max_steps * lead * min(landed, expected) / max(expected, 1))
@@ -113,20 +153,6 @@ def padded_poses(ds: Dataset, expected: int) -> np.ndarray:
     if len(ds):
         P[:len(ds)] = ds.poses()
     return P
-
-
-def trimmed_poses(poses, n: int):
-    """The first ``n`` frames of a :class:`~fitngp.fitting.field.poses.PoseCorrections` (a scan
-    that delivered fewer views than planned), with their corrections and the shared one."""
-    from fitngp.fitting.field.poses import PoseCorrections
-
-    out = PoseCorrections(poses.nominal[:n].cpu().numpy(), device=poses.nominal.device)
-    with torch.no_grad():
-        for k in ("rho", "phi", "gain", "bias"):
-            getattr(out, k).copy_(getattr(poses, k)[:n])
-        for k in ("rho_shared", "phi_shared"):
-            getattr(out, k).copy_(getattr(poses, k))
-    return out
 
 
 def align_new_frames(tr, frames: list[int], iterations: int, rays_per_frame: int, lr_translation: float,

@@ -37,8 +37,8 @@ from fitngp.fitting.field.stream import (
     align_new_frames,
     concat_rays,
     padded_poses,
+    reorder_frames,
     step_cap,
-    trimmed_poses,
 )
 from fitngp.geometry import pose_error
 from fitngp.io import atomic_write_json
@@ -531,6 +531,17 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
     if intake is not None:
         intake.landed_at.append((0, len(dataset)))
     train_all, hold_all = _split(len(nominal), cfg.holdout_every)
+    if intake is not None:
+        # streaming: a view is held out by its view index where it has one (the scan's; the
+        # dataset's own order once all have landed), so the same views as after the scan
+        every = cfg.holdout_every if len(nominal) >= 3 else 0   # as _split
+
+        def held(i: int) -> bool:
+            vi = dataset.frames[i].view_index
+            return every > 0 and (vi if vi is not None else i) % every == every // 2
+
+        hold_all = [i for i in range(len(dataset)) if held(i)]
+        train_all = [i for i in range(len(dataset)) if not held(i)]
     train_frames = [i for i in train_all if i < len(dataset)]
     hold_frames = [i for i in hold_all if i < len(dataset)]
     images: dict = {}
@@ -627,8 +638,8 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
             dataset = ds
             nominal[new] = ds.poses()[new]
             poses.nominal[new] = torch.as_tensor(nominal[new], dtype=torch.float32, device=dev)
-            new_train = [i for i in new if i in train_all]
-            new_hold = [i for i in new if i in hold_all]
+            new_hold = [i for i in new if held(i)]
+            new_train = [i for i in new if not held(i)]
             if new_train:
                 tr.rays = rays = concat_rays(rays, box_rays(dataset, new_train, nominal, box_min, box_max,
                                                             cfg.downscale, dev, images=images))
@@ -751,15 +762,9 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
             save()
     global_time = time.perf_counter() - t_loop0
     global_steps = tr.step - steps0
-    if intake is not None:
-        if streaming and stopped_by != "stopped":
-            intake.wait_for(intake.expected, should_stop)
-            take_in()
-        if len(dataset) < int(poses.nominal.shape[0]):   # the scan delivered fewer views than planned
-            poses = trimmed_poses(poses, len(dataset))
-            nominal = nominal[:len(dataset)]
-        truth = _load_truth(dataset.root)
-        truth_cams = _truth_cameras(dataset, truth)
+    if intake is not None and streaming and stopped_by != "stopped":
+        intake.wait_for(intake.expected, should_stop)
+        take_in()
     final_psnr = hold.psnr(model, poses, train_frames)
     best = state["best_psnr"]
     if (snapshot is not None and snapshot_has_pose_steps and best is not None and final_psnr is not None
@@ -768,6 +773,20 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
         _set_poses(poses, snapshot["poses"])
         state["rollbacks"] += 1
         state["events"].append({"step": tr.step, "event": "pose_rollback", "psnr": final_psnr, "best_psnr": best})
+    if intake is not None:
+        # the frames back in the dataset's own order (the scan's writer sorts them by view index;
+        # the trainer kept them in landing order), fewer slots where fewer views came
+        dataset, order = intake.canonical()
+        poses, rays, to_frame = reorder_frames(poses, rays, order)
+        tr.poses, tr.rays = poses, rays
+        nominal = dataset.poses()
+        train_frames = sorted(to_frame[i] for i in train_frames)
+        hold_frames = sorted(to_frame[i] for i in hold_frames)
+        align, appearance = hold.align, hold.appearance
+        hold = _HoldOut(dataset, hold_frames, cfg.eval_downscale, dev)
+        hold.align, hold.appearance = align, appearance
+        truth_cams = _truth_cameras(dataset, _load_truth(dataset.root))
+        images = {(to_frame[i], f): v for (i, f), v in images.items() if to_frame[i] >= 0}
     model.update_occupancy(cfg.occupancy_threshold, dilate=False)
     final_psnr = hold.psnr(model, poses, train_frames, full=True)
     refined = poses.refined()
