@@ -208,8 +208,8 @@ class FitConfig:
                                              "the camera's translation error)", ge=0, le=6)
     spin_views_min_visible: float = option(0.15, "a view is used where it sees this fraction of the "
                                                  "spin-sensitive surface", gt=0, le=1)
-    spin_views_max: int = option(16, "at most this many views (those that see the most; 24 before, docs/fit.md)",
-                                 ge=1)
+    spin_views_max: int = option(24, "at most this many views (those that see the most; 16 lost accuracy on the "
+                                     "M8 fields, docs/fit.md)", ge=1)
     spin_views_min: int = option(3, "the spin is read from the views only where this many see it", ge=1)
     spin_views_coarse: int = option(8, "the coarse grid of spins is scored on this many of the views (those "
                                        "that see the most); the 1-degree steps on all", ge=1)
