@@ -108,6 +108,16 @@ class FieldConfig:
     max_local_fields: int = option(12, "at most this many local fields", ge=0)
     max_local_box: float = option(0.09, "clusters whose local box would exceed this side, m, keep the global field",
                                   gt=0)
+    # --- training while the scan runs (fitting/field/stream.py)
+    stream: bool = option(False, "the job's field trains while the scan runs, taking each view as it lands "
+                                 "(off: it starts after the scan, and the same seed gives the same field)")
+    stream_min_views: int = option(8, "streaming: views on disk before training starts", ge=2)
+    stream_lead: float = option(0.75, "streaming: with k of n views in, training may run to this × max_steps × k/n "
+                                      "steps (so every view gets the last 1 − this of the steps)", gt=0, le=1)
+    stream_poll_steps: int = option(10, "streaming: look for new views every this many steps", ge=1)
+    stream_align_iterations: int = option(
+        20, "streaming, with per-frame refinement: Adam iterations aligning each late view's pose to the field "
+            "before its rays train it (0: none)", ge=0)
 
     def check(self) -> None:
         if not _DEVICE.fullmatch(self.device):
@@ -133,6 +143,8 @@ class FitConfig:
     """The Fit-NGP fit."""
 
     hypotheses: int = option(216, "rotation hypotheses per proposal and model", ge=1)
+    symmetric_hypotheses: bool = option(True, "thin each model's hypotheses by its symmetry to the same covering "
+                                              "radius (216 -> 36 for a hex bolt, 16 for a nut; False: all of them)")
     iterations: int = option(200, "Adam iterations", ge=1)
     lr_rotation: float = option(2.5e-2, "Adam learning rate on the rotation tangent", gt=0)
     lr_translation: float = option(1e-3, "Adam learning rate on the translation, m", gt=0)
@@ -170,6 +182,10 @@ class FitConfig:
     polish_iterations: int = option(40, "fast fit: polishing steps (0 = none)", ge=0)
     polish_keep: int = option(4, "fast fit: hypotheses of each (proposal, model) group that are polished", ge=1)
     polish_lr_scale: float = option(0.2, "fast fit: polishing learning rates as a fraction of lr_*", gt=0, le=1)
+    polish_margin_m: float = option(0.001, "fast fit: the fine bake covers the polished hypotheses' band samples "
+                                           "and this much more, m", gt=0)
+    polish_gap: float = option(0.1, "fast fit: only (proposal, model) groups whose best fitness is within this of "
+                                    "the proposal's best are polished (the others keep their best unpolished)", ge=0)
     spin_refine: bool = option(True, "refine each result's spin about its symmetry axis on the spin-sensitive "
                                      "surface only (fitting/spin.py; not for continuous symmetries)")
     spin_samples: int = option(40000, "surface samples drawn to find the spin-sensitive ones", ge=1000)
@@ -180,19 +196,27 @@ class FitConfig:
     spin_min_found: float = option(0.6, "the spin is refined only where the field shows an edge at this "
                                         "fraction of the sensitive points (else it is not observable)", gt=0, le=1)
     spin_iterations: int = option(8, "Gauss-Newton steps of the spin refinement", ge=1, le=50)
+    spin_field_points: int = option(2500, "the spin refinement reads the field at most at this many of the "
+                                          "spin-sensitive points (an even subset)", ge=16)
     spin_search_deg: float = option(30.0, "the spin refinement turns a fit at most +-min(180/N, this) degrees", gt=0,
                                     le=180)
     spin_views: bool = option(True, "then read each result's spin from the captured views around its "
                                     "spin-sensitive surface, where the fit has them (fitting/spin_views.py)")
     spin_views_supersample: int = option(3, "rays per pixel side when the model's facets are ray cast into a "
-                                            "view", ge=1, le=6)
+                                            "view (2 loses a socket screw's 6 mm socket, docs/fit.md)", ge=1, le=6)
     spin_views_shift_px: float = option(2.0, "each view's facet image may shift this many pixels (the fit's and "
                                              "the camera's translation error)", ge=0, le=6)
     spin_views_min_visible: float = option(0.15, "a view is used where it sees this fraction of the "
                                                  "spin-sensitive surface", gt=0, le=1)
-    spin_views_max: int = option(24, "at most this many views (those that see the most)", ge=1)
+    spin_views_max: int = option(24, "at most this many views (those that see the most; 16 lost accuracy on the "
+                                     "M8 fields, docs/fit.md)", ge=1)
     spin_views_min: int = option(3, "the spin is read from the views only where this many see it", ge=1)
+    spin_views_coarse: int = option(8, "the coarse grid of spins is scored on this many of the views (those "
+                                       "that see the most); the 1-degree steps on all", ge=1)
     spin_views_step_deg: float = option(5.0, "coarse grid of spins over the symmetry period, deg", gt=0, le=15)
+    spin_views_window_deg: float = option(10.0, "where the field already read a part's spin, the views search only "
+                                                "+- this about it (the whole period where the optimum is at its edge; "
+                                                "0: always the whole period), deg", ge=0)
     spin_views_min_contrast: float = option(0.05, "the views' score must vary by this fraction of its minimum "
                                                   "over the period (else the spin is not observable there)", gt=0)
     views_model_margin: float = option(0.01, "where a result's runner-up is another model within this fitness "
