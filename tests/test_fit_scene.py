@@ -78,7 +78,11 @@ def test_every_object_found_with_the_right_model_and_no_phantoms(fitted):
 
 
 def test_margins_separate_the_bolt_lengths(fitted):
+    """Every hex bolt beats the best other model at its place by > 0.02, so every other bolt length
+    there is at least that far behind. Which model comes second depends on the hypothesis set (with
+    each model's starts thinned by its symmetry, a socket screw of the same length can rank above a
+    bolt of another length); the margin is what separates."""
     _, _, _, results, _ = fitted
     for r in results:
         if "hex_bolt" in r.model:
-            assert "hex_bolt" in r.runner_up and r.margin > 0.02, (r.name, r.runner_up, r.margin)
+            assert r.runner_up and r.runner_up != r.model and r.margin > 0.02, (r.name, r.runner_up, r.margin)

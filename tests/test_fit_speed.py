@@ -88,7 +88,7 @@ def test_the_fast_fit_on_the_ideal_scene_finds_every_part_as_the_full_hypothesis
     from fitngp.fitting.metrics import match_to_truth
     from fitngp.fitting.optimise import fit_objects
     from fitngp.fitting.proposals import propose_from_density
-    from fitngp.resources import config_path
+    from fitngp.resources import config_dir
     from fitngp.sim.scene import load_scene
 
     torch.set_num_threads(1)
@@ -98,7 +98,7 @@ def test_the_fast_fit_on_the_ideal_scene_finds_every_part_as_the_full_hypothesis
     c = np.array([scene.centre[0], scene.centre[1], scene.table_z])
     props, _ = propose_from_density(ideal, c + [-0.1, -0.1, -0.01], c + [0.1, 0.1, 0.06], scene.table_z,
                                     voxel=cfg.proposal_voxel_m, beta_len=beta_length(cfg))
-    cat = load_catalogue(config_path("objects/m8.yaml"))
+    cat = load_catalogue(config_dir() / "objects" / "m8.yaml")
     truth = [(o.model, o.base_T_obj) for o in scene.objects]
     fast = fit_objects(ideal, cat, props, cfg, table_z=scene.table_z)
     full = fit_objects(ideal, cat, props, replace(cfg, symmetric_hypotheses=False, polish_gap=1.0),
