@@ -54,6 +54,10 @@ def check_refused(capsys, argv, where: str | None, words: str) -> str:
         ("camera:\n  hand_eye_file: /nonexistent/he.yaml\n", 2, "camera.hand_eye_file", "no such file"),
         ("objects:\n  catalogue: /nonexistent/objects.yaml\n", 2, "objects.catalogue", "no such file"),
         ("sim:\n  scene: nosuch\n", 2, "sim.scene", "unknown scene"),
+        ("cell:\n  stages: [scan, field]\n", 2, "cell.stages", "nothing reads another list"),
+        ("cell:\n  stages: [calibrate, scan, field, propose, fit, report]\n", 2, "cell.stages", "always runs"),
+        ("sim:\n  faults:\n    fit_device_lost_at: 1.5\n", 3, "sim.faults.fit_device_lost_at", "1"),
+        ("field:\n  voxel_schedule: [-0.004]\n  schedule_at: [0.0]\n", 2, "field.voxel_schedule", "> 0"),
     ],
 )
 def test_fitngp_config_refuses_with_file_line_key(tmp_path, capsys, text, line, key, words):
@@ -324,17 +328,6 @@ def test_a_symmetry_the_mesh_has_is_accepted(tmp_path, capsys, mesh, symmetry):
                           f"    symmetry: {symmetry}\n", "objects.yaml")
     p = write(tmp_path, f"objects:\n  catalogue: {cat}\n")
     assert main(["config", "--config", str(p)]) == 0, capsys.readouterr().err
-
-
-@pytest.mark.parametrize("text, line, key, words", [
-    ("cell:\n  stages: [scan, field]\n", 2, "cell.stages", "nothing reads another list"),
-    ("cell:\n  stages: [calibrate, scan, field, propose, fit, report]\n", 2, "cell.stages", "always runs"),
-    ("sim:\n  faults:\n    fit_device_lost_at: 1.5\n", 3, "sim.faults.fit_device_lost_at", "1"),
-    ("field:\n  voxel_schedule: [-0.004]\n  schedule_at: [0.0]\n", 2, "field.voxel_schedule", "> 0"),
-])
-def test_more_keys_refused_with_file_line_key(tmp_path, capsys, text, line, key, words):
-    p = write(tmp_path, text)
-    check_refused(capsys, ["config", "--config", str(p)], f"{p}:{line}: {key}:", words)
 
 
 # --- a resume keeps what its unfinished stages depend on --------------------------------------

@@ -116,20 +116,23 @@ def config_with(tmp: Path, **faults) -> Path:
     return p
 
 
+def reference_run(tmp_path_factory, name: str, config: Path) -> Path:
+    """An uninterrupted headless run of ``config``: what a faulted-then-resumed run must match."""
+    out = tmp_path_factory.mktemp(name)
+    assert main(["run", "--headless", "--sim", "--config", str(config), "--out", str(out)]) == 0
+    return the_run(out)
+
+
 @pytest.fixture(scope="module")
 def clean(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("clean")
-    assert main(["run", "--headless", "--sim", "--config", str(TINY), "--out", str(out)]) == 0
-    run = the_run(out)
+    run = reference_run(tmp_path_factory, "clean", TINY)
     assert objects(run), "the reference run must fit something for the poses to be compared"
     return run
 
 
 @pytest.fixture(scope="module")
 def clean_local(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("clean_local")
-    assert main(["run", "--headless", "--sim", "--config", str(TINY_LOCAL), "--out", str(out)]) == 0
-    run = the_run(out)
+    run = reference_run(tmp_path_factory, "clean_local", TINY_LOCAL)
     assert json.loads((run / "field" / "report.json").read_text())["local_fields"], "no local field to stop"
     return run
 

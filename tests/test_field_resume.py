@@ -85,7 +85,7 @@ def test_an_interrupted_field_resumes_to_the_uninterrupted_one(finished, tmp_pat
         assert rep["stopped_by"] == "stopped" and rep["steps"] == 13
     else:  # the process dies between checkpoints: the one of step 20 is what is on disk
         class Killed(Exception):
-            pass
+            """The process killed between two checkpoints."""
 
         def die_before_the_checkpoint_of_step_30(p):
             if p.step >= 30:

@@ -70,15 +70,16 @@ def update_local_fields(field: Field, dataset: Dataset, boxes: list[tuple[np.nda
         torch.set_num_threads(cfg.threads)
     n = len(dataset)
     poses = dataset.poses()
-    old = field.refined_poses
-    if old is not None:
-        old = np.asarray(old, float)
-        k = min(len(old), n)
-        keep = [i for i in range(n) if i not in set(new_frames)]
+    if field.refined_poses is not None:
+        # the field's refined poses are those of the frames it had: every frame but the new ones
+        # (a first update), or every frame (an update resumed after its poses were saved)
+        old = np.asarray(field.refined_poses, float)
+        new = set(new_frames)
+        keep = [i for i in range(n) if i not in new]
         if len(old) == len(keep):
             poses[keep] = old
         elif len(old) == n:
-            poses[:k] = old[:k]
+            poses[:] = old
     report: dict[str, Any] = {"poses": refine_new_poses(field, dataset, poses, new_frames, cfg), "boxes": []}
     done: set[int] = set()
     for c, (lo, hi) in zip(centres, boxes):
