@@ -16,8 +16,10 @@ from fitngp.fitting.field.synthetic import write_scene
 
 
 def local_config():
+    # 40 steps: too few for parts to grow solid from the default transparent start, so this field
+    # starts in the fog (raw -4) that its objects' cells keep: local fields need solid clusters
     return tiny_config(max_steps=40, voxel_schedule=(0.004,), schedule_at=(0.0,), local_fields=True,
-                       local_steps=4, local_voxel=0.002, max_local_fields=3, refine_poses=False)
+                       local_steps=4, local_voxel=0.002, max_local_fields=3, refine_poses=False, density_init=-4.0)
 
 
 @pytest.fixture(scope="module")

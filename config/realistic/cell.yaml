@@ -18,11 +18,8 @@ sim:
     distortion: [-0.08, 0.03, 0.0004, -0.0003, 0.0]
 field:
   threads: 1
-  # measured on `fitngp bench realistic --quick` (docs/field.md, docs/bench/realistic/README.md):
-  # with the baseline's settings r1's field stayed 80% occupied at 91 samples a ray; with these
-  # it clears to 7% at 2.8 samples a ray (19k rays/s instead of 3.8k)
-  lambda_sparsity: 0.01          # 10x the default: free space clears in ~100 steps on these renders
-  lambda_entropy: 0.003
+  # the default penalties: the field starts transparent (field.density_init), so free space is
+  # clear without the 10x opacity penalty that also removed the parts (docs/bench/realistic/README.md)
   appearance: true               # each image's exposure and white balance vary
   per_frame_lr_scale: 1.0        # a real arm: every view has its own pose error
   lr_pose_translation: 1.0e-4

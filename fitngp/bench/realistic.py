@@ -57,12 +57,12 @@ class Suite:
 
 ALL_SCENES = ("r1_fasteners", "r2_brackets_touching", "r3_plate_and_thin", "r4_dark_plastic", "r5_dense_touching",
               "r6_all_families")
-FULL = Suite(ALL_SCENES, views=40, spp=8, width=640, height=480, steps=400, local_steps=40, cap_s=420.0)
-"""40 of the plan's 78 views at 8 spp (3.7-6 s a view on this shared 2-core machine) and a 400-step
-field, to fit the 60 minutes: reduced from the cell's 78 views and 800 steps (the renders of 78
-views at 16 spp alone would take ~10 min a scene here)."""
-QUICK = Suite(ALL_SCENES[:2], views=24, spp=6, width=640, height=480, steps=300, local_steps=30, cap_s=300.0)
-"""Two scenes, 24 views at 6 spp, a 300-step field: ~10-15 min."""
+FULL = Suite(ALL_SCENES, views=40, spp=4, width=640, height=480, steps=800, local_steps=60, cap_s=600.0)
+"""40 of the plan's 78 views at 4 spp (denoised) and the cell's default field budget (800 global steps,
+60 per local field, the 600 s cap): the views are reduced from the cell's 78 to fit the hour on a
+2-core machine."""
+QUICK = Suite(ALL_SCENES[:2], views=24, spp=6, width=640, height=480, steps=800, local_steps=60, cap_s=600.0)
+"""Two scenes, 24 views at 6 spp, the default field budget: ~15 min."""
 SMOKE = Suite(ALL_SCENES[1:2], views=6, spp=2, width=96, height=72, steps=6, local_steps=4, cap_s=60.0)
 """Seconds-sized, for the tests (numbers meaningless)."""
 

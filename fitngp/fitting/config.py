@@ -43,10 +43,14 @@ class FieldConfig:
     lr_colour: float = option(0.05, "Adam learning rate of the colour grid and table texture", gt=0)
     lr_mlp: float = option(2e-3, "Adam learning rate of the colour MLP", gt=0)
     density_scale: float = option(2000.0, "sigma = density_scale * softplus(raw), 1/m", gt=0)
+    density_init: float = option(
+        -6.0, "starting raw density of the grid: softplus(-6) * density_scale = 5/m, a box that starts transparent "
+              "(-4, 36/m, starts as a fog that a mat-coloured scene never clears: docs/field.md)")
     occupancy_every: int = option(16, "steps between occupancy-grid updates (empty-space pruning)", ge=1)
     occupancy_threshold: float = option(0.01, "a cell stays occupied while its opacity per step exceeds this",
                                         gt=0, lt=1)
-    warmup_steps: int = option(24, "steps before the first pruning and before pose refinement", ge=0)
+    warmup_steps: int = option(80, "steps before the first pruning and before pose refinement (from a transparent "
+                                   "start, thin parts need ~80 steps to pass the occupancy threshold)", ge=0)
     lambda_distortion: float = option(
         0.0, "weight of the distortion loss on the normalised ray span (0: it hurt with the table plane)", ge=0)
     lambda_sparsity: float = option(0.001, "weight of the mean opacity per ray of the objects (clears fog)", ge=0)

@@ -67,7 +67,7 @@ class FieldModel(nn.Module):
 
     def __init__(self, box_min, box_max, voxel: float, colour_voxel_ratio: float = 2.0,
                  colour_features: int = 12, table_texel: float = 0.0005, density_scale: float = 2000.0,
-                 step_ratio: float = 0.5, device: torch.device | str = "cpu", density_init: float = -4.0):
+                 step_ratio: float = 0.5, device: torch.device | str = "cpu", density_init: float = -6.0):
         super().__init__()
         device = torch.device(device)
         bmin = torch.as_tensor(box_min, dtype=torch.float32, device=device)

@@ -554,7 +554,8 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
     truth_cams = _truth_cameras(dataset, truth)
 
     model = FieldModel(box_min, box_max, cfg.voxel_schedule[0], cfg.colour_voxel_ratio, cfg.colour_features,
-                       cfg.table_texel, cfg.density_scale, cfg.step_ratio, device=dev)
+                       cfg.table_texel, cfg.density_scale, cfg.step_ratio, device=dev,
+                       density_init=cfg.density_init)
     poses = PoseCorrections(nominal, device=dev)
     local_frac = cfg.local_budget_fraction if cfg.local_fields else 0.0
     global_budget = cfg.budget_s * (1.0 - local_frac)
@@ -1008,7 +1009,7 @@ def train_local_field(dataset: Dataset, box_min, box_max, config: FieldConfig, p
     rays = box_rays(dataset, frames, poses, lo, hi, 1, dev, images=images)
     v1 = cfg.local_voxel
     model = FieldModel(lo, hi, 2 * v1, cfg.colour_voxel_ratio, cfg.colour_features, cfg.table_texel,
-                       cfg.density_scale, cfg.step_ratio, device=dev)
+                       cfg.density_scale, cfg.step_ratio, device=dev, density_init=cfg.density_init)
     if init_from is not None:
         _init_from(model, init_from)
     all_rays = len(rays)
