@@ -73,3 +73,34 @@ def test_fragments_of_one_part_merge_into_one_proposal_when_asked():
     assert len(apart) == 3 and len(merged) == 2
     big = max(merged, key=lambda p: p.volume_mm3)
     assert abs(big.centre[0] - 0.004) < 0.001 and big.extent[0] > 0.013
+
+
+def test_a_cluster_with_nothing_under_it_is_set_aside_as_floating():
+    """Parts rest on the table or on a part they touch: a blob 40 mm up in the air (a floater of the
+    field, as they form near the box's top) is not proposed; a part on the table, and a block with a
+    second block stacked on it (one cluster), are."""
+    import torch
+
+    from fitngp.fitting.workflow import propose
+
+    class Scene:
+        device = torch.device("cpu")
+        table_z = 0.0
+        box = (np.array([0.35, -0.05, 0.0]), np.array([0.55, 0.05, 0.08]))
+
+        def density(self, p):
+            on_table = torch.cdist(p, torch.tensor([[0.42, 0.0, 0.004]])).min(1).values < 0.004
+            stack = ((p[:, 0] - 0.48).abs() < 0.005) & (p[:, 1].abs() < 0.005) & (p[:, 2] < 0.03)
+            floater = torch.cdist(p, torch.tensor([[0.45, 0.03, 0.045]])).min(1).values < 0.004
+            return torch.where(on_table | stack | floater, torch.full_like(p[:, 0], 1e5), torch.zeros_like(p[:, 0]))
+
+    cfg = FitConfig(proposal_voxel_m=0.001, table_from_density=False)
+    found = propose(Scene(), cfg, (0.45, 0.0, 0.0), 0.0)
+    centres = sorted(round(float(p.centre[0]), 2) for p in found.proposals)
+    assert centres == [0.42, 0.48]
+    assert len(found.floating) == 1 and abs(found.floating[0].centre[2] - 0.045) < 0.002
+    assert found.ignored().endswith("1 floating cluster ignored)")
+    assert found.to_json()["floating"][0]["centre_m"][1] == found.floating[0].centre[1]
+    off = propose(Scene(), FitConfig(proposal_voxel_m=0.001, table_from_density=False, max_float_m=0.0),
+                  (0.45, 0.0, 0.0), 0.0)
+    assert len(off.proposals) == 3 and not off.floating

@@ -360,7 +360,7 @@ def propose_stage(ctx: StageContext) -> bool:
     atomic_write_json(ctx.run.proposals_path, found.to_json())
     ctx.progress(1, 1, f"{len(found.proposals)} clusters")
     ctx.log(f"{len(found.proposals)} object proposals above the table at z = {1000 * found.table_z:.1f} mm"
-            + (f" ({len(found.specks)} specks ignored)" if found.specks else ""))
+            + found.ignored())
     if not found.proposals:
         ctx.log(why_nothing_found(fld, cfg.fit, found), "warning")
     return True

@@ -97,15 +97,16 @@ def cmd_fit(args) -> int:
 
     table_z = dataset_table_z(dataset, cfg)
     found = propose(field, fc, look_centre(field, dataset, table_z), table_z)
-    print(f"proposals: {len(found.proposals)} clusters above the table at z = {found.table_z * 1000:.1f} mm "
-          f"({len(found.specks)} specks ignored)", file=sys.stderr)
+    print(f"proposals: {len(found.proposals)} clusters above the table at z = {found.table_z * 1000:.1f} mm"
+          f"{found.ignored()}", file=sys.stderr)
     if not found.proposals:
         print(why_nothing_found(field, fc, found), file=sys.stderr)
     views = PosedViews.from_dataset(dataset, getattr(field, "refined_poses", None)) if fc.spin_views else None
     results, report = fit(field, catalogue, found.proposals, fc, found.table_z, views=views, progress=progress)
     print(file=sys.stderr)
     report.update({"field_s": t_field, "table_z": found.table_z, "search_box": [found.lo.tolist(), found.hi.tolist()],
-                   "clusters": [p.to_json() for p in found.proposals], "specks": len(found.specks)})
+                   "clusters": [p.to_json() for p in found.proposals], "specks": len(found.specks),
+                   "floating": len(found.floating)})
 
     if truth is not None:
         score(results, truth[0], report, models)

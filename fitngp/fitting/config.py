@@ -253,6 +253,9 @@ class FitConfig:
                                        "(fitngp fields model the table as a plane, not density)", ge=-1)
     table_clearance_m: float = option(0.0006, "matter this far above the table plane belongs to objects, m", ge=0)
     min_cluster_mm3: float = option(20.0, "clusters smaller than this are noise, mm^3", ge=0)
+    max_float_m: float = option(0.01, "a cluster whose bottom is higher than this above the table has nothing "
+                                      "under it (parts rest on the table or on a part they touch): a floater of "
+                                      "the field, set aside, m (0: off)", ge=0)
     proposal_merge_m: float = option(0.0, "occupied cells closer than this are one cluster (a part whose field "
                                           "came out in fragments), m; 0: only touching cells", ge=0, le=0.05)
     search_half_xy_m: float = option(0.15, "half size of the proposal search box around the scan centre, m", gt=0)

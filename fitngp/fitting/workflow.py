@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from dataclasses import field as dc_field
 from typing import Any
 
 import numpy as np
@@ -56,17 +57,26 @@ def search_box(field: Any, cfg: FitConfig, scan_centre: Sequence[float],
 @dataclass
 class Proposals:
     """What :func:`propose` found: the table plane, the search box and the clusters above it
-    (``specks``: those too small to be an object)."""
+    (``specks``: those too small to be an object; ``floating``: those with nothing under them)."""
 
     table_z: float
     lo: np.ndarray
     hi: np.ndarray
     proposals: list[Proposal]
     specks: list[Proposal]
+    floating: list[Proposal] = dc_field(default_factory=list)
 
     def to_json(self) -> dict[str, Any]:
         return {"table_z": self.table_z, "search_box": [self.lo.tolist(), self.hi.tolist()],
-                "proposals": [p.to_json() for p in self.proposals], "specks": [p.to_json() for p in self.specks]}
+                "proposals": [p.to_json() for p in self.proposals], "specks": [p.to_json() for p in self.specks],
+                "floating": [p.to_json() for p in self.floating]}
+
+    def ignored(self) -> str:
+        """What was set aside, for the log: '' or ' (3 specks, 1 floating cluster ignored)'."""
+        n, f = len(self.specks), len(self.floating)
+        parts = [f"{n} speck{'s' * (n != 1)}"] if n else []
+        parts += [f"{f} floating cluster{'s' * (f != 1)}"] if f else []
+        return f" ({', '.join(parts)} ignored)" if parts else ""
 
 
 def proposals_from_json(entries: list[dict[str, Any]]) -> list[Proposal]:
@@ -89,7 +99,15 @@ def propose(field: Any, cfg: FitConfig, scan_centre: Sequence[float], table_z: f
                                             beta_len=beta_length(cfg), occupied=cfg.proposal_occupancy,
                                             clearance=cfg.table_clearance_m, min_volume_mm3=cfg.min_cluster_mm3,
                                             merge=cfg.proposal_merge_m)
-    return Proposals(z, lo, hi, props, small)
+    # parts rest on the table, or on a part they touch (then both are one cluster): a cluster whose
+    # bottom is far above the table is a floater of the field (the box's top, near the cameras)
+    floating = [p for p in props if _bottom(p) > z + cfg.max_float_m] if cfg.max_float_m > 0 else []
+    props = [p for p in props if not any(p is f for f in floating)]
+    return Proposals(z, lo, hi, props, small, floating)
+
+
+def _bottom(p: Proposal) -> float:
+    return float(np.asarray(p.centre)[2] - 0.5 * np.asarray(p.extent)[2])
 
 
 def why_nothing_found(field: Any, cfg: FitConfig, found: Proposals) -> str:
