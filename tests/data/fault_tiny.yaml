@@ -20,6 +20,8 @@ field:
   schedule_at: [0.0]
   eval_every_steps: 10
   warmup_steps: 8
+  # a field this short does not grow its parts from the default transparent start: start in fog
+  density_init: -4.0
   lr_density: 0.2
   lambda_sparsity: 0.01
   occupancy_every: 8

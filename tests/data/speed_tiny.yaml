@@ -12,6 +12,8 @@ field:
   max_steps: 60
   local_steps: 4
   warmup_steps: 8
+  # a field this short does not grow its parts from the default transparent start: start in fog
+  density_init: -4.0
   occupancy_every: 8
   downscale: 1
   batch_rays: 2048
