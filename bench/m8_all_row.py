@@ -19,12 +19,11 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-import numpy as np
-
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from fitngp.bench import paper as P  # noqa: E402
+from fitngp.bench.store import markdown_table  # noqa: E402
 from fitngp.config import load_config  # noqa: E402
 
 
@@ -57,24 +56,20 @@ def main() -> int:
         print(f"{scene}: done in {case['wall_s']:.0f} s", flush=True)
 
     def row(name: str, cs: list[dict]) -> dict:
-        cat = {k: [v for c in cs for v in c[k]] for k in ("pair_translation_mm", "pair_rotation_deg",
-                                                           "abs_translation_mm", "abs_rotation_deg")}
-        at, ar = np.array(cat["abs_translation_mm"]), np.array(cat["abs_rotation_deg"])
-        return {"scene": name, "found": sum(c["found"] for c in cs), "objects": sum(c["objects"] for c in cs),
-                "within_5mm_5deg": int(((at <= 5) & (ar <= 5)).sum()),
-                "pair_mm": float(np.median(cat["pair_translation_mm"])),
-                "pair_deg": float(np.median(cat["pair_rotation_deg"])),
-                "abs_mm": float(np.median(at)), "abs_deg": float(np.median(ar)),
+        p = P.pooled(cs)  # the paper's medians over all pairs / objects of the cases
+        return {"scene": name, "found": p["found"], "objects": p["objects"],
+                "within_5mm_5deg": int(round(p["success_5"] * p["objects"])),
+                **{k: p[k] for k in ("pair_mm", "pair_deg", "abs_mm", "abs_deg")},
                 "field_steps": [c["field_steps"] for c in cs], "psnr": [round(c["psnr"], 2) for c in cs],
                 "field_s": [round(c["field_s"]) for c in cs]}
 
     rows = [row(c["scene"], [c]) for c in cases] + [row("all", cases)]
-    print("| scene | found | within 5 mm / 5° | pair median mm / ° | absolute median mm / ° | field steps | PSNR dB |")
-    print("| --- | --- | --- | --- | --- | --- | --- |")
-    for r in rows:
-        print(f"| {r['scene']} | {r['found']}/{r['objects']} | {r['within_5mm_5deg']} | {r['pair_mm']:.2f} / "
-              f"{r['pair_deg']:.2f} | {r['abs_mm']:.2f} / {r['abs_deg']:.2f} | "
-              f"{', '.join(map(str, r['field_steps']))} | {', '.join(map(str, r['psnr']))} |")
+    print(markdown_table(
+        ["scene", "found", "within 5 mm / 5°", "pair median mm / °", "absolute median mm / °", "field steps",
+         "PSNR dB"],
+        [[r["scene"], f"{r['found']}/{r['objects']}", r["within_5mm_5deg"], f"{r['pair_mm']:.2f} / {r['pair_deg']:.2f}",
+          f"{r['abs_mm']:.2f} / {r['abs_deg']:.2f}", ", ".join(map(str, r["field_steps"])),
+          ", ".join(map(str, r["psnr"]))] for r in rows]))
     if a.json:
         conf = a.config.resolve()
         conf_name = str(conf.relative_to(ROOT)) if conf.is_relative_to(ROOT) else conf.name

@@ -91,11 +91,11 @@ def test_a_late_view_with_a_wrong_pose_gets_it_refined(tmp_path):
     c, s = np.cos(np.radians(1.5)), np.sin(np.radians(1.5))
     T[:3, :3] = T[:3, :3] @ np.array([[1.0, 0, 0], [0, c, -s], [0, s, c]])
     ds.frames[late] = replace(ds.frames[late], base_T_cam=T)
+    # density_init -4: from the default transparent start, the tiny field is too faint at step 32 for
+    # the late view's alignment to halve its error in this 160-step budget (8.0 -> 5.5 mm)
     cfg = tiny_config(max_steps=160, stream_min_views=6, stream_poll_steps=5, stream_lead=0.75,
                       per_frame_lr_scale=1.0, pose_start=0.2, pose_accumulate=8, stream_align_iterations=40,
                       holdout_every=0, density_init=-4.0)
-    # (-4: from the default transparent start, the tiny field is too faint at step 32 for the late
-    # view's alignment to halve its error in this 160-step budget: 8.0 -> 5.5 mm)
     order = [4, 0, 9, 13, 7, 1, 12, 3, 10, 5, 8, 11, 6, late]
     intake, _ = _intake(ds, 6, order)
     field, rep = train_field(ds, cfg, tmp_path / "out", intake=intake)

@@ -101,13 +101,9 @@ def propose(field: Any, cfg: FitConfig, scan_centre: Sequence[float], table_z: f
                                             merge=cfg.proposal_merge_m)
     # parts rest on the table, or on a part they touch (then both are one cluster): a cluster whose
     # bottom is far above the table is a floater of the field (the box's top, near the cameras)
-    floating = [p for p in props if _bottom(p) > z + cfg.max_float_m] if cfg.max_float_m > 0 else []
-    props = [p for p in props if not any(p is f for f in floating)]
-    return Proposals(z, lo, hi, props, small, floating)
-
-
-def _bottom(p: Proposal) -> float:
-    return float(np.asarray(p.centre)[2] - 0.5 * np.asarray(p.extent)[2])
+    floats = [cfg.max_float_m > 0 and p.centre[2] - 0.5 * p.extent[2] > z + cfg.max_float_m for p in props]
+    return Proposals(z, lo, hi, [p for p, f in zip(props, floats) if not f], small,
+                     [p for p, f in zip(props, floats) if f])
 
 
 def why_nothing_found(field: Any, cfg: FitConfig, found: Proposals) -> str:
