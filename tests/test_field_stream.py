@@ -140,3 +140,40 @@ def test_step_cap_paces_by_views():
     assert step_cap(800, 0.75, 39, 78) == 300
     assert step_cap(800, 0.75, 78, 78) == 600
     assert step_cap(800, 1.0, 90, 78) == 800
+
+
+def test_cells_a_late_view_first_sees_are_not_pruned_before_their_warm_up():
+    """A transparent field prunes every cell still at its initial density once the warm-up is
+    over. While a scan streams in, the cells the newest view is the first to see must stay
+    occupied for a warm-up of their own, or a part only the later views see is pruned before
+    its first ray lands and never grows back; cells no view has seen may go (no ray reaches them)."""
+    from fitngp.camera import Intrinsics
+    from fitngp.fitting.field.model import FieldModel
+    from fitngp.fitting.field.stream import SeenCells
+
+    lo, hi = torch.tensor([0.0, 0.0, 0.0]), torch.tensor([0.2, 0.2, 0.04])
+    model = FieldModel(lo, hi, 0.004)
+    K = Intrinsics(fx=200.0, fy=200.0, cx=32.0, cy=24.0, width=64, height=48)
+
+    def looking_down_at(x, y):
+        T = np.eye(4)
+        T[:3, :3] = np.diag([1.0, -1.0, -1.0])   # OpenCV axes, z down onto the table
+        T[:3, 3] = [x, y, 0.3]
+        return T
+
+    seen = SeenCells(lo, hi)
+    seen.mark(K, looking_down_at(0.05, 0.05), step=0)     # the first views: one corner of the box
+    xs, ys, _ = model.cell_centres_axes()
+    near = (torch.abs(xs - 0.05) < 0.01)[:, None] & (torch.abs(ys - 0.05) < 0.01)[None, :]
+    far = (torch.abs(xs - 0.15) < 0.01)[:, None] & (torch.abs(ys - 0.15) < 0.01)[None, :]
+    # during the warm-up nothing is pruned anyway; after it, neither corner is kept: the first is
+    # trained and the second is seen by no view yet
+    assert seen.keep(model, 100, grace=80) is None
+    model.update_occupancy(0.01, keep=seen.keep(model, 100, grace=80))
+    assert not model.occupancy[far].any() and not model.occupancy[near].any()
+    # a view of the far corner lands at step 100: its cells are occupied again until step 180
+    seen.mark(K, looking_down_at(0.15, 0.15), step=100)
+    for step, kept in ((120, True), (179, True), (180, False)):
+        model.update_occupancy(0.01, keep=seen.keep(model, step, grace=80))
+        assert bool(model.occupancy[far].all()) is kept, step
+        assert not model.occupancy[near].any()

@@ -115,7 +115,9 @@ class FieldConfig:
     # --- training while the scan runs (fitting/field/stream.py)
     stream: bool = option(False, "the job's field trains while the scan runs, taking each view as it lands "
                                  "(off: it starts after the scan, and the same seed gives the same field)")
-    stream_min_views: int = option(8, "streaming: views on disk before training starts", ge=2)
+    stream_min_views: int = option(24, "streaming: views on disk before training starts (with fewer, the table's "
+                                       "texture explains a small part and its cells are pruned: "
+                                       "docs/bench/speed/stream_job.md)", ge=2)
     stream_lead: float = option(0.75, "streaming: with k of n views in, training may run to this × max_steps × k/n "
                                       "steps (so every view gets the last 1 − this of the steps)", gt=0, le=1)
     stream_poll_steps: int = option(10, "streaming: look for new views every this many steps", ge=1)

@@ -135,22 +135,31 @@ class FieldModel(nn.Module):
         return self.density_scale * F.softplus(self.density.vertex_values()[..., 0])
 
     @torch.no_grad()
-    def update_occupancy(self, threshold: float, dilate: bool = True) -> float:
+    def update_occupancy(self, threshold: float, dilate: bool = True, keep: torch.Tensor | None = None) -> float:
         """Recompute the occupancy of every cell from the density; returns the occupied fraction.
 
         A cell is occupied when the opacity of one marching step at the largest σ of its 8
         vertices exceeds ``threshold`` (a trilinear interpolant never exceeds its corners, so
         no sample that matters is pruned). Dilating by one cell lets surfaces still forming
-        grow into their neighbours.
+        grow into their neighbours. ``keep``: a bool mask over the cells that stay occupied
+        whatever their density (cells no training view has looked at yet, while a scan streams in).
         """
         s = self.vertex_sigma()[None, None]
         cell_max = F.max_pool3d(s, kernel_size=2, stride=1)
         occ = (1 - torch.exp(-cell_max * self.step)) > threshold
         if dilate:
             occ = F.max_pool3d(occ.float(), kernel_size=3, stride=1, padding=1) > 0
-        self.occupancy = occ[0, 0]
+        self.occupancy = occ[0, 0] if keep is None else occ[0, 0] | keep
         self._update_top()
         return float(self.occupancy.float().mean())
+
+    @torch.no_grad()
+    def cell_centres_axes(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The occupancy cells' centres along x, y and z (m): cell (i, j, k) is at (x[i], y[j], z[k])."""
+        v = self.density.voxel
+        X, Y, Z = self._cells()
+        return tuple(self.box_min[a] + (torch.arange(n, device=self.device, dtype=torch.float32) + 0.5) * v[a]
+                     for a, n in enumerate((X, Y, Z)))  # type: ignore[return-value]
 
     def _update_top(self) -> None:
         """Height of the highest occupied cell: rays start marching there (objects are low and

@@ -134,6 +134,61 @@ def reorder_frames(poses, rays: RayTable, order: list[int]):
     return out, moved, to_frame.cpu().tolist()
 
 
+class SeenCells:
+    """Where the streamed views have looked: for each cell of a coarse grid over the field's box,
+    the global step at which it first fell inside a training view's frustum.
+
+    The field starts transparent (``field.density_init``), so once the warm-up is over the
+    occupancy update prunes every cell whose density is still the initial one. After the scan
+    that is right: every cell a view sees has been trained. While the scan streams in it is not:
+    a part that only the later views see would be pruned before its first ray lands, and a
+    pruned cell gets no gradient, so it never grows back. :meth:`keep` gives the cells the
+    occupancy must keep: those a view first saw fewer than ``grace`` steps ago (the warm-up the
+    whole box had). Cells no view has seen yet may be pruned (no training ray reaches them, and
+    keeping them would raise the marching start to the box's top), and are occupied again when
+    the first view that sees them lands: their density is still the initial one.
+    """
+
+    def __init__(self, box_min: torch.Tensor, box_max: torch.Tensor, cell_m: float = 0.004):
+        lo = box_min.detach().float()
+        ext = box_max.detach().float() - lo
+        self.n = [max(1, int(np.ceil(float(e) / cell_m))) for e in ext]
+        self.lo = lo
+        self.size = ext / torch.tensor(self.n, dtype=torch.float32, device=lo.device)
+        axes = [lo[a] + (torch.arange(n, device=lo.device, dtype=torch.float32) + 0.5) * self.size[a]
+                for a, n in enumerate(self.n)]
+        g = torch.meshgrid(*axes, indexing="ij")
+        self.centres = torch.stack(g, -1).reshape(-1, 3)
+        self.first = torch.full((len(self.centres),), np.iinfo(np.int64).max, dtype=torch.int64, device=lo.device)
+        self._index: dict[tuple[int, ...], tuple[torch.Tensor, ...]] = {}
+
+    def mark(self, intrinsics, base_T_cam: np.ndarray, step: int) -> None:
+        """The cells inside one view's frustum (pinhole, no distortion: a cell is 4 mm) are seen at ``step``."""
+        T = torch.as_tensor(np.asarray(base_T_cam, float), dtype=torch.float32, device=self.centres.device)
+        pc = (self.centres - T[:3, 3]) @ T[:3, :3]
+        z = pc[:, 2]
+        zs = z.clamp_min(1e-6)
+        u = intrinsics.fx * pc[:, 0] / zs + intrinsics.cx
+        v = intrinsics.fy * pc[:, 1] / zs + intrinsics.cy
+        inside = (z > 0.01) & (u >= 0) & (u < intrinsics.width) & (v >= 0) & (v < intrinsics.height)
+        self.first[inside] = torch.minimum(self.first[inside], torch.full_like(self.first[inside], int(step)))
+
+    def keep(self, model, step: int, grace: int) -> torch.Tensor | None:
+        """A bool mask over ``model``'s occupancy cells (its present resolution): the cells to keep
+        occupied at ``step``; None where there are none."""
+        coarse = (self.first <= int(step)) & (self.first > int(step) - int(grace))
+        if not bool(coarse.any()):
+            return None
+        xs, ys, zs = model.cell_centres_axes()
+        key = (len(xs), len(ys), len(zs))
+        if key not in self._index:
+            self._index[key] = tuple(((c - self.lo[a]) / self.size[a]).long().clamp(0, self.n[a] - 1)
+                                     for a, c in enumerate((xs, ys, zs)))
+        ix, iy, iz = self._index[key]
+        c3 = coarse.reshape(self.n)
+        return c3[ix[:, None, None], iy[None, :, None], iz[None, None, :]]
+
+
 def step_cap(max_steps: int, lead: float, landed: int, expected: int) -> int:
     """The last global step a streaming trainer may take with ``landed`` of ``expected`` views in."""
     return int(max_steps * lead * min(landed, expected) / max(expected, 1))

@@ -33,6 +33,7 @@ from fitngp.fitting.field.grid import Texture2D
 from fitngp.fitting.field.model import FieldModel, RayBundle
 from fitngp.fitting.field.poses import DEG, PoseCorrections, predict_corrections
 from fitngp.fitting.field.stream import (
+    SeenCells,
     ViewIntake,
     align_new_frames,
     concat_rays,
@@ -127,6 +128,13 @@ class _Trainer:
         self.samples_per_ray = 0.0
         self.occupied = 1.0
         self.pruned = False  # True once the occupancy reflects a trained density (warm start)
+        self.seen: SeenCells | None = None  # streaming: where the landed views have looked
+
+    def update_occupancy(self) -> float:
+        """The model's occupancy from its density; while a scan streams in, the cells the views
+        have not looked at for ``warmup_steps`` yet stay occupied (stream.SeenCells)."""
+        keep = None if self.seen is None else self.seen.keep(self.model, self.step, self.cfg.warmup_steps)
+        return self.model.update_occupancy(self.cfg.occupancy_threshold, keep=keep)
 
     def _pose_opt(self) -> torch.optim.Optimizer:
         c = self.cfg
@@ -153,7 +161,7 @@ class _Trainer:
             if self.step >= self.cfg.warmup_steps or self.pruned:
                 # the resampled density is the same function: prune it at once (resetting to
                 # all-occupied cost a local field ~15× in samples until its next update)
-                self.occupied = self.model.update_occupancy(self.cfg.occupancy_threshold)
+                self.occupied = self.update_occupancy()
             return True
         return False
 
@@ -225,10 +233,17 @@ class _Trainer:
         self.step += 1
         self.samples_per_ray = float(out["n_samples"]) / B
         if self.step >= c.warmup_steps and self.step % c.occupancy_every == 0:
-            self.occupied = m.update_occupancy(c.occupancy_threshold)
+            self.occupied = self.update_occupancy()
         v = float(mse.detach())
         self.losses.append(v)
         return v
+
+
+def _mark_seen(tr: _Trainer, dataset: Dataset, frames: list[int], nominal: np.ndarray) -> None:
+    """The streaming trainer's record of where its training views look (stream.SeenCells)."""
+    if tr.seen is not None:
+        for i in frames:
+            tr.seen.mark(dataset.frames[i].intrinsics, nominal[i], tr.step)
 
 
 def fit_frame_poses(model: FieldModel, poses: PoseCorrections, frame: torch.Tensor, dirs_cam: torch.Tensor,
@@ -642,6 +657,7 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
             new_hold = [i for i in new if held(i)]
             new_train = [i for i in new if not held(i)]
             if new_train:
+                _mark_seen(tr, dataset, new_train, nominal)
                 tr.rays = rays = concat_rays(rays, box_rays(dataset, new_train, nominal, box_min, box_max,
                                                             cfg.downscale, dev, images=images))
                 train_frames = train_frames + new_train
@@ -660,6 +676,9 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
             streaming = False
 
     expected = intake.expected if intake is not None else len(dataset)
+    if streaming:
+        tr.seen = SeenCells(model.box_min, model.box_max)
+        _mark_seen(tr, dataset, train_frames, nominal)
     while True:
         if streaming:
             if tr.step % cfg.stream_poll_steps == 0:
@@ -732,7 +751,7 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
                     _set_poses(poses, snapshot["poses"])
                     tr.level = snapshot["level"]
                     tr.opt = _make_optimiser(model, cfg)
-                    tr.occupied = model.update_occupancy(cfg.occupancy_threshold)
+                    tr.occupied = tr.update_occupancy()
                     state["rollbacks"] += 1
                     tr.pose_lr_scale *= 0.1
                     state["pose_lr_scale"] = tr.pose_lr_scale
