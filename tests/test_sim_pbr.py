@@ -99,3 +99,37 @@ def test_denoised_low_sample_renders_are_closer_to_the_converged_image():
         g = x.mean(2)
         return np.abs(np.diff(g, axis=0)).mean() + np.abs(np.diff(g, axis=1)).mean()
     assert grad(clean) > 0.65 * grad(ref)
+
+
+def test_a_printed_board_renders_where_it_lies_and_is_detected():
+    """The calibration board (a textured patch) in the physically based render: detected, not
+    mirrored, and PnP puts it where the scene has it (so a realistic cell can be calibrated)."""
+    from fitngp.calibration.detect import detect_board, solve_view_pose
+    from fitngp.cell.calibrate import board_pose, calibration_scene
+    from fitngp.config import load_config
+    from fitngp.sim.pbr import PbrRenderer
+
+    cfg = load_config("config/realistic/cell.yaml")
+    scene = calibration_scene(cfg)
+    patch = scene.patches[0]
+    B = patch.base_T_patch
+    w, h = patch.size_m
+    centre = B[:3, 3] + B[:3, 0] * w / 2 + B[:3, 1] * h / 2
+    T = np.eye(4)
+    T[:3, :3] = np.diag([1.0, -1.0, -1.0]) @ np.array([[0.96, -0.28, 0], [0.28, 0.96, 0], [0, 0, 1.0]])
+    T[:3, 3] = centre + [0.01, -0.02, 0.32]
+    K = sim_intrinsics(320, 240)
+    pr = PbrRenderer(scene, RenderConfig(engine="pbr", pbr_threads=2, pbr_spp=4))
+    try:
+        img = pr.render(T, K, np.random.default_rng(0)).rgb
+    finally:
+        pr.close()
+    det = detect_board(img, cfg.board)
+    assert det.n_corners >= 12, det.n_corners
+    cam_T_board, rms = solve_view_pose(det, K)
+    assert rms < 1.0
+    # the board's frame as the calibration knows it, seen from this camera
+    truth = np.linalg.inv(T) @ board_pose(cfg)
+    assert np.linalg.norm(cam_T_board[:3, 3] - truth[:3, 3]) * 1000 < 1.5
+    cos = (np.trace(cam_T_board[:3, :3].T @ truth[:3, :3]) - 1) / 2
+    assert np.degrees(np.arccos(np.clip(cos, -1, 1))) < 1.0

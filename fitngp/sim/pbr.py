@@ -104,6 +104,33 @@ def _rect(centre: tuple[float, float, float], size: tuple[float, float], R: np.n
     return T
 
 
+def _patch_to_world(patch) -> np.ndarray:
+    """to_world of Mitsuba's rectangle for a printed patch (:class:`~fitngp.sim.scene.TexturedPatch`).
+
+    Local x is the patch's x and local y its −y, so the rectangle's normal is the patch's −z, out
+    of the print (Mitsuba's diffuse surface is one-sided). The bitmap then needs its rows in the
+    other order (:func:`_print_albedo`): a ChArUco board rendered otherwise is mirrored and not
+    detected (tests/test_sim_pbr.py). The print is lifted 0.1 mm out of it (a plate's top face), so it
+    never shares a plane with the mat it lies on.
+    """
+    B = np.asarray(patch.base_T_patch, float)
+    w, h = patch.size_m
+    x, y, z = B[:3, 0], B[:3, 1], B[:3, 2]
+    T = np.eye(4)
+    T[:3, 0] = x * w / 2
+    T[:3, 1] = -y * h / 2
+    T[:3, 2] = -z
+    T[:3, 3] = B[:3, 3] + x * w / 2 + y * h / 2 - z * 1e-4
+    return T
+
+
+def _print_albedo(image: np.ndarray) -> np.ndarray:
+    """A printed sRGB image as a linear albedo (ink at ~4%, white paper at ~85%), its rows in the
+    order :func:`_patch_to_world`'s rectangle reads them."""
+    lin = (np.asarray(image, np.float32)[::-1] / 255.0) ** 2.2
+    return np.ascontiguousarray(0.04 + 0.81 * lin, dtype=np.float32)
+
+
 @functools.lru_cache(maxsize=4)
 def _mat_image(paper_key: tuple, texels: int, filter_m: float = 0.0) -> np.ndarray:
     """The printed mat as a linear image (texels × texels × 3), box-filtered over ``filter_m`` (at
@@ -176,6 +203,11 @@ def mitsuba_scene_dict(scene: Scene, tmp: Path, cfg: RenderConfig) -> dict:
     d["mat"] = {"type": "rectangle", "to_world": _matrix(_rect((paper.centre[0], paper.centre[1], tz), paper.size)),
                 "bsdf": {"type": "diffuse", "reflectance": {"type": "bitmap", "bitmap": mi.Bitmap(mat),
                                                             "raw": True, "filter_type": "bilinear"}}}
+    for k, patch in enumerate(scene.patches):
+        d[f"patch_{k}"] = {"type": "rectangle", "to_world": _matrix(_patch_to_world(patch)),
+                           "bsdf": {"type": "diffuse", "reflectance": {"type": "bitmap",
+                                                                       "bitmap": mi.Bitmap(_print_albedo(patch.image)),
+                                                                       "raw": True, "filter_type": "bilinear"}}}
     if w is not None:
         bx0, by0, bx1, by1 = w.bench
         bz = tz - w.mat_thickness
