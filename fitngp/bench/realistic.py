@@ -7,9 +7,14 @@ bench with the robot's base and a wall in view, rendered by the physically based
 (:mod:`fitngp.sim.pbr`) with a real arm's pose error and lens distortion
 (``config/realistic/cell.yaml``). The catalogue has every mesh in its CAD frame.
 
-Per scene, the cell's own stages, as ``fitngp run --headless --sim`` runs them: the scan (the
-cell's real scan plan on the simulated arm; the renders are cached under the work folder, keyed
-by the scene and every setting that changes an image), then field, proposals and fit on it.
+First the integrator's step, as on a customer's cell (``Suite.calibrate``): the cell's
+calibration (``fitngp calibrate --headless --sim``: the ChArUco board on the mat, rendered by the
+same physically based path, Tsai hand-eye), cached under the work folder; its hand-eye is the
+cell's for every scene (so the part of the arm's error common to all views that a calibration
+absorbs is gone, as on a real cell). Then per scene, the cell's own stages, as ``fitngp run
+--headless --sim`` runs them: the scan (the cell's real scan plan on the simulated arm; the
+renders are cached under the work folder, keyed by the scene and every setting that changes an
+image), then field, proposals and fit on it.
 Scored against the truth in each model's canonical frame (``ObjectModel.file_T_model``), so
 symmetric parts are scored about their own axes:
 
@@ -53,6 +58,7 @@ class Suite:
     steps: int          # the global field's step budget (field.max_steps)
     local_steps: int    # each local field's (field.local_steps)
     cap_s: float        # the field's wall-clock cap (field.budget_s)
+    calibrate: bool = True   # run the integrator's calibration first and scan with its hand-eye
 
 
 ALL_SCENES = ("r1_fasteners", "r2_brackets_touching", "r3_plate_and_thin", "r4_dark_plastic", "r5_dense_touching",
@@ -63,7 +69,8 @@ FULL = Suite(ALL_SCENES, views=40, spp=4, width=640, height=480, steps=800, loca
 2-core machine."""
 QUICK = Suite(ALL_SCENES[:2], views=24, spp=6, width=640, height=480, steps=800, local_steps=60, cap_s=600.0)
 """Two scenes, 24 views at 6 spp, the default field budget: ~15 min."""
-SMOKE = Suite(ALL_SCENES[1:2], views=6, spp=2, width=96, height=72, steps=6, local_steps=4, cap_s=60.0)
+SMOKE = Suite(ALL_SCENES[1:2], views=6, spp=2, width=96, height=72, steps=6, local_steps=4, cap_s=60.0,
+              calibrate=False)
 """Seconds-sized, for the tests (numbers meaningless)."""
 
 
@@ -79,6 +86,40 @@ def suite_config(config: Any, suite: Suite) -> Any:
                           fit={"gate_min_objects": 0},
                           scan={"views": suite.views, "min_views": min(suite.views or 78, 20)},
                           sim={"render": {"pbr_spp": suite.spp}})
+
+
+def calibrate_suite(config: Any, work: Path, log=print) -> Path:
+    """The integrator's calibration on the suite's simulated cell (board, 20 poses, Tsai hand-eye),
+    cached under ``work/calibration/KEY`` (KEY: every setting that changes its images or its arm);
+    returns its ``hand_eye.yaml``. Raises the calibration's own error where the board is not usable."""
+    from fitngp.cell.calibrate import calibrate_cell
+    from fitngp.cell.drivers import build_drivers
+    from fitngp.config import with_overrides
+
+    h = hashlib.sha256()
+    for section in ("camera", "sim", "arm", "calibration", "board", "cell"):
+        h.update(json.dumps(dataclasses.asdict(getattr(config, section)), sort_keys=True, default=str).encode())
+    out = Path(work) / "calibration" / h.hexdigest()[:10]
+    hand_eye = out / "hand_eye.yaml"
+    if hand_eye.is_file():
+        return hand_eye
+    # its record of "the current calibration" stays in the work folder: the folder the suite runs
+    # in keeps its own cell's
+    cfg = with_overrides(config, arm={"driver": "sim"}, camera={"driver": "sim"},
+                         calibration={"current": str((out / "current.yaml").resolve())})
+    arm, camera, _gripper = build_drivers(cfg)
+    t0 = time.time()
+    arm.connect()
+    try:
+        camera.connect()
+        try:
+            calibrate_cell(cfg, arm, camera, out, sim_world=getattr(arm, "world", None))
+        finally:
+            camera.close()
+    finally:
+        arm.close()
+    log(f"  calibrated the cell in {time.time() - t0:.0f} s ({hand_eye})")
+    return hand_eye
 
 
 def scene_path(name: str) -> Path:
@@ -256,6 +297,12 @@ def run_realistic(config: Any, out: Path, suite: Suite, work: Path | None = None
     work = Path(work) if work is not None else Path(config.cell.runs_dir) / f"bench_realistic{tag}"
     work.mkdir(parents=True, exist_ok=True)
     cfg = suite_config(config, suite)
+    # the suite's own hand-eye, never the "current" calibration of whatever folder it runs in (a
+    # default cell's, calibrated for another hand-eye error, would move every camera of the scan)
+    from fitngp.config import with_overrides
+
+    cfg = with_overrides(cfg, camera={"hand_eye_file": str(calibrate_suite(cfg, work, log).resolve())
+                                      if suite.calibrate else ""})
     store = CaseStore(work)
     commit = machine_stamp()["commit"]
     t_all = time.time()
@@ -350,7 +397,9 @@ def write_realistic_report(out: Path, suite: Suite, cases: list[dict], wall_s: f
     proto = (f"{len(suite.scenes)} scenes · {suite.views or 78} views of the cell's scan plan · {suite.width}×"
              f"{suite.height} · physically based renders at {suite.spp} spp (Mitsuba 3 scalar_rgb) · field budget "
              f"{suite.steps} steps (+{suite.local_steps} per local field, cap {suite.cap_s:g} s) · "
-             "config/realistic/cell.yaml")
+             + ("hand-eye from the suite's own calibration (the board on the mat, 20 poses, Tsai) · " if suite.calibrate
+                else "the nominal hand-eye · ")
+             + "config/realistic/cell.yaml")
     plot = _plot(out / f"realistic{tag}.png", cases)
     md = write_report(out, f"realistic{tag}", "fitngp bench realistic" + (f" ({tag[1:]})" if tag else ""), stamp,
                       [("Protocol", proto), ("Per scene", scenes_md), ("Per family", fam_md),
