@@ -104,3 +104,42 @@ def test_a_cluster_with_nothing_under_it_is_set_aside_as_floating():
     off = propose(Scene(), FitConfig(proposal_voxel_m=0.001, table_from_density=False, max_float_m=0.0),
                   (0.45, 0.0, 0.0), 0.0)
     assert len(off.proposals) == 3 and not off.floating
+
+
+def test_an_unexplained_cluster_gets_the_fittest_model_of_its_own_size():
+    """A part the field rendered poorly: its own model scores under min_fitness, a small nut sunk in
+    its densest matter scores more and is withdrawn by the volume check. With
+    ``fit.fallback_min_fitness`` the cluster takes the fittest model whose volume matches it (not
+    the nut, not a model twice too large), and a cluster already explained keeps its object."""
+    from types import SimpleNamespace
+
+    import trimesh
+
+    from fitngp.fitting.config import FitConfig
+    from fitngp.fitting.models import model_from_mesh
+    from fitngp.fitting.optimise import _fallback
+    from fitngp.fitting.results import Candidate, FitResult
+
+    nut = model_from_mesh(trimesh.creation.box((5.5, 5.5, 2.4)), "small_nut", "none", units_to_m=1e-3)
+    block = model_from_mesh(trimesh.creation.box((20.0, 20.0, 10.0)), "block", "none", units_to_m=1e-3)
+    slab = model_from_mesh(trimesh.creation.box((40.0, 40.0, 10.0)), "slab", "none", units_to_m=1e-3)
+    models = [nut, block, slab]
+
+    def at(x):
+        T = np.eye(4)
+        T[:3, 3] = [x, 0.0, 0.005]
+        return T
+
+    # proposal 0: a block-sized cluster nothing explains; proposal 1: a nut, already fitted
+    proposals = [SimpleNamespace(volume_mm3=4000.0), SimpleNamespace(volume_mm3=80.0)]
+    cands = [Candidate(0, at(0.40), 0.45, 0, nut, 1), Candidate(1, at(0.40), 0.24, 0, block, 2),
+             Candidate(2, at(0.40), 0.28, 0, slab, 3), Candidate(0, at(0.50), 0.6, 1, nut, 4),
+             Candidate(1, at(0.50), 0.25, 1, block, 5)]
+    kept = [FitResult("small_nut_1", "small_nut", 0, at(0.50), 0.6, 0.6, nut.symmetry, proposal=1, hypothesis=4)]
+    cfg = FitConfig(fallback_min_fitness=0.2)
+    report: dict = {}
+    out = _fallback(cands, list(kept), proposals, models, [None, None, None], cfg, report)
+    assert [(r.model, r.proposal, r.model_from) for r in out] == [("small_nut", 1, "field"), ("block", 0, "volume")]
+    assert report["fallback"] == [{"proposal": 0, "model": "block", "fitness": 0.24}]
+    # under the floor nothing is added
+    assert _fallback(cands, list(kept), proposals, models, [None] * 3, FitConfig(fallback_min_fitness=0.3), {}) == kept

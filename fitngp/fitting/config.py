@@ -237,6 +237,10 @@ class FitConfig:
     max_volume_ratio: float = option(2.5, "a density cluster more than this × the volume of the models fitted in "
                                           "it is not explained by them (an unknown object): its fits are "
                                           "withdrawn and it is reported", gt=1)
+    fallback_min_fitness: float = option(0.0, "a cluster left unexplained (nothing above min_fitness, or its fit "
+                                              "withdrawn by max_volume_ratio) gets the fittest model whose volume "
+                                              "matches the cluster's within max_volume_ratio, where its fitness "
+                                              "reaches this (0 = off)", ge=0, le=1)
     nms_translation_m: float = option(0.002, "poses closer than this (and nms_rotation_deg) are the same", gt=0)
     nms_rotation_deg: float = option(10.0, "symmetry-aware rotation threshold of the same pose", gt=0)
     nms_overlap: float = option(0.5, "two objects whose centres are closer than this × the smaller "

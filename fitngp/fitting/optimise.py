@@ -387,6 +387,8 @@ def fit_objects(density_field, catalogue, proposals: list, config: FitConfig | N
                               "why": f"cluster of {vol:.0f} mm³, the fitted {', '.join(r.model for r in mine)} "
                                      f"explain {explained:.0f} mm³"})
             results = [r for r in results if r.proposal != p]
+    if cfg.fallback_min_fitness > 0:
+        results = _fallback(cands, results, proposals, models, counts, cfg, report)
     t_spin = time.perf_counter()
     if cfg.spin_refine:
         from fitngp.fitting.spin import refine_spin
@@ -430,14 +432,56 @@ def fit_objects(density_field, catalogue, proposals: list, config: FitConfig | N
     report["hypotheses"] = len(batch)
     report["groups"] = group
     report["point_lookups"] = res.point_lookups
-    report["unexplained"] += [{"proposal": c.proposal, "centre_m": [float(v) for v in centres[c.proposal]],
-                              "best_model": models[c.model_index].name, "best_fitness": round(c.fitness, 4)}
-                             for c in unexplained] + withdrawn
+    rescued = {f["proposal"] for f in report.get("fallback", [])}
+    report["unexplained"] += [u for u in [{"proposal": c.proposal, "centre_m": [float(v) for v in centres[c.proposal]],
+                                           "best_model": models[c.model_index].name,
+                                           "best_fitness": round(c.fitness, 4)} for c in unexplained] + withdrawn
+                              if u["proposal"] not in rescued]
     report["seconds"] = {"bake": t_bake - t_start, "optimise": res.seconds - t_polish, "polish": t_polish,
                          "spin": t_spin, "spin_views": t_views, "total": time.perf_counter() - t_start}
     if progress:
         progress("fit", 1.0)
     return results
+
+
+def _fallback(cands: list, results: list, proposals: list, models: list, counts: list, cfg: FitConfig,
+              report: dict) -> list:
+    """Clusters that nothing explains get the fittest model of their own size.
+
+    On a field where a part is poorly reconstructed (bright metal, a dark plastic) the right
+    model's fitness can stay under ``min_fitness`` while a much smaller model sunk into the densest
+    matter scores higher, and the volume check then withdraws that (its cluster is far larger than
+    it): the cluster ends unexplained although one catalogue model has its volume. Here each such
+    cluster takes, from its own candidates whose model volume matches the cluster's within
+    ``max_volume_ratio`` either way, the fittest that reaches ``fallback_min_fitness`` and overlaps no
+    accepted object (the same NMS and expected counts). Marked ``model_from: "volume"``."""
+    from fitngp.fitting.results import overlaps, select
+
+    taken = {r.proposal for r in results}
+    accepted = [c for c in cands if any(c.proposal == r.proposal and c.hypothesis == r.hypothesis for r in results)]
+    used = [sum(r.model_index == k for r in results) for k in range(len(models))]
+    left = [None if n is None else max(n - u, 0) for n, u in zip(counts, used)]
+    pool = []
+    for c in cands:
+        vol = float(getattr(proposals[c.proposal], "volume_mm3", 0.0) or 0.0)
+        mv = float(c.model.volume_mm3)
+        if (c.proposal in taken or vol <= 0 or c.fitness < cfg.fallback_min_fitness
+                or vol > cfg.max_volume_ratio * mv + 30.0 or mv > cfg.max_volume_ratio * vol + 30.0):
+            continue
+        if any(overlaps(c, a, cfg.nms_overlap) for a in accepted):
+            continue
+        pool.append(c)
+    if not pool:
+        return results
+    extra, _ = select(pool, [m.name for m in models], left, cfg.fallback_min_fitness, cfg.nms_translation_m,
+                      cfg.nms_rotation_deg, cfg.nms_overlap)
+    seq = {m.name: sum(r.model == m.name for r in results) for m in models}
+    for r in extra:
+        seq[r.model] += 1
+        r.name = f"{r.model}_{seq[r.model]}"
+        r.model_from = "volume"
+    report["fallback"] = [{"proposal": r.proposal, "model": r.model, "fitness": round(r.fitness, 4)} for r in extra]
+    return results + extra
 
 
 def _others(results: list, models: list, r) -> list:
