@@ -234,8 +234,9 @@ class Renderer:
         if K not in self._ray_cache:
             v, u = np.mgrid[0:K.height, 0:K.width].astype(float)
             d = pixel_rays(u.ravel(), v.ravel(), K).reshape(K.height, K.width, 3)
-            du = np.gradient(d, axis=1) if K.width > 1 else np.zeros_like(d)
-            dv = np.gradient(d, axis=0) if K.height > 1 else np.zeros_like(d)
+            # np.asarray: numpy's stubs type np.gradient as an array or a tuple of them
+            du = np.asarray(np.gradient(d, axis=1)) if K.width > 1 else np.zeros_like(d)
+            dv = np.asarray(np.gradient(d, axis=0)) if K.height > 1 else np.zeros_like(d)
             if len(self._ray_cache) > 4:
                 self._ray_cache.clear()
             self._ray_cache[K] = (d.reshape(-1, 3), du.reshape(-1, 3), dv.reshape(-1, 3))
