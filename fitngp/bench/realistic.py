@@ -92,13 +92,11 @@ def calibrate_suite(config: Any, work: Path, log=print) -> Path:
     """The integrator's calibration on the suite's simulated cell (board, 20 poses, Tsai hand-eye),
     cached under ``work/calibration/KEY`` (KEY: every setting that changes its images or its arm);
     returns its ``hand_eye.yaml``. Raises the calibration's own error where the board is not usable."""
-    from fitngp.cell.calibrate import calibrate_cell
-    from fitngp.cell.drivers import build_drivers
+    from fitngp.cell.calibrate import calibrate_configured
     from fitngp.config import with_overrides
 
     h = hashlib.sha256()
-    for section in ("camera", "sim", "arm", "calibration", "board", "cell"):
-        h.update(json.dumps(dataclasses.asdict(getattr(config, section)), sort_keys=True, default=str).encode())
+    _hash_sections(h, config, ("camera", "sim", "arm", "calibration", "board", "cell"))
     out = Path(work) / "calibration" / h.hexdigest()[:10]
     hand_eye = out / "hand_eye.yaml"
     if hand_eye.is_file():
@@ -107,17 +105,8 @@ def calibrate_suite(config: Any, work: Path, log=print) -> Path:
     # in keeps its own cell's
     cfg = with_overrides(config, arm={"driver": "sim"}, camera={"driver": "sim"},
                          calibration={"current": str((out / "current.yaml").resolve())})
-    arm, camera, _gripper = build_drivers(cfg)
     t0 = time.time()
-    arm.connect()
-    try:
-        camera.connect()
-        try:
-            calibrate_cell(cfg, arm, camera, out, sim_world=getattr(arm, "world", None))
-        finally:
-            camera.close()
-    finally:
-        arm.close()
+    calibrate_configured(cfg, out)
     log(f"  calibrated the cell in {time.time() - t0:.0f} s ({hand_eye})")
     return hand_eye
 
@@ -136,9 +125,14 @@ def render_key(config: Any, scene: str) -> str:
     for m in sorted(path.parent.parent.glob("*/*.ply")):
         h.update(m.name.encode())
         h.update(str(m.stat().st_size).encode())
-    for section in ("camera", "scan", "sim", "arm"):
-        h.update(json.dumps(dataclasses.asdict(getattr(config, section)), sort_keys=True, default=str).encode())
+    _hash_sections(h, config, ("camera", "scan", "sim", "arm"))
     return h.hexdigest()[:10]
+
+
+def _hash_sections(h: Any, config: Any, sections: tuple[str, ...]) -> None:
+    """Feed these config sections (every key, sorted) to the hash ``h``."""
+    for section in sections:
+        h.update(json.dumps(dataclasses.asdict(getattr(config, section)), sort_keys=True, default=str).encode())
 
 
 def scan_scene(config: Any, scene: str, work: Path, log=print) -> tuple[Path, float]:

@@ -610,6 +610,25 @@ def calibrate_cell(config, arm, camera, out: str | Path, *, sim_world=None, prog
                            should_stop=should_stop).run_all()
 
 
+def calibrate_configured(config, out: str | Path, *, progress: Progress = _no_progress,
+                         log: Callable[[str], None] = lambda s: None) -> CalibrationOutcome:
+    """:func:`calibrate_cell` on the drivers ``config`` names (built, connected, and closed
+    again whatever happens); a simulated arm's world joins the report as the truth."""
+    from fitngp.cell.drivers import build_drivers
+
+    arm, camera, _gripper = build_drivers(config)
+    arm.connect()
+    try:
+        camera.connect()
+        try:
+            return calibrate_cell(config, arm, camera, out, sim_world=getattr(arm, "world", None),
+                                  progress=progress, log=log)
+        finally:
+            camera.close()
+    finally:
+        arm.close()
+
+
 def wizard_flow(cell) -> CalibrationFlow:
     """The flow the UI's wizard drives, on the cell's devices; saves to ``calibration.out``."""
     config = cell.config

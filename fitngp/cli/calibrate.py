@@ -5,9 +5,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from fitngp.cell.calibrate import calibrate_cell, wizard_flow
+from fitngp.cell.calibrate import calibrate_configured, wizard_flow
 from fitngp.cell.cell import Cell
-from fitngp.cell.drivers import build_drivers
 from fitngp.config import load_config, with_overrides
 
 
@@ -39,22 +38,11 @@ def _calibrate(args, config) -> int:
         return int(run_app(config, cell, calibration_flow=wizard_flow, start="calibrate") or 0)
 
     out = config.output(config.calibration.out)
-    arm, camera, _gripper = build_drivers(config)
-    world = getattr(arm, "world", None)  # the simulated arm's world (its truth joins the report)
 
     def progress(k: int, n: int, message: str) -> None:
         print(f"[{k:2d}/{n}] {message}", flush=True)
 
-    arm.connect()
-    try:
-        camera.connect()
-        try:
-            outcome = calibrate_cell(config, arm, camera, out, sim_world=world, progress=progress,
-                                     log=lambda s: print(s, flush=True))
-        finally:
-            camera.close()
-    finally:
-        arm.close()
+    outcome = calibrate_configured(config, out, progress=progress, log=lambda s: print(s, flush=True))
     print(outcome.report)
     print("")
     for name, path in outcome.files.items():

@@ -432,11 +432,11 @@ def fit_objects(density_field, catalogue, proposals: list, config: FitConfig | N
     report["hypotheses"] = len(batch)
     report["groups"] = group
     report["point_lookups"] = res.point_lookups
-    rescued = {f["proposal"] for f in report.get("fallback", [])}
-    report["unexplained"] += [u for u in [{"proposal": c.proposal, "centre_m": [float(v) for v in centres[c.proposal]],
-                                           "best_model": models[c.model_index].name,
-                                           "best_fitness": round(c.fitness, 4)} for c in unexplained] + withdrawn
-                              if u["proposal"] not in rescued]
+    left = [{"proposal": c.proposal, "centre_m": [float(v) for v in centres[c.proposal]],
+             "best_model": models[c.model_index].name, "best_fitness": round(c.fitness, 4)}
+            for c in unexplained] + withdrawn
+    rescued = {f["proposal"] for f in report.get("fallback", [])}   # clusters the volume fallback explained
+    report["unexplained"] += [u for u in left if u["proposal"] not in rescued]
     report["seconds"] = {"bake": t_bake - t_start, "optimise": res.seconds - t_polish, "polish": t_polish,
                          "spin": t_spin, "spin_views": t_views, "total": time.perf_counter() - t_start}
     if progress:

@@ -171,7 +171,7 @@ class SeenCells:
         u = intrinsics.fx * pc[:, 0] / zs + intrinsics.cx
         v = intrinsics.fy * pc[:, 1] / zs + intrinsics.cy
         inside = (z > 0.01) & (u >= 0) & (u < intrinsics.width) & (v >= 0) & (v < intrinsics.height)
-        self.first[inside] = torch.minimum(self.first[inside], torch.full_like(self.first[inside], int(step)))
+        self.first[inside] = self.first[inside].clamp_max(int(step))
 
     def keep(self, model, step: int, grace: int) -> torch.Tensor | None:
         """A bool mask over ``model``'s occupancy cells (its present resolution): the cells to keep

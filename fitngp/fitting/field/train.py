@@ -136,6 +136,12 @@ class _Trainer:
         keep = None if self.seen is None else self.seen.keep(self.model, self.step, self.cfg.warmup_steps)
         return self.model.update_occupancy(self.cfg.occupancy_threshold, keep=keep)
 
+    def mark_seen(self, dataset: Dataset, frames: list[int], nominal: np.ndarray) -> None:
+        """Streaming: record where these training views look (stream.SeenCells)."""
+        if self.seen is not None:
+            for i in frames:
+                self.seen.mark(dataset.frames[i].intrinsics, nominal[i], self.step)
+
     def _pose_opt(self) -> torch.optim.Optimizer:
         c = self.cfg
         k = self.pose_lr_scale
@@ -237,13 +243,6 @@ class _Trainer:
         v = float(mse.detach())
         self.losses.append(v)
         return v
-
-
-def _mark_seen(tr: _Trainer, dataset: Dataset, frames: list[int], nominal: np.ndarray) -> None:
-    """The streaming trainer's record of where its training views look (stream.SeenCells)."""
-    if tr.seen is not None:
-        for i in frames:
-            tr.seen.mark(dataset.frames[i].intrinsics, nominal[i], tr.step)
 
 
 def fit_frame_poses(model: FieldModel, poses: PoseCorrections, frame: torch.Tensor, dirs_cam: torch.Tensor,
@@ -657,7 +656,7 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
             new_hold = [i for i in new if held(i)]
             new_train = [i for i in new if not held(i)]
             if new_train:
-                _mark_seen(tr, dataset, new_train, nominal)
+                tr.mark_seen(dataset, new_train, nominal)
                 tr.rays = rays = concat_rays(rays, box_rays(dataset, new_train, nominal, box_min, box_max,
                                                             cfg.downscale, dev, images=images))
                 train_frames = train_frames + new_train
@@ -678,7 +677,7 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
     expected = intake.expected if intake is not None else len(dataset)
     if streaming:
         tr.seen = SeenCells(model.box_min, model.box_max)
-        _mark_seen(tr, dataset, train_frames, nominal)
+        tr.mark_seen(dataset, train_frames, nominal)
     while True:
         if streaming:
             if tr.step % cfg.stream_poll_steps == 0:
