@@ -11,6 +11,12 @@ the scan's own span, the planned arm time, the field's steps and PSNR and the fi
 truth (found, within 5 mm / 5°, medians). The issue's aim: first view to poses.json within the
 arm time + 60 s at the same accuracy. Modes run one after the other, in the same conditions.
 Needs the integrator's calibration first (``make demo`` runs it).
+
+``--replay``: a first, untimed job renders the scan's images into a render cache
+(``sim.render_cache``), and every timed mode reads them back instead of rendering: the simulated
+camera then costs the CPU what a real camera's frames do (almost nothing), as on a real cell. The
+images, poses and results are the same as rendered ones (the cache is keyed by the true pose and
+the noise seed). Without it the simulated camera's renders share the cores with the trainer.
 """
 
 from __future__ import annotations
@@ -26,10 +32,14 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _config(base: str, work: Path, mode: str, sets: list[str]) -> Path:
+def _config(base: str, work: Path, mode: str, sets: list[str], cache: Path | None = None) -> Path:
     cfg = work / f"{mode}.yaml"
     stream = "true" if mode == "stream" else "false"
     by: dict[str, list[str]] = {"sim": ["  realtime: true"], "field": [f"  stream: {stream}"]}
+    if cache is not None:
+        by["sim"].append(f"  render_cache: {cache}")
+    if mode == "fill":   # the untimed job that renders the images: the scan at full speed, no field to speak of
+        by = {"sim": ["  realtime: false", f"  render_cache: {cache}"], "field": ["  max_steps: 2", "  local_steps: 1"]}
     for kv in sets:
         key, _, value = kv.partition("=")
         section, _, name = key.partition(".")
@@ -77,6 +87,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--modes", default="after,stream")
     ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
     ap.add_argument("--out", help="write the results here as JSON")
+    ap.add_argument("--replay", action="store_true",
+                    help="render the scan once, untimed, and let every mode read the images back")
     a = ap.parse_args(argv)
     sys.path.insert(0, str(ROOT))
     from fitngp.cell.scan import plan_scan
@@ -85,9 +97,16 @@ def main(argv: list[str] | None = None) -> int:
     cfg0 = load_config(a.config)
     arm_s = float(plan_scan(cfg0, cfg0.arm.home).arm_time_s)
     work = Path(tempfile.mkdtemp(prefix="fitngp_stream_"))
-    results = {"arm_time_s": round(arm_s, 1), "modes": {}}
+    results = {"arm_time_s": round(arm_s, 1), "replay": a.replay, "modes": {}}
+    cache = work / "renders" if a.replay else None
+    if cache is not None:
+        fill = _config(a.config, work, "fill", [], cache)
+        # its exit code does not matter (two field steps may well fail the quality gates): only the images do
+        subprocess.run([sys.executable, "-m", "fitngp.cli", "run", "--headless", "--sim", "--config", str(fill),
+                        "--out", str(work / "fill")], capture_output=True, text=True)
+        print(f"replay: {len(list(cache.glob('*.npy')))} images rendered into {cache}", flush=True)
     for mode in a.modes.split(","):
-        cfg = _config(a.config, work, mode, a.set)
+        cfg = _config(a.config, work, mode, a.set, cache)
         t0 = time.time()
         proc = subprocess.run([sys.executable, "-m", "fitngp.cli", "run", "--headless", "--sim", "--config", str(cfg),
                                "--out", str(work / mode)], capture_output=True, text=True)

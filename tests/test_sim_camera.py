@@ -64,3 +64,42 @@ def test_unknown_scene_is_a_clear_error():
     world.sim = dataclasses.replace(world.sim, scene="no_such_scene")
     with pytest.raises(InputError, match="unknown scene 'no_such_scene'"):
         SimCamera(world).connect()
+
+
+def test_the_render_cache_gives_back_the_same_image_and_never_a_stale_one(tmp_path, monkeypatch):
+    sim = SimConfig(render_cache=str(tmp_path / "cache"))
+    renders = []
+
+    def counting(cam):
+        real = cam._renderer.render
+
+        def render(*a, **k):
+            renders.append(1)
+            return real(*a, **k)
+
+        monkeypatch.setattr(cam._renderer, "render", render)
+
+    first = SimWorld(sim, ArmConfig(), CameraConfig(width=96, height=72))
+    with SimCamera(first) as cam:
+        counting(cam)
+        a = cam.capture().image
+    assert len(renders) == 1 and len(list((tmp_path / "cache").glob("*.npy"))) == 1
+    # a fresh process at the same pose and view: read back, not rendered
+    again = SimWorld(sim, ArmConfig(), CameraConfig(width=96, height=72))
+    with SimCamera(again) as cam:
+        counting(cam)
+        b = cam.capture().image
+    assert len(renders) == 1
+    np.testing.assert_array_equal(a, b)
+    # another noise seed (or scene, renderer, pose) is another image: rendered, not read back
+    other = SimWorld(dataclasses.replace(sim, seed=1), ArmConfig(), CameraConfig(width=96, height=72))
+    with SimCamera(other) as cam:
+        counting(cam)
+        c = cam.capture().image
+    assert len(renders) == 2 and not np.array_equal(a, c)
+    moved = SimWorld(sim, ArmConfig(), CameraConfig(width=96, height=72))
+    moved.q = moved.q + 0.01
+    with SimCamera(moved) as cam:
+        counting(cam)
+        cam.capture()
+    assert len(renders) == 3 and len(list((tmp_path / "cache").glob("*.npy"))) == 3

@@ -5,6 +5,7 @@ exactly as a real cell's do. Implements :class:`fitngp.drivers.base.Camera`.
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -101,7 +102,39 @@ class SimCamera:
             rng = np.random.default_rng([self.world.sim.seed, 7919, view])
         if self._renderer is None:
             raise CameraDisconnected("the simulated camera is not connected")
-        out = self._renderer.render(base_T_cam, self.world.intrinsics, rng)
-        self.last_render = out
-        return Frame(out.rgb, t, float(self.world.camera.exposure_us),
+        cached = self._cache_path(base_T_cam, view)
+        if cached is not None and cached.is_file():
+            rgb = np.load(cached)
+            self.last_render = None
+        else:
+            out = self._renderer.render(base_T_cam, self.world.intrinsics, rng)
+            self.last_render = out
+            rgb = out.rgb
+            if cached is not None:
+                cached.parent.mkdir(parents=True, exist_ok=True)
+                tmp = cached.with_suffix(".tmp.npy")
+                np.save(tmp, rgb)
+                tmp.replace(cached)   # never a half-written image for a reader beside it
+        return Frame(rgb, t, float(self.world.camera.exposure_us),
                      {"base_T_cam_true": base_T_cam, "view": view})
+
+    def _cache_path(self, base_T_cam: np.ndarray, view: int) -> Path | None:
+        """Where ``sim.render_cache`` keeps this view's image: named by everything the image depends
+        on (the scene, the sim config with its renderer and seed, the intrinsics, the true pose to
+        1 nm and the view's noise seed), so a changed scene or pose never reads a stale image."""
+        folder = self.world.sim.render_cache
+        if not folder:
+            return None
+        import hashlib
+
+        scene = self.world.scene
+        h = hashlib.sha256()
+        import dataclasses
+
+        h.update(repr(dataclasses.replace(self.world.sim, realtime=False, render_cache="")).encode())
+        src = Path(str(self.world.sim.scene))
+        h.update(src.read_bytes() if src.suffix in (".yaml", ".yml") and src.is_file() else repr(scene).encode())
+        h.update(repr(self.world.intrinsics).encode())
+        h.update(np.round(np.asarray(base_T_cam, float), 9).tobytes())
+        h.update(str(view).encode())
+        return Path(folder).expanduser() / f"view_{view:04d}_{h.hexdigest()[:20]}.npy"

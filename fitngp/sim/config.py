@@ -93,6 +93,10 @@ class SimConfig:
     seed: int = option(0, "seed for capture noise", ge=0)
     step_time_s: float = option(0.002, "simulated control period of the arm, s", gt=0, le=0.1)
     realtime: bool = option(False, "sleep so simulated motion takes real time (UI demos)")
+    render_cache: str = option("", "a folder where the simulated camera keeps each image it renders and reads it "
+                                   "back when the same view is asked again (same scene, renderer, true pose and "
+                                   "noise seed): a replayed scan then costs the CPU what a real camera's frames "
+                                   "do; '' = off (a relative path is under the current folder)")
     errors: SimErrors = field(default_factory=SimErrors, metadata={"doc": "true-vs-nominal errors"})
     arm_errors: ArmPoseErrors = field(default_factory=ArmPoseErrors,
                                       metadata={"doc": "a real arm's pose error (kinematics, gravity, vibration)"})
