@@ -30,9 +30,9 @@ def test_the_table_splits_every_stage_per_object_and_pools_the_runs():
     md = fit_runs_table([a, b])
     lines = md.splitlines()
     head = lines[0]
-    for name in ("bake s", "optimise s", "polish s", "spin (field) s", "spin (views) s", "s/object"):
+    for name in ("bake s", "optimise s", "polish s", "clutter s", "spin (field) s", "spin (views) s", "s/object"):
         assert name in head
-    assert len(STAGE_KEYS) == 5
+    assert len(STAGE_KEYS) == 6   # a report without a stage's key (an older run's: no clutter) counts it 0
     row_a = lines[2]
     assert "4.0 (2.00)" in row_a and "| 10.0 | 5.00 |" in row_a and "2/2, 1 phantoms" in row_a
     pooled = lines[4]

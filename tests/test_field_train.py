@@ -217,3 +217,41 @@ def test_the_wall_clock_cap_does_not_change_a_field_that_reaches_its_steps(scene
     assert a["voxel"] == b["voxel"] and a["state"].keys() == b["state"].keys()
     for k in a["state"]:
         assert torch.equal(a["state"][k], b["state"][k]), k
+
+
+def test_the_early_pruning_clears_free_space_before_the_warm_up_ends_and_keeps_the_surfaces(scene, tmp_path,
+                                                                                              monkeypatch):
+    """Until the first pruning every cell is occupied and a step marches every ray through the
+    whole box. The lenient pruning at ``early_prune_step`` (half the threshold) must prune most of
+    the free space at once, cut the samples per ray, and keep the cells where the known surfaces
+    are; with it off nothing is pruned before ``warmup_steps``."""
+    import fitngp.fitting.field.train as train_mod
+
+    seen: dict[str, list] = {}
+    orig = train_mod._Trainer.train_step
+
+    def step(self, *a, **k):
+        out = orig(self, *a, **k)
+        surf = [SPHERE_C + np.array([0, 0, SPHERE_R]),
+                np.array([(BOX_MIN[0] + BOX_MAX[0]) / 2, (BOX_MIN[1] + BOX_MAX[1]) / 2, BOX_MAX[2]])]
+        m = self.model
+        xs, ys, zs = m.cell_centres_axes()
+        cells = [m.occupancy[int((xs - p[0]).abs().argmin()), int((ys - p[1]).abs().argmin()),
+                             int((zs - p[2]).abs().argmin())] for p in surf]
+        seen.setdefault(self.cfg.early_prune_step, []).append(
+            (self.step, self.occupied, self.samples_per_ray, all(bool(c) for c in cells)))
+        return out
+
+    monkeypatch.setattr(train_mod._Trainer, "train_step", step)
+    for early in (0, 10):
+        cfg = tiny_config(max_steps=30, warmup_steps=30, early_prune_step=early, refine_poses=False)
+        train_field(load_dataset(scene), cfg, tmp_path / f"early{early}")
+    off, on = seen[0], seen[10]
+    assert all(occ == 1.0 for _s, occ, _n, _c in off)          # nothing pruned before the warm-up's end
+    before = [n for s, _o, n, _c in on if s < 10]
+    # (the tiny scene's free space clears more slowly than a scan's: by its next update, step 16)
+    after = [(occ, n, kept) for s, occ, n, kept in on if s >= 18]
+    assert all(occ == 1.0 for s, occ, _n, _c in on if s < 10)
+    assert after and all(occ < 0.5 for occ, _n, _k in after), after
+    assert np.mean([n for _o, n, _k in after]) < 0.6 * np.mean(before)
+    assert all(kept for _o, _n, kept in after)                  # the surfaces' cells stay occupied

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -173,7 +174,13 @@ def test_an_unknown_object_is_reported_not_forced():
     report: dict = {}
     assert fit_objects(ideal, cat, props, cfg, report=report) == []
     (u,) = report["unexplained"]
-    assert "mm³" in u["why"]  # a nut fits inside it (fitness ~0.7), but explains a fifth of it
+    # a nut fits inside it (fitness ~0.7), but leaves the block's matter about it unexplained
+    assert "clutter" in u["why"]
+    # without the clutter, the volume check withdraws it: it explains a fifth of the cluster
+    report = {}
+    assert fit_objects(ideal, cat, props, replace(cfg, clutter_weight=0.0), report=report) == []
+    (u,) = report["unexplained"]
+    assert "mm³" in u["why"]
     # the ablation switch: without normal samples the fitness is the surface term alone, and a
     # nut buried in the block scores as well as a nut in the open (the paper's 43 mm failure)
     offs, w = band_offsets(FitConfig(use_normal_samples=False))

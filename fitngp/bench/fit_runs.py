@@ -21,8 +21,8 @@ from typing import Any
 
 from fitngp.bench.store import machine_stamp, markdown_table, write_report
 
-STAGE_KEYS = ("bake", "optimise", "polish", "spin", "spin_views")
-STAGE_NAMES = {"bake": "bake", "optimise": "optimise", "polish": "polish", "spin": "spin (field)",
+STAGE_KEYS = ("bake", "optimise", "polish", "clutter", "spin", "spin_views")
+STAGE_NAMES = {"bake": "bake", "optimise": "optimise", "polish": "polish", "clutter": "clutter", "spin": "spin (field)",
                "spin_views": "spin (views)"}
 
 

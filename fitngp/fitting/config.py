@@ -51,6 +51,12 @@ class FieldConfig:
                                         gt=0, lt=1)
     warmup_steps: int = option(80, "steps before the first pruning and before pose refinement (from a transparent "
                                    "start, thin parts need ~80 steps to pass the occupancy threshold)", ge=0)
+    early_prune_step: int = option(
+        20, "a first, lenient pruning at this step, before the warm-up's end (0: none): until the first pruning "
+            "every cell is occupied and a step costs ~8x a pruned one (docs/field.md)", ge=0)
+    early_prune_ratio: float = option(
+        0.5, "until warmup_steps the pruning threshold is occupancy_threshold × this (the transparent start sits "
+             "at the full threshold: a part still forming stays)", gt=0, le=1)
     lambda_distortion: float = option(
         0.0, "weight of the distortion loss on the normalised ray span (0: it hurt with the table plane)", ge=0)
     lambda_sparsity: float = option(0.001, "weight of the mean opacity per ray of the objects (clears fog)", ge=0)
@@ -237,6 +243,15 @@ class FitConfig:
     max_volume_ratio: float = option(2.5, "a density cluster more than this × the volume of the models fitted in "
                                           "it is not explained by them (an unknown object): its fits are "
                                           "withdrawn and it is reported", gt=1)
+    clutter_weight: float = option(1.0, "candidates are ranked by fitness − this × their clutter, the matter in the "
+                                        "shell about the model that it does not explain (a small model sunk into a "
+                                        "bigger part: fitting/clutter.py); 0 = by the fitness alone", ge=0)
+    max_clutter: float = option(0.09, "a candidate whose clutter exceeds this is not accepted: it is sunk into "
+                                      "something bigger, or sits in matter it does not explain (the right part "
+                                      "read 0.01-0.06 on the realistic suite's fields); 1 = no limit", gt=0, le=1)
+    clutter_margin_m: float = option(0.003, "clutter: the model's box grown by this, m", gt=0)
+    clutter_gap_m: float = option(0.0015, "clutter: only points this far outside the model count (beyond a "
+                                          "trained surface's own blur), m", gt=0)
     fallback_min_fitness: float = option(0.0, "a cluster left unexplained (nothing above min_fitness, or its fit "
                                               "withdrawn by max_volume_ratio) gets the fittest model whose volume "
                                               "matches the cluster's within max_volume_ratio, where its fitness "

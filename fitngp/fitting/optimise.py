@@ -370,8 +370,18 @@ def fit_objects(density_field, catalogue, proposals: list, config: FitConfig | N
              for k in range(len(res.ids))]
     if res.pruned_at:
         report["survivors"] = res.pruned_at[-1][1]  # batch rows the pruning keeps to the end
+    t_clutter = time.perf_counter()
+    if cfg.clutter_weight > 0 and cands:
+        from fitngp.fitting.clutter import clutter
+
+        cl = clutter(density_field, models, np.array([c.model_index for c in cands]), np.stack([c.T for c in cands]),
+                     cfg, None if table_z is None else table_z + cfg.table_clearance_m)
+        for c, u in zip(cands, cl):
+            c.clutter = float(u)
+    t_clutter = time.perf_counter() - t_clutter
     results, unexplained = select(cands, [m.name for m in models], counts, cfg.min_fitness,
-                                  cfg.nms_translation_m, cfg.nms_rotation_deg, cfg.nms_overlap)
+                                  cfg.nms_translation_m, cfg.nms_rotation_deg, cfg.nms_overlap, cfg.clutter_weight,
+                                  cfg.max_clutter if cfg.clutter_weight > 0 else 1.0)
     # no phantoms: a cluster much larger than what was fitted in it is something else (a nut
     # "found" inside an unknown block scores 0.7: the fitness alone does not say so)
     withdrawn = []
@@ -433,12 +443,16 @@ def fit_objects(density_field, catalogue, proposals: list, config: FitConfig | N
     report["groups"] = group
     report["point_lookups"] = res.point_lookups
     left = [{"proposal": c.proposal, "centre_m": [float(v) for v in centres[c.proposal]],
-             "best_model": models[c.model_index].name, "best_fitness": round(c.fitness, 4)}
+             "best_model": models[c.model_index].name, "best_fitness": round(c.fitness, 4),
+             **({"why": f"the fittest, {models[c.model_index].name}, leaves the matter about it unexplained "
+                        f"(clutter {c.clutter:.2f} > fit.max_clutter {cfg.max_clutter:g}): something else is there"}
+                if cfg.clutter_weight > 0 and c.fitness >= cfg.min_fitness and c.clutter > cfg.max_clutter else {})}
             for c in unexplained] + withdrawn
     rescued = {f["proposal"] for f in report.get("fallback", [])}   # clusters the volume fallback explained
     report["unexplained"] += [u for u in left if u["proposal"] not in rescued]
     report["seconds"] = {"bake": t_bake - t_start, "optimise": res.seconds - t_polish, "polish": t_polish,
-                         "spin": t_spin, "spin_views": t_views, "total": time.perf_counter() - t_start}
+                         "clutter": t_clutter, "spin": t_spin, "spin_views": t_views,
+                         "total": time.perf_counter() - t_start}
     if progress:
         progress("fit", 1.0)
     return results
@@ -474,7 +488,8 @@ def _fallback(cands: list, results: list, proposals: list, models: list, counts:
     if not pool:
         return results
     extra, _ = select(pool, [m.name for m in models], left, cfg.fallback_min_fitness, cfg.nms_translation_m,
-                      cfg.nms_rotation_deg, cfg.nms_overlap)
+                      cfg.nms_rotation_deg, cfg.nms_overlap, cfg.clutter_weight,
+                      cfg.max_clutter if cfg.clutter_weight > 0 else 1.0)
     seq = {m.name: sum(r.model == m.name for r in results) for m in models}
     for r in extra:
         seq[r.model] += 1
@@ -494,6 +509,7 @@ def _models_from_views(views, results: list, models: list, counts: list, cfg: Fi
     ``views_model_margin``: an M8x25 socket screw and an M8x25 hex bolt lying down), score both on
     the same crops of the captured views (:func:`~fitngp.fitting.spin_views.compare_models`) and
     keep the one that explains them better by ``views_model_gain``. Names are renumbered."""
+    from fitngp.fitting.results import Candidate, overlaps
     from fitngp.fitting.spin_views import compare_models, refine_spin_views
 
     decided = report.setdefault("model_from_views", {})
@@ -503,6 +519,11 @@ def _models_from_views(views, results: list, models: list, counts: list, cfg: Fi
         mb = models[r.runner_up_model]
         cap = counts[r.runner_up_model]
         if cap is not None and sum(o.model_index == r.runner_up_model for o in results) >= cap:
+            continue
+        # never onto another result's place (the runner-up can be a model already fitted next door)
+        if any(o is not r and overlaps(Candidate(r.runner_up_model, r.runner_up_T, 0.0, -1, mb),
+                                       Candidate(o.model_index, o.base_T_obj, 0.0, -1, models[o.model_index]),
+                                       cfg.nms_overlap) for o in results):
             continue
         others = _others(results, models, r)
         Tb, turn_b = r.runner_up_T, None
@@ -516,7 +537,8 @@ def _models_from_views(views, results: list, models: list, counts: list, cfg: Fi
             entry["switched"] = True
             r.runner_up, r.model, r.model_index = r.model, mb.name, r.runner_up_model
             r.base_T_obj, r.symmetry = Tb, mb.symmetry
-            r.fitness -= r.margin   # the runner-up's fitness; the margin stays the field's (small)
+            # the runner-up's fitness; the margin stays the field's (small)
+            r.fitness = r.runner_up_fitness if r.runner_up_fitness is not None else r.fitness - r.margin
             r.spin_observable = None if mb.symmetry.continuous else turn_b is not None
             r.spin_from = "views" if turn_b is not None else ""
             r.model_from = "views"

@@ -38,7 +38,8 @@ class FitResult:
     model_index: int          # index in the catalogue (BOP obj_id − 1)
     base_T_obj: np.ndarray    # (4, 4) as fitted
     fitness: float
-    margin: float             # fitness − best distinct runner-up's fitness at the same place
+    margin: float             # the ranking score's lead over the best distinct runner-up at the same place
+                              # (score: fitness − fit.clutter_weight × clutter; results.select)
     symmetry: Symmetry
     proposal: int = -1        # index of the proposal it grew from
     hypothesis: int = -1      # row of the optimised batch it grew from
@@ -53,6 +54,7 @@ class FitResult:
     # where the field cannot tell the two apart, the views decide (fit.views_model_margin)
     runner_up_model: int = -1
     runner_up_T: np.ndarray | None = field(default=None, repr=False)
+    runner_up_fitness: float | None = field(default=None, repr=False)
     model_from: str = "field"  # "field", or "views" where they overruled the field's choice
     # how sure the fit is (fitting/confidence.py): P(within 5 mm / 5°), and what it was read from
     confidence: float | None = None
@@ -99,6 +101,7 @@ class Candidate:
     proposal: int
     model: ObjectModel
     hypothesis: int = -1
+    clutter: float = 0.0   # the matter about the pose that the model does not explain (fitting/clutter.py)
 
     @property
     def symmetry(self) -> Symmetry:
@@ -139,18 +142,25 @@ def overlaps(a: Candidate, b: Candidate, factor: float, max_inside: float = 0.25
 
 
 def select(cands: list[Candidate], names: list[str], counts: list[int | None], min_fitness: float,
-           t_thr: float, r_thr_deg: float, overlap: float) -> tuple[list[FitResult], list[Candidate]]:
+           t_thr: float, r_thr_deg: float, overlap: float, clutter_weight: float = 0.0, max_clutter: float = 1.0,
+           ) -> tuple[list[FitResult], list[Candidate]]:
     """Greedy SE(3) non-maximum suppression with expected counts; margins to distinct runners-up.
 
-    Returns (accepted results, the best candidate of every proposal that nothing explains).
+    Candidates are taken in the order of ``fitness − clutter_weight × clutter``; a candidate
+    needs ``fitness ≥ min_fitness`` (the fitness alone) and ``clutter ≤ max_clutter``. A
+    result's margin is that score's lead over its runner-up. Returns (accepted results, the
+    best candidate of every proposal that nothing explains).
     """
-    order = sorted(range(len(cands)), key=lambda k: -cands[k].fitness)
+    def score(c: Candidate) -> float:
+        return c.fitness - clutter_weight * c.clutter
+
+    order = sorted(range(len(cands)), key=lambda k: -score(cands[k]))
     kept: list[int] = []
     used = [0] * len(names)
     for k in order:
         c = cands[k]
-        if c.fitness < min_fitness:
-            break
+        if c.fitness < min_fitness or c.clutter > max_clutter:
+            continue
         cap = counts[c.model_index]
         if cap is not None and used[c.model_index] >= cap:
             continue
@@ -167,22 +177,23 @@ def select(cands: list[Candidate], names: list[str], counts: list[int | None], m
             o = cands[j]
             if j == k or not overlaps(c, o, overlap) or same_pose(c, o, t_thr, r_thr_deg):
                 continue
-            runner = o.fitness
+            runner = score(o)
             rname = names[o.model_index] + (" (other pose)" if o.model_index == c.model_index else "")
             rother = o if o.model_index != c.model_index else None
             break
         seq[c.model_index] += 1
         results.append(FitResult(name=f"{names[c.model_index]}_{seq[c.model_index]}", model=names[c.model_index],
                                  model_index=c.model_index, base_T_obj=c.T, fitness=c.fitness,
-                                 margin=c.fitness - runner if runner is not None else c.fitness,
+                                 margin=score(c) - runner if runner is not None else c.fitness,
                                  symmetry=c.symmetry, proposal=c.proposal, runner_up=rname,
                                  hypothesis=c.hypothesis,
                                  runner_up_model=rother.model_index if rother is not None else -1,
-                                 runner_up_T=rother.T.copy() if rother is not None else None))
+                                 runner_up_T=rother.T.copy() if rother is not None else None,
+                                 runner_up_fitness=rother.fitness if rother is not None else None))
     explained = {cands[k].proposal for k in kept}
     unexplained = []
     for p in sorted({c.proposal for c in cands} - explained):
-        best = max((c for c in cands if c.proposal == p), key=lambda c: c.fitness)
+        best = max((c for c in cands if c.proposal == p), key=score)
         unexplained.append(best)
     return results, unexplained
 

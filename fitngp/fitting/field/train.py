@@ -134,7 +134,19 @@ class _Trainer:
         """The model's occupancy from its density; while a scan streams in, the cells the views
         have not looked at for ``warmup_steps`` yet stay occupied (stream.SeenCells)."""
         keep = None if self.seen is None else self.seen.keep(self.model, self.step, self.cfg.warmup_steps)
-        return self.model.update_occupancy(self.cfg.occupancy_threshold, keep=keep)
+        thr = self.cfg.occupancy_threshold
+        if self.step < self.cfg.warmup_steps and not self.pruned:
+            thr *= self.cfg.early_prune_ratio   # the lenient early pruning (FieldConfig.early_prune_step)
+        return self.model.update_occupancy(thr, keep=keep)
+
+    def prunes_now(self) -> bool:
+        """Whether the occupancy is recomputed after this step: every ``occupancy_every`` steps
+        from the warm-up's end, and, leniently, from ``early_prune_step`` on."""
+        c = self.cfg
+        if self.step >= c.warmup_steps:
+            return self.step % c.occupancy_every == 0
+        e = c.early_prune_step
+        return 0 < e <= self.step and (self.step == e or self.step % c.occupancy_every == 0)
 
     def mark_seen(self, dataset: Dataset, frames: list[int], nominal: np.ndarray) -> None:
         """Streaming: record where these training views look (stream.SeenCells)."""
@@ -238,7 +250,7 @@ class _Trainer:
                 self.poses.clamp_(c.max_pose_translation, c.max_pose_rotation_deg * DEG)
         self.step += 1
         self.samples_per_ray = float(out["n_samples"]) / B
-        if self.step >= c.warmup_steps and self.step % c.occupancy_every == 0:
+        if self.prunes_now():
             self.occupied = self.update_occupancy()
         v = float(mse.detach())
         self.losses.append(v)

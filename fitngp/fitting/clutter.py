@@ -1,0 +1,72 @@
+"""The matter around a fitted model that the model does not explain: its *clutter*.
+
+The Fit-NGP fitness rewards density on the model's surface and penalises it just outside. On a
+field that is soft and partly foggy (a physically based render, a real camera) a small model sunk
+into a larger part scores as well as, or better than, the part's own model: an M3 nut inside an
+M6 bolt's head reads 0.52 where the bolt itself reads 0.46 (the realistic suite's r1). What gives
+it away is the space around it: the bolt's matter fills the shell about the nut, while the shell
+about the bolt is empty.
+
+The clutter of a pose is the mean occupancy (the fitness's own ``s``) over points of the model's
+bounding box, grown by ``clutter_margin_m``, that lie more than ``clutter_gap_m`` outside the
+model, leaving out those under the table plane: ~0.01–0.06 for the right model on the suite's
+fields, 0.12–0.34 for a small model sunk into something bigger. The selection ranks candidates by
+``fitness − clutter_weight × clutter`` (:func:`fitngp.fitting.results.select`); the fitness
+itself, and the ``min_fitness`` test on it, are the paper's.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+
+from fitngp.fitting.config import FitConfig
+from fitngp.fitting.fitness import beta_length, occupancy
+from fitngp.fitting.models import ObjectModel
+
+
+def clutter_points(model: ObjectModel, margin: float, gap: float, n: int = 768, seed: int = 0) -> np.ndarray:
+    """(≤ n, 3) points of the model's box grown by ``margin`` and more than ``gap`` outside the
+    model, model frame, m (cached on the model)."""
+    key = ("clutter_points", round(margin, 6), round(gap, 6), n, seed)
+    if key in model.meta:
+        return model.meta[key]
+    mesh = model.mesh if model.mesh.is_watertight else model.mesh.convex_hull
+    rng = np.random.default_rng(seed)
+    lo, hi = mesh.bounds
+    P = rng.uniform(lo - margin, hi + margin, size=(6 * n, 3))
+    surface = np.asarray(model.mesh.sample(8000, seed=seed), float)   # the part's own surface, not the hull's
+    dist, _ = cKDTree(surface).query(P)
+    far = dist > gap
+    out = np.zeros(len(P), bool)
+    out[far] = ~mesh.contains(P[far])
+    pts = P[out][:n].astype(np.float32)
+    model.meta[key] = pts
+    return pts
+
+
+def clutter(density_field, models: list[ObjectModel], model_index: np.ndarray, poses: np.ndarray,
+            cfg: FitConfig, floor_z: float | None, chunk: int = 400_000) -> np.ndarray:
+    """(H,) the clutter of each pose ``poses[h]`` (4, 4) of ``models[model_index[h]]``."""
+    H = len(poses)
+    if H == 0:
+        return np.zeros(0)
+    bl = beta_length(cfg)
+    out = np.zeros(H)
+    pts = [clutter_points(m, cfg.clutter_margin_m, cfg.clutter_gap_m) for m in models]
+    dev = density_field.device
+    per = max(1, chunk // max(len(p) for p in pts))
+    for s in range(0, H, per):
+        idx = range(s, min(H, s + per))
+        Y = [pts[model_index[h]] @ poses[h][:3, :3].T.astype(np.float32) + poses[h][:3, 3].astype(np.float32)
+             for h in idx]
+        sizes = [len(y) for y in Y]
+        flat = np.concatenate(Y)
+        with torch.no_grad():
+            occ = occupancy(density_field.density(torch.as_tensor(flat, device=dev)).float(), bl).cpu().numpy()
+        keep = flat[:, 2] > floor_z if floor_z is not None else np.ones(len(flat), bool)
+        for h, a, b in zip(idx, np.cumsum([0, *sizes[:-1]]), np.cumsum(sizes)):
+            k = keep[a:b]
+            out[h] = float(occ[a:b][k].mean()) if k.any() else 0.0
+    return out

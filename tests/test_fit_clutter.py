@@ -1,0 +1,65 @@
+"""The clutter of a pose (fitting/clutter.py): the matter about a model that it does not explain, and
+the selection that ranks by fitness minus clutter."""
+
+from __future__ import annotations
+
+import numpy as np
+import trimesh
+
+from fitngp.fitting.clutter import clutter, clutter_points
+from fitngp.fitting.config import FitConfig
+from fitngp.fitting.ideal import IdealDensity
+from fitngp.fitting.models import model_from_mesh
+from fitngp.fitting.results import Candidate, select
+from fitngp.geometry import make_T
+
+
+def _models():
+    block = model_from_mesh(trimesh.creation.box((30.0, 30.0, 12.0)), "block", "none", units_to_m=1e-3)
+    cube = model_from_mesh(trimesh.creation.box((6.0, 6.0, 4.0)), "cube", "none", units_to_m=1e-3)
+    return block, cube
+
+
+def test_the_shell_points_lie_outside_the_model_within_its_grown_box():
+    _block, cube = _models()
+    P = clutter_points(cube, 0.002, 0.001)
+    assert len(P) > 300
+    assert not cube.mesh.contains(P).any()
+    half = np.array([3.0, 3.0, 2.0]) * 1e-3
+    assert np.all(np.abs(P) <= half + 0.002 + 1e-9)
+    # more than the gap outside the box (to within the surface sampling: ~0.1 mm)
+    assert np.all(np.linalg.norm(np.maximum(np.abs(P) - half, 0), axis=1) > 0.001 - 1.5e-4)
+    assert clutter_points(cube, 0.002, 0.001) is P                    # cached on the model
+
+
+def test_a_small_model_sunk_into_a_bigger_part_has_clutter_and_the_part_itself_none():
+    block, cube = _models()
+    T = make_T(np.eye(3), np.array([0.4, 0.0, 0.006]))     # the block on the table (z = 0)
+    field = IdealDensity([block.mesh], [T], table_z=0.0)
+    cfg = FitConfig()
+    poses = np.stack([T, make_T(np.eye(3), np.array([0.4, 0.0, 0.009])),   # the cube inside the block's top
+                      make_T(np.eye(3), np.array([0.45, 0.0, 0.002]))])    # the cube alone on the empty table
+    u = clutter(field, [block, cube], np.array([0, 1, 1]), poses, cfg, floor_z=0.0006)
+    assert u[0] < 0.05, u          # the block explains all the matter about it (the table is left out)
+    assert u[1] > 0.5, u           # the block's matter fills the shell about the sunk cube
+    assert u[2] < 0.05, u          # nothing about the cube on the empty table
+
+
+def test_the_selection_ranks_by_fitness_minus_clutter_and_still_needs_the_fitness():
+    block, cube = _models()
+    at = make_T(np.eye(3), np.array([0.4, 0.0, 0.006]))
+    sunk = Candidate(1, at.copy(), 0.52, 0, cube, clutter=0.17)    # r1's M3 nut inside the M6 bolt
+    right = Candidate(0, at.copy(), 0.46, 0, block, clutter=0.01)
+    names = ["block", "cube"]
+    by_fitness, _ = select([sunk, right], names, [None, None], 0.3, 0.002, 5.0, 0.5)
+    assert [r.model for r in by_fitness] == ["cube"]
+    ranked, _ = select([sunk, right], names, [None, None], 0.3, 0.002, 5.0, 0.5, clutter_weight=1.0)
+    assert [r.model for r in ranked] == ["block"]
+    assert abs(ranked[0].margin - ((0.46 - 0.01) - (0.52 - 0.17))) < 1e-9
+    # a clean score does not let a candidate under min_fitness in
+    weak = Candidate(0, at.copy(), 0.25, 0, block, clutter=0.0)
+    none, left = select([weak, sunk], names, [None, None], 0.3, 0.002, 5.0, 0.5, clutter_weight=1.0)
+    assert [r.model for r in none] == ["cube"] and not left
+    # a candidate in matter it does not explain is not accepted, however fit
+    cluttered, left = select([sunk], names, [None, None], 0.3, 0.002, 5.0, 0.5, clutter_weight=1.0, max_clutter=0.12)
+    assert not cluttered and [c.model.name for c in left] == ["cube"]
