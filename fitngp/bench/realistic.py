@@ -129,10 +129,17 @@ def render_key(config: Any, scene: str) -> str:
     return h.hexdigest()[:10]
 
 
+# keys that never change an image, a pose or the truth: where renders are cached (sim.render_cache)
+_NOT_HASHED = {"sim": ("render_cache",)}
+
+
 def _hash_sections(h: Any, config: Any, sections: tuple[str, ...]) -> None:
-    """Feed these config sections (every key, sorted) to the hash ``h``."""
+    """Feed these config sections (every key, sorted, but those of ``_NOT_HASHED``) to the hash ``h``."""
     for section in sections:
-        h.update(json.dumps(dataclasses.asdict(getattr(config, section)), sort_keys=True, default=str).encode())
+        d = dataclasses.asdict(getattr(config, section))
+        for k in _NOT_HASHED.get(section, ()):
+            d.pop(k, None)
+        h.update(json.dumps(d, sort_keys=True, default=str).encode())
 
 
 def scan_scene(config: Any, scene: str, work: Path, log=print) -> tuple[Path, float]:
