@@ -34,12 +34,13 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def _config(base: str, work: Path, mode: str, sets: list[str], cache: Path | None = None) -> Path:
     cfg = work / f"{mode}.yaml"
-    stream = "true" if mode == "stream" else "false"
-    by: dict[str, list[str]] = {"sim": ["  realtime: true"], "field": [f"  stream: {stream}"]}
-    if cache is not None:
-        by["sim"].append(f"  render_cache: {cache}")
+    cached = [f"  render_cache: {cache}"] if cache is not None else []
+    by: dict[str, list[str]]
     if mode == "fill":   # the untimed job that renders the images: the scan at full speed, no field to speak of
-        by = {"sim": ["  realtime: false", f"  render_cache: {cache}"], "field": ["  max_steps: 2", "  local_steps: 1"]}
+        by = {"sim": ["  realtime: false", *cached], "field": ["  max_steps: 2", "  local_steps: 1"]}
+    else:
+        stream = "true" if mode == "stream" else "false"
+        by = {"sim": ["  realtime: true", *cached], "field": [f"  stream: {stream}"]}
     for kv in sets:
         key, _, value = kv.partition("=")
         section, _, name = key.partition(".")

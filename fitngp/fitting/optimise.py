@@ -371,7 +371,7 @@ def fit_objects(density_field, catalogue, proposals: list, config: FitConfig | N
     if res.pruned_at:
         report["survivors"] = res.pruned_at[-1][1]  # batch rows the pruning keeps to the end
     t_clutter = time.perf_counter()
-    if cfg.clutter_weight > 0 and cands:
+    if cfg.clutter_weight > 0 and cands:   # off, every clutter stays 0: no ranking, no limit
         from fitngp.fitting.clutter import clutter
 
         cl = clutter(density_field, models, np.array([c.model_index for c in cands]), np.stack([c.T for c in cands]),
@@ -381,7 +381,7 @@ def fit_objects(density_field, catalogue, proposals: list, config: FitConfig | N
     t_clutter = time.perf_counter() - t_clutter
     results, unexplained = select(cands, [m.name for m in models], counts, cfg.min_fitness,
                                   cfg.nms_translation_m, cfg.nms_rotation_deg, cfg.nms_overlap, cfg.clutter_weight,
-                                  cfg.max_clutter if cfg.clutter_weight > 0 else 1.0)
+                                  cfg.max_clutter)
     # no phantoms: a cluster much larger than what was fitted in it is something else (a nut
     # "found" inside an unknown block scores 0.7: the fitness alone does not say so)
     withdrawn = []
@@ -446,7 +446,7 @@ def fit_objects(density_field, catalogue, proposals: list, config: FitConfig | N
              "best_model": models[c.model_index].name, "best_fitness": round(c.fitness, 4),
              **({"why": f"the fittest, {models[c.model_index].name}, leaves the matter about it unexplained "
                         f"(clutter {c.clutter:.2f} > fit.max_clutter {cfg.max_clutter:g}): something else is there"}
-                if cfg.clutter_weight > 0 and c.fitness >= cfg.min_fitness and c.clutter > cfg.max_clutter else {})}
+                if c.fitness >= cfg.min_fitness and c.clutter > cfg.max_clutter else {})}
             for c in unexplained] + withdrawn
     rescued = {f["proposal"] for f in report.get("fallback", [])}   # clusters the volume fallback explained
     report["unexplained"] += [u for u in left if u["proposal"] not in rescued]
@@ -489,7 +489,7 @@ def _fallback(cands: list, results: list, proposals: list, models: list, counts:
         return results
     extra, _ = select(pool, [m.name for m in models], left, cfg.fallback_min_fitness, cfg.nms_translation_m,
                       cfg.nms_rotation_deg, cfg.nms_overlap, cfg.clutter_weight,
-                      cfg.max_clutter if cfg.clutter_weight > 0 else 1.0)
+                      cfg.max_clutter)
     seq = {m.name: sum(r.model == m.name for r in results) for m in models}
     for r in extra:
         seq[r.model] += 1
