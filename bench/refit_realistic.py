@@ -1,12 +1,13 @@
 """The fit again on the realistic suite's stored runs, with fit overrides, scored as the suite scores.
 
     .venv/bin/python bench/refit_realistic.py --runs runs/bench_realistic/runs/r1_fasteners ... \\
-        [--set fit.KEY=VALUE ...] --out OUT
+        [--set fit.KEY=VALUE ...] [--propose] --out OUT
 
 Each RUN is a scene's run folder under the suite's work folder (``field/``, ``proposals.json``,
 ``scan/`` with ``truth.json``). The fit runs on the stored field and proposals with the run's own
-config and the overrides (:func:`fitngp.bench.fit_runs.refit_run` does the same, but scores with the
-fit's own matching); its poses.json goes to ``OUT/<run>/`` and is scored by
+config and the overrides (``--propose``: the proposals are made again on the stored field, with
+the overrides: for a change to the proposal stage; :func:`fitngp.bench.fit_runs.refit_run` does
+the same, but scores with the fit's own matching); its poses.json goes to ``OUT/<run>/`` and is scored by
 :func:`fitngp.bench.realistic.score_realistic`, so the counts compare with the suite's table. Prints
 found / within 5 mm / 5° / wrong model / phantoms per run and in all.
 """
@@ -27,6 +28,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--runs", nargs="+", required=True)
     ap.add_argument("--set", action="append", default=[], metavar="fit.KEY=VALUE")
+    ap.add_argument("--propose", action="store_true", help="make the proposals again on the stored field")
     ap.add_argument("--out", required=True)
     a = ap.parse_args(argv)
     sys.path.insert(0, str(ROOT))
@@ -40,7 +42,7 @@ def main(argv: list[str] | None = None) -> int:
     from fitngp.fitting.field import load_field
     from fitngp.fitting.results import write_poses_json
     from fitngp.fitting.spin_views import PosedViews
-    from fitngp.fitting.workflow import fit, proposals_from_json
+    from fitngp.fitting.workflow import fit, proposals_from_json, propose
 
     fit_sets = {}
     for kv in a.set:
@@ -61,9 +63,11 @@ def main(argv: list[str] | None = None) -> int:
         views = (PosedViews.from_dataset(load_dataset(run / "scan"), getattr(field, "refined_poses", None))
                  if fc.spin_views else None)
         t0 = time.perf_counter()
+        props = proposals_from_json(doc["proposals"])
+        if a.propose:
+            props = propose(field, fc, cfg.scan.centre, cfg.cell.table_z).proposals
         with torch.no_grad():
-            results, report = fit(field, catalogue, proposals_from_json(doc["proposals"]), fc, doc.get("table_z"),
-                                  views=views)
+            results, report = fit(field, catalogue, props, fc, doc.get("table_z"), views=views)
         out = Path(a.out) / run.name
         out.mkdir(parents=True, exist_ok=True)
         for sub in ("scan", "field"):
@@ -71,7 +75,9 @@ def main(argv: list[str] | None = None) -> int:
                 os.symlink((run / sub).resolve(), out / sub)
         write_poses_json(out / "poses.json", results, {m.name: m for m in catalogue.models})
         (out / "fit_report.json").write_text(json.dumps({"proposals": report.get("proposals"),
-                                                         "fallback": report.get("fallback")}))
+                                                         "fallback": report.get("fallback"),
+                                                         "hypotheses": report.get("hypotheses"),
+                                                         "seconds": report.get("seconds")}))
         sc = score_realistic(out, load_catalogue(cfg.resolve(cfg.objects.catalogue), n_points=256))
         within = sum(1 for r in sc["per_object"]
                      if r["found"] and r["translation_mm"] <= 5 and r["rotation_deg"] <= 5)

@@ -63,3 +63,42 @@ def test_the_selection_ranks_by_fitness_minus_clutter_and_still_needs_the_fitnes
     # a candidate in matter it does not explain is not accepted, however fit
     cluttered, left = select([sunk], names, [None, None], 0.3, 0.002, 5.0, 0.5, clutter_weight=1.0, max_clutter=0.12)
     assert not cluttered and [c.model.name for c in left] == ["cube"]
+
+
+def test_a_part_beside_an_accepted_one_is_not_charged_with_its_matter():
+    """A cube pressed against a block: the block's side fills part of the cube's shell. Once the
+    block is accepted, the cube's clutter counts only the matter the block does not explain."""
+    from fitngp.fitting.clutter import clutter_beside
+
+    block, cube = _models()
+    Tb = make_T(np.eye(3), np.array([0.4, 0.0, 0.006]))
+    Tc = make_T(np.eye(3), np.array([0.4 + 0.015 + 0.003, 0.0, 0.002]))    # its side on the block's
+    field = IdealDensity([block.mesh, cube.mesh], [Tb, Tc], table_z=0.0)
+    cfg = FitConfig()
+    (alone,) = clutter(field, [cube], np.array([0]), Tc[None], cfg, floor_z=0.0006)
+    assert alone > cfg.max_clutter, alone
+    assert clutter_beside(field, cube, Tc, [(block, Tb)], cfg, 0.0006) < 0.02
+    # a neighbour that is not there explains nothing
+    away = make_T(np.eye(3), np.array([0.3, 0.0, 0.006]))
+    assert abs(clutter_beside(field, cube, Tc, [(block, away)], cfg, 0.0006) - alone) < 1e-6
+
+
+def test_the_selection_counts_clutter_again_beside_the_parts_it_accepted():
+    from fitngp.fitting.clutter import clutter as clutter_of
+    from fitngp.fitting.optimise import _select_beside
+
+    block, cube = _models()
+    Tb = make_T(np.eye(3), np.array([0.4, 0.0, 0.006]))
+    Tc = make_T(np.eye(3), np.array([0.418, 0.0, 0.002]))
+    field = IdealDensity([block.mesh, cube.mesh], [Tb, Tc], table_z=0.0)
+    cfg = FitConfig()
+    u = clutter_of(field, [block, cube], np.array([0, 1]), np.stack([Tb, Tc]), cfg, floor_z=0.0006)
+    cands = [Candidate(0, Tb, 0.9, 0, block, hypothesis=0, clutter=float(u[0])),
+             Candidate(1, Tc, 0.8, 0, cube, hypothesis=1, clutter=float(u[1]))]
+    names = ["block", "cube"]
+    first, left = select(cands, names, [None, None], cfg.min_fitness, cfg.nms_translation_m, cfg.nms_rotation_deg,
+                         cfg.nms_overlap, cfg.clutter_weight, cfg.max_clutter)
+    assert [r.model for r in first] == ["block"]          # the cube is refused for the block's matter
+    again, left = _select_beside(field, cands, first, left, names, [None, None], cfg, 0.0006)
+    assert sorted(r.model for r in again) == ["block", "cube"] and not left
+    assert cands[1].clutter < 0.02

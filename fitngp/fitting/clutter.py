@@ -13,6 +13,11 @@ model, leaving out those under the table plane: ~0.01–0.06 for the right model
 fields, 0.12–0.34 for a small model sunk into something bigger. The selection ranks candidates by
 ``fitness − clutter_weight × clutter`` (:func:`fitngp.fitting.results.select`); the fitness
 itself, and the ``min_fitness`` test on it, are the paper's.
+
+Parts that touch fill each other's shells: a bolt lying against an L bracket reads the bracket's
+matter as clutter. Once the selection has accepted a part, :func:`clutter_beside` counts again the
+clutter of the candidates next to it, leaving out the points that part explains (inside it or
+within ``clutter_gap_m`` of its surface), and the selection runs again.
 """
 
 from __future__ import annotations
@@ -44,6 +49,43 @@ def clutter_points(model: ObjectModel, margin: float, gap: float, n: int = 768, 
     pts = P[out][:n].astype(np.float32)
     model.meta[key] = pts
     return pts
+
+
+def surface_tree(model: ObjectModel, seed: int = 0) -> cKDTree:
+    """A kd-tree of 8000 samples of the model's surface, model frame (cached on the model)."""
+    key = ("surface_tree", seed)
+    if key not in model.meta:
+        model.meta[key] = cKDTree(np.asarray(model.mesh.sample(8000, seed=seed), float))
+    return model.meta[key]
+
+
+def explained_by(points: np.ndarray, model: ObjectModel, T: np.ndarray, gap: float) -> np.ndarray:
+    """(N,) whether each base-frame point lies inside ``model`` at pose ``T`` or within ``gap`` of its surface."""
+    local = (np.asarray(points, float) - T[:3, 3]) @ T[:3, :3]
+    near = surface_tree(model).query(local, distance_upper_bound=gap)[0] <= gap
+    mesh = model.mesh if model.mesh.is_watertight else model.mesh.convex_hull
+    rest = ~near
+    lo, hi = mesh.bounds
+    box = rest & np.all((local >= lo) & (local <= hi), axis=1)
+    near[box] = mesh.contains(local[box])
+    return near
+
+
+def clutter_beside(density_field, model: ObjectModel, T: np.ndarray, neighbours: list[tuple[ObjectModel, np.ndarray]],
+                   cfg: FitConfig, floor_z: float | None) -> float:
+    """The clutter of ``model`` at ``T`` without the matter that ``neighbours`` ((model, pose) of
+    accepted parts beside it) explain: the mean occupancy over the other clutter points (0 if none)."""
+    P = clutter_points(model, cfg.clutter_margin_m, cfg.clutter_gap_m).astype(float) @ T[:3, :3].T + T[:3, 3]
+    keep = P[:, 2] > floor_z if floor_z is not None else np.ones(len(P), bool)
+    for m, Tn in neighbours:
+        keep &= ~explained_by(P, m, Tn, cfg.clutter_gap_m)
+    if not keep.any():
+        return 0.0
+    with torch.no_grad():
+        occ = occupancy(density_field.density(torch.as_tensor(P[keep], dtype=torch.float32,
+                                                               device=density_field.device)).float(),
+                        beta_length(cfg))
+    return float(occ.mean())
 
 
 def clutter(density_field, models: list[ObjectModel], model_index: np.ndarray, poses: np.ndarray,

@@ -249,6 +249,10 @@ class FitConfig:
     max_clutter: float = option(0.09, "a candidate whose clutter exceeds this is not accepted: it is sunk into "
                                       "something bigger, or sits in matter it does not explain (the right part "
                                       "read 0.01-0.06 on the realistic suite's fields); 1 = no limit", gt=0, le=1)
+    clutter_beside_rounds: int = option(3, "touching parts fill each other's clutter shells: the selection runs "
+                                           "again with the matter explained by the parts accepted beside a "
+                                           "candidate left out of its clutter, up to this many rounds (0 = never)",
+                                        ge=0)
     clutter_margin_m: float = option(0.003, "clutter: the model's box grown by this, m", gt=0)
     clutter_gap_m: float = option(0.0015, "clutter: only points this far outside the model count (beyond a "
                                           "trained surface's own blur), m", gt=0)
@@ -279,6 +283,17 @@ class FitConfig:
                                       "the field, set aside, m (0: off)", ge=0)
     proposal_merge_m: float = option(0.0, "occupied cells closer than this are one cluster (a part whose field "
                                           "came out in fragments), m; 0: only touching cells", ge=0, le=0.05)
+    cluster_seeds: int = option(0, "parts that touch are one cluster: the fit also starts the hypotheses of a "
+                                   "model smaller than the cluster at the k-means centres of its matter, "
+                                   "k = 2 … this (0 or 1: at the cluster's centre only; off: on the realistic "
+                                   "suite's r2 it cost 3x the hypotheses and found less, docs/fit.md)", ge=0, le=8)
+    seed_model_ratio: tuple[float, ...] = option(
+        (0.25, 0.8), "a model starts at a cluster's seeds where its diameter lies between these × the cluster's "
+                     "diagonal (parts that touch are of a size; a model much smaller than the cluster finds a face "
+                     "of it to sit on anywhere)")
+    seed_spacing: float = option(0.25, "of a cluster's seeds, a model takes only those farther than this × its "
+                                       "diameter from the centre and from each other (closer ones end in the "
+                                       "same optimum)", ge=0)
     search_half_xy_m: float = option(0.15, "half size of the proposal search box around the scan centre, m", gt=0)
     search_height_m: float = option(0.08, "height of the proposal search box above the table, m", gt=0)
     table_from_density: bool = option(True, "estimate the table plane from the density (near cell.table_z)")
@@ -301,6 +316,10 @@ class FitConfig:
         if len(self.confidence_weights) != 6:
             raise ValueError(f"confidence_weights: needs 6 numbers (bias, margin, fitness, spin, coverage, "
                              f"discriminating coverage), got {len(self.confidence_weights)}")
+        r = self.seed_model_ratio
+        if len(r) != 2 or not 0 <= r[0] < r[1]:
+            raise ValueError(f"seed_model_ratio: needs two numbers 0 <= low < high (the model's diameter between "
+                             f"low and high × the cluster's diagonal), got {list(r)}")
 
 
 

@@ -76,6 +76,7 @@ class SampleSet:
     weights: torch.Tensor
     normal_band: torch.Tensor  # (B,) bool: the band is a normal (free-space) band
     surface: torch.Tensor      # (M, N, 3) the surface points themselves
+    volumes: torch.Tensor | None = None   # (M,) each model's volume, mm³ (who may prune whom)
 
     @property
     def n_points(self) -> int:
@@ -90,7 +91,8 @@ class SampleSet:
                          torch.as_tensor(w, dtype=torch.float32, device=device),
                          torch.as_tensor(w < 0, device=device),
                          torch.as_tensor(np.stack([m.points[:n] for m in models]), dtype=torch.float32,
-                                         device=device))
+                                         device=device),
+                         torch.as_tensor([float(m.volume_mm3) for m in models], dtype=torch.float32, device=device))
 
 
 def _cell_coefficients(nodes: torch.Tensor) -> torch.Tensor:

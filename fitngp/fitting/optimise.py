@@ -42,7 +42,12 @@ class Batch:
     t: torch.Tensor          # (H, 3) initial translations, m
     model: torch.Tensor      # (H,) int64 index into the SampleSet
     grid: torch.Tensor       # (H,) int64 index into the OccupancyGrids
-    group: torch.Tensor      # (H,) int64 (proposal, model) group, for pruning
+    group: torch.Tensor      # (H,) int64 (proposal, model, seed) group, for pruning
+    site: torch.Tensor | None = None   # (H,) int64 (proposal, seed) start: models compete there; None: the grid
+
+    def __post_init__(self) -> None:
+        if self.site is None:
+            self.site = self.grid
 
     def __len__(self) -> int:
         return int(self.R.shape[0])
@@ -124,15 +129,45 @@ def _prune(f: torch.Tensor, group: torch.Tensor, frac: float, keep_min: int) -> 
     return torch.sort(torch.cat(keep)).values
 
 
-def _prune_models(f: torch.Tensor, rows: torch.Tensor, group: torch.Tensor, grid: torch.Tensor,
-                  gap: float) -> torch.Tensor:
-    """Drop the rows of groups whose best fitness trails their proposal's best by more than ``gap``."""
+def _prune_models(f: torch.Tensor, rows: torch.Tensor, group: torch.Tensor, site: torch.Tensor,
+                  gap: float, volume: torch.Tensor | None = None) -> torch.Tensor:
+    """Drop the rows of groups whose best fitness trails the best at their site by more than
+    ``gap`` (a site: a proposal's centre, or one of its seeds, where the models compete).
+
+    ``volume``: (rows,) the volume of each row's model; then a group trails only the models at
+    least as large as its own: a washer fitted to one face of an L bracket scores high, but says
+    nothing against the bracket (a smaller model explains less), while a bigger model that fits
+    better says the small one is sunk into it.
+    """
     best_group = torch.full((int(group.max()) + 1,), -1e9, device=f.device).scatter_reduce(
         0, group, f, reduce="amax")
-    best_grid = torch.full((int(grid.max()) + 1,), -1e9, device=f.device).scatter_reduce(
-        0, grid, f, reduce="amax")
-    ok = best_group[group[rows]] >= best_grid[grid[rows]] - gap
-    return rows[ok]
+    if volume is None:
+        best_site = torch.full((int(site.max()) + 1,), -1e9, device=f.device).scatter_reduce(
+            0, site, f, reduce="amax")
+        ok = best_group[group[rows]] >= best_site[site[rows]] - gap
+        return rows[ok]
+    beaten = _beaten_by_larger(best_group.cpu().numpy(), group.cpu().numpy(), site.cpu().numpy(),
+                               volume.cpu().numpy(), gap)
+    return rows[torch.as_tensor(~beaten[group[rows].cpu().numpy()], device=rows.device)]
+
+
+def _beaten_by_larger(best: np.ndarray, group: np.ndarray, site: np.ndarray, volume: np.ndarray,
+                      gap: float) -> np.ndarray:
+    """(groups,) whether a group's best trails by more than ``gap`` the best of a group at its site
+    whose model is at least as large (``best``: per group id; the others: per row)."""
+    gids, first = np.unique(group, return_index=True)
+    out = np.zeros(len(best), bool)
+    g_site, g_vol, g_best = site[first], volume[first], best[gids]
+    for s in np.unique(g_site):
+        here = np.nonzero(g_site == s)[0]
+        order = here[np.argsort(-g_vol[here], kind="stable")]
+        top = -np.inf
+        # groups by decreasing volume: the best so far is over the models at least as large
+        # (ties of volume: the same model at one site is one group)
+        for k in order:
+            top = max(top, g_best[k])
+            out[gids[k]] = g_best[k] < top - gap
+    return out
 
 
 def optimise_fast(grids: OccupancyGrids, samples: SampleSet, batch: Batch, cfg: FitConfig,
@@ -142,6 +177,8 @@ def optimise_fast(grids: OccupancyGrids, samples: SampleSet, batch: Batch, cfg: 
     t0 = time.perf_counter()
     R, t = batch.R.clone(), batch.t.clone()
     model, grid, group = batch.model, batch.grid, batch.group
+    assert batch.site is not None
+    site = batch.site
     ids = torch.arange(len(batch), device=R.device)
     m_w = torch.zeros_like(t)
     v_w = torch.zeros_like(t)
@@ -187,10 +224,12 @@ def optimise_fast(grids: OccupancyGrids, samples: SampleSet, batch: Batch, cfg: 
             sub = torch.nonzero(alive).flatten()
             rows = _prune(f[sub], group[sub], keep, cfg.keep_min)
             if not pruned_at and prune_models:
-                rows = _prune_models(f[sub], rows, group[sub], grid[sub], cfg.model_gap)
+                vol = samples.volumes[model[sub]] if samples.volumes is not None else None
+                rows = _prune_models(f[sub], rows, group[sub], site[sub], cfg.model_gap, vol)
             rows = sub[rows]
             if prune:
                 R, t, model, grid, group, ids = R[rows], t[rows], model[rows], grid[rows], group[rows], ids[rows]
+                site = site[rows]
                 m_w, v_w, m_t, v_t = m_w[rows], v_w[rows], m_t[rows], v_t[rows]
                 alive = torch.ones(len(rows), dtype=torch.bool, device=R.device)
             else:
@@ -262,6 +301,27 @@ def plausible_models(models: list, proposal: object, factor: float = 1.15, slack
         return list(range(len(models)))
     size = float(np.linalg.norm(ext))
     return [k for k, m in enumerate(models) if m.diameter <= factor * size + slack]
+
+
+def seeds_for(model, starts: np.ndarray, extent: np.ndarray, cfg: FitConfig) -> list[int]:
+    """Which of a proposal's ``starts`` (its centre, then its cluster's seeds) a model starts at.
+
+    Always the centre (row 0). A model smaller than the cluster but not much smaller (diameter
+    between ``seed_model_ratio`` × the cluster's diagonal: the cluster holds more than this part,
+    or the part lies off its centre) also starts at the seeds that are farther than
+    ``seed_spacing`` × its diameter from the centre and from each other: two starts that close
+    end in one optimum.
+    """
+    keep = [0]
+    diag = float(np.linalg.norm(np.asarray(extent, float)))
+    lo, hi = cfg.seed_model_ratio
+    if len(starts) < 2 or cfg.cluster_seeds < 2 or not lo * diag <= model.diameter < hi * diag:
+        return keep
+    gap = cfg.seed_spacing * model.diameter
+    for j in range(1, len(starts)):
+        if np.linalg.norm(starts[keep] - starts[j], axis=1).min() > gap:
+            keep.append(j)
+    return keep
 
 
 def _bands_for(density_field, cfg: FitConfig) -> FitConfig:
@@ -338,24 +398,31 @@ def fit_objects(density_field, catalogue, proposals: list, config: FitConfig | N
     R_of = [torch.as_tensor(symmetric_hypotheses(cfg.hypotheses, m.symmetry) if cfg.symmetric_hypotheses
                             else rotation_hypotheses(cfg.hypotheses), dtype=torch.float32, device=dev)
             for m in models]
-    Rs, ts, ms, gs, grs = [], [], [], [], []
+    Rs, ts, ms, gs, grs, ss = [], [], [], [], [], []
     group = 0
+    site0 = 0
     for p, prop in enumerate(proposals):
+        starts = np.concatenate([centres[p][None], np.asarray(getattr(prop, "seeds", np.zeros((0, 3))),
+                                                              float).reshape(-1, 3)])
         for k in plausible_models(models, prop):
             H = int(R_of[k].shape[0])
-            Rs.append(R_of[k])
-            ts.append(torch.as_tensor(centres[p], dtype=torch.float32, device=dev).expand(H, 3))
-            ms.append(torch.full((H,), k, dtype=torch.int64, device=dev))
-            gs.append(torch.full((H,), p, dtype=torch.int64, device=dev))
-            grs.append(torch.full((H,), group, dtype=torch.int64, device=dev))
-            group += 1
+            for j in seeds_for(models[k], starts, extents[p], cfg):
+                Rs.append(R_of[k])
+                ts.append(torch.as_tensor(starts[j], dtype=torch.float32, device=dev).expand(H, 3))
+                ms.append(torch.full((H,), k, dtype=torch.int64, device=dev))
+                gs.append(torch.full((H,), p, dtype=torch.int64, device=dev))
+                grs.append(torch.full((H,), group, dtype=torch.int64, device=dev))
+                ss.append(torch.full((H,), site0 + j, dtype=torch.int64, device=dev))
+                group += 1
+        site0 += len(starts)
     too_small = [p for p, prop in enumerate(proposals) if not plausible_models(models, prop)]
     report["unexplained"] = [{"proposal": p, "centre_m": [float(v) for v in centres[p]],
                               "best_model": None, "best_fitness": None, "why": "no model fits its size"}
                              for p in too_small]
     if not Rs:
         return []
-    batch = Batch(torch.cat(Rs), torch.cat(ts).contiguous(), torch.cat(ms), torch.cat(gs), torch.cat(grs))
+    batch = Batch(torch.cat(Rs), torch.cat(ts).contiguous(), torch.cat(ms), torch.cat(gs), torch.cat(grs),
+                  torch.cat(ss))
     res = optimise(grids, samples, batch, cfg, progress)
     report["bake_mb"] = round(grids.nbytes / 2**20, 1)
     del grids
@@ -379,9 +446,14 @@ def fit_objects(density_field, catalogue, proposals: list, config: FitConfig | N
         for c, u in zip(cands, cl):
             c.clutter = float(u)
     t_clutter = time.perf_counter() - t_clutter
-    results, unexplained = select(cands, [m.name for m in models], counts, cfg.min_fitness,
-                                  cfg.nms_translation_m, cfg.nms_rotation_deg, cfg.nms_overlap, cfg.clutter_weight,
-                                  cfg.max_clutter)
+    names = [m.name for m in models]
+    results, unexplained = select(cands, names, counts, cfg.min_fitness, cfg.nms_translation_m,
+                                  cfg.nms_rotation_deg, cfg.nms_overlap, cfg.clutter_weight, cfg.max_clutter)
+    if cfg.clutter_weight > 0 and cfg.clutter_beside_rounds > 0 and results:
+        t0 = time.perf_counter()
+        results, unexplained = _select_beside(density_field, cands, results, unexplained, names, counts, cfg,
+                                              None if table_z is None else table_z + cfg.table_clearance_m)
+        t_clutter += time.perf_counter() - t0
     # no phantoms: a cluster much larger than what was fitted in it is something else (a nut
     # "found" inside an unknown block scores 0.7: the fitness alone does not say so)
     withdrawn = []
@@ -456,6 +528,38 @@ def fit_objects(density_field, catalogue, proposals: list, config: FitConfig | N
     if progress:
         progress("fit", 1.0)
     return results
+
+
+def _select_beside(density_field, cands: list, results: list, unexplained: list, names: list[str], counts: list,
+                   cfg: FitConfig, floor_z: float | None) -> tuple[list, list]:
+    """The selection again, with the clutter of the candidates beside accepted parts counted
+    without the matter those parts explain (:func:`~fitngp.fitting.clutter.clutter_beside`): two
+    touching parts fill each other's shells. Up to ``clutter_beside_rounds`` rounds, until the
+    accepted set stays the same; a candidate's clutter never rises above its own."""
+    from fitngp.fitting.clutter import clutter_beside
+    from fitngp.fitting.results import overlaps, select
+
+    alone = [c.clutter for c in cands]
+    for _ in range(cfg.clutter_beside_rounds):
+        by_id = {c.hypothesis: c for c in cands}
+        accepted = [by_id[r.hypothesis] for r in results]
+        taken = {r.hypothesis for r in results}
+        for k, c in enumerate(cands):
+            c.clutter = alone[k]
+            if c.fitness < cfg.min_fitness or alone[k] <= 0.5 * cfg.max_clutter or c.hypothesis in taken:
+                continue
+            reach = [0.5 * (a.diameter + c.diameter) + cfg.clutter_margin_m for a in accepted]
+            beside = [(a.model, a.T) for a, d in zip(accepted, reach)
+                      if np.linalg.norm(a.T[:3, 3] - c.T[:3, 3]) < d and not overlaps(c, a, cfg.nms_overlap)]
+            if beside:
+                c.clutter = min(alone[k], clutter_beside(density_field, c.model, c.T, beside, cfg, floor_z))
+        again, unexplained = select(cands, names, counts, cfg.min_fitness, cfg.nms_translation_m,
+                                    cfg.nms_rotation_deg, cfg.nms_overlap, cfg.clutter_weight, cfg.max_clutter)
+        same = [r.hypothesis for r in again] == [r.hypothesis for r in results]
+        results = again
+        if same:
+            break
+    return results, unexplained
 
 
 def _fallback(cands: list, results: list, proposals: list, models: list, counts: list, cfg: FitConfig,
@@ -569,11 +673,13 @@ def _polish(density_field, res: Optimised, batch: Batch, lo: np.ndarray, hi: np.
                    lr_translation=cfg.lr_translation * cfg.polish_lr_scale, prune=False)
     groups = batch.group.cpu().numpy()[res.ids]
     grids_of = batch.grid.cpu().numpy()[res.ids]
+    assert batch.site is not None
+    sites_of = batch.site.cpu().numpy()[res.ids]
     models_of = batch.model.cpu().numpy()[res.ids]
     rows: list[int] = []
     kept: list[int] = []
-    for p in np.unique(grids_of):
-        here = np.nonzero(grids_of == p)[0]
+    for p in np.unique(sites_of):
+        here = np.nonzero(sites_of == p)[0]
         best = res.fitness[here].max()
         for g in np.unique(groups[here]):
             r = np.nonzero(groups == g)[0]
@@ -607,7 +713,7 @@ def _polish(density_field, res: Optimised, batch: Batch, lo: np.ndarray, hi: np.
     sub = Batch(torch.as_tensor(res.R[rows_a], dtype=torch.float32, device=dev),
                 torch.as_tensor(res.t[rows_a], dtype=torch.float32, device=dev), batch.model[ids],
                 torch.as_tensor([slot[int(p)] for p in grids_of[rows_a]], dtype=torch.int64, device=dev),
-                batch.group[ids])
+                batch.group[ids], batch.site[ids])
     out = optimise_fast(fine, samples, sub, pcfg, prune=False, prune_models=False)
     del fine
     k_a = np.asarray(kept, dtype=np.int64)

@@ -7,6 +7,9 @@ Two sources:
   clusters (26-connected, ``scipy.ndimage.label``). Every cluster is a proposal with its centre
   (the centre of its bounding box: for a part lying on the table that is where the model's AABB
   centre lies), its extent and its volume. Which model is where is decided later, by fitness.
+  Parts that touch are one cluster, whose centre may lie in neither: each cluster also carries
+  *seeds*, the k-means centres of its matter for k = 2 … ``seeds``, where the fit starts the
+  hypotheses of models smaller than the cluster as well.
 - :func:`propose_from_view` (the paper's): a reference view, an instance mask per object (from
   a file, or any :class:`Segmenter`), a depth map rendered from the field for that view; the
   centre of mass of each mask's back-projected points is the proposal.
@@ -38,10 +41,33 @@ class Proposal:
     source: str = "density"
     label: int = 0
     mask_pixels: int = 0
+    seeds: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # (k, 3) more starts in the cluster, m
 
     def to_json(self) -> dict:
         return {"centre_m": [float(v) for v in self.centre], "extent_m": [float(v) for v in self.extent],
-                "volume_mm3": float(self.volume_mm3), "source": self.source, "label": int(self.label)}
+                "volume_mm3": float(self.volume_mm3), "source": self.source, "label": int(self.label),
+                "seeds_m": [[round(float(v), 6) for v in s] for s in self.seeds]}
+
+
+def cluster_seeds(points: np.ndarray, k_max: int, cap: int = 20000) -> np.ndarray:
+    """(Σ k, 3) the k-means centres of ``points`` (N, 3) for k = 2 … ``k_max`` (deterministic).
+
+    Two touching parts are one cluster whose centre lies between them; the 2-means centres lie
+    one in each (a larger part and a small one beside it: the centres of the two halves of the
+    mass), and 3 and 4 means cover three parts, or an L bracket's arms.
+    """
+    from scipy.cluster.vq import kmeans2
+
+    points = np.asarray(points, float)
+    if k_max < 2 or len(points) < 2 * k_max:
+        return np.zeros((0, 3))
+    if len(points) > cap:
+        points = points[np.random.default_rng(0).choice(len(points), cap, replace=False)]
+    out = []
+    for k in range(2, k_max + 1):
+        c, lab = kmeans2(points, k, minit="++", rng=np.random.default_rng(k), iter=20)
+        out.extend(c[np.bincount(lab, minlength=k) > 0])
+    return np.asarray(out, float)
 
 
 def estimate_table_z(field_: DensityField, box_min: np.ndarray, box_max: np.ndarray, voxel: float,
@@ -68,7 +94,7 @@ def estimate_table_z(field_: DensityField, box_min: np.ndarray, box_max: np.ndar
 def propose_from_density(field_: DensityField, box_min: np.ndarray, box_max: np.ndarray, table_z: float,
                          voxel: float = 0.001, beta_len: float = 0.001, occupied: float = 0.5,
                          clearance: float = 0.0006, min_volume_mm3: float = 20.0, merge: float = 0.0,
-                         ) -> tuple[list[Proposal], list[Proposal]]:
+                         seeds: int = 0) -> tuple[list[Proposal], list[Proposal]]:
     """Occupied clusters above the table plane: (proposals, rejected small clusters).
 
     ``box_min``/``box_max``: the search box (base frame, m); only matter higher than
@@ -76,6 +102,8 @@ def propose_from_density(field_: DensityField, box_min: np.ndarray, box_max: np.
     fog), so a report can say what was ignored. ``merge`` (m): occupied cells closer than this
     belong to one cluster (a part whose field came out in fragments — thin walls, a dark or shiny
     face — is one proposal, not several too small for its model); 0 merges only touching cells.
+    ``seeds``: each proposal's :attr:`Proposal.seeds` are its cluster's k-means centres for
+    k = 2 … ``seeds`` (:func:`cluster_seeds`; 0 or 1: none).
     """
     box_min = np.asarray(box_min, float).copy()
     box_max = np.asarray(box_max, float)
@@ -109,6 +137,9 @@ def propose_from_density(field_: DensityField, box_min: np.ndarray, box_max: np.
             lo_c[2] = table_z
         prop = Proposal(centre=0.5 * (lo_c + hi), extent=hi - lo_c + voxel, volume_mm3=float(cnt * vox_mm3),
                         source="density", label=int(lab))
+        if seeds >= 2 and prop.volume_mm3 >= min_volume_mm3:
+            cells = np.argwhere(labels[sl] == lab) + [s.start for s in sl]
+            prop.seeds = cluster_seeds(origin + voxel * cells, seeds)
         (good if prop.volume_mm3 >= min_volume_mm3 else small).append(prop)
     good.sort(key=lambda p: -p.volume_mm3)
     return good, small

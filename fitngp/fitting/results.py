@@ -121,12 +121,24 @@ def same_pose(a: Candidate, b: Candidate, t_thr: float, r_thr_deg: float) -> boo
     return a.symmetry.rotation_error_deg(a.T[:3, :3], b.T[:3, :3]) <= r_thr_deg
 
 
-def _inside_fraction(a: Candidate, b: Candidate, shrink: float = 0.0005, n: int = 256) -> float:
-    """Fraction of a's surface points inside b's (slightly shrunk) model bounding box."""
+def _inside_fraction(a: Candidate, b: Candidate, shrink: float = 0.0005, n: int = 256, hollow: float = 0.25) -> float:
+    """Fraction of a's surface points inside b's (slightly shrunk) model bounding box, or, where
+    b's model fills less than ``hollow`` of its box (an L bracket: 6 %), inside b's model itself
+    (farther than ``shrink`` from its surface): a bolt lying in the bracket's corner is inside the
+    bracket's box but not in the bracket."""
     P = a.model.points[:n].astype(float) @ a.T[:3, :3].T + a.T[:3, 3]
     local = (P - b.T[:3, 3]) @ b.T[:3, :3]
     lo, hi = b.model.mesh.bounds[0] + shrink, b.model.mesh.bounds[1] - shrink
-    return float(np.all((local > lo) & (local < hi), axis=1).mean())
+    inside = np.all((local > lo) & (local < hi), axis=1)
+    box_mm3 = float(np.prod(b.model.mesh.extents)) * 1e9
+    if inside.any() and box_mm3 > 0 and b.model.volume_mm3 < hollow * box_mm3:
+        from fitngp.fitting.clutter import surface_tree
+
+        mesh = b.model.mesh if b.model.mesh.is_watertight else b.model.mesh.convex_hull
+        k = np.nonzero(inside)[0]
+        deep = surface_tree(b.model).query(local[k], distance_upper_bound=shrink)[0] > shrink
+        inside[k] = deep & mesh.contains(local[k])
+    return float(inside.mean())
 
 
 def overlaps(a: Candidate, b: Candidate, factor: float, max_inside: float = 0.25) -> bool:

@@ -83,7 +83,8 @@ def proposals_from_json(entries: list[dict[str, Any]]) -> list[Proposal]:
     """The proposals of :meth:`Proposals.to_json` (``proposals.json`` in a run folder) again."""
     return [Proposal(centre=np.asarray(p["centre_m"], float), extent=np.asarray(p["extent_m"], float),
                      volume_mm3=float(p.get("volume_mm3", 0.0)), source=p.get("source", "density"),
-                     label=int(p.get("label", 0)))
+                     label=int(p.get("label", 0)),
+                     seeds=np.asarray(p.get("seeds_m") or np.zeros((0, 3)), float).reshape(-1, 3))
             for p in entries]
 
 
@@ -98,7 +99,7 @@ def propose(field: Any, cfg: FitConfig, scan_centre: Sequence[float], table_z: f
         props, small = propose_from_density(field, lo, hi, z, voxel=cfg.proposal_voxel_m,
                                             beta_len=beta_length(cfg), occupied=cfg.proposal_occupancy,
                                             clearance=cfg.table_clearance_m, min_volume_mm3=cfg.min_cluster_mm3,
-                                            merge=cfg.proposal_merge_m)
+                                            merge=cfg.proposal_merge_m, seeds=cfg.cluster_seeds)
     # parts rest on the table, or on a part they touch (then both are one cluster): a cluster whose
     # bottom is far above the table is a floater of the field (the box's top, near the cameras)
     floats = [cfg.max_float_m > 0 and p.centre[2] - 0.5 * p.extent[2] > z + cfg.max_float_m for p in props]
