@@ -84,21 +84,28 @@ def test_a_part_beside_an_accepted_one_is_not_charged_with_its_matter():
 
 
 def test_the_selection_counts_clutter_again_beside_the_parts_it_accepted():
+    """A brick pressed against a block: refused for the block's matter, then accepted beside it.
+    A cube a hundredth of the block's volume is no part beside it (a nut on a bracket's face)."""
     from fitngp.fitting.clutter import clutter as clutter_of
     from fitngp.fitting.optimise import _select_beside
 
     block, cube = _models()
-    Tb = make_T(np.eye(3), np.array([0.4, 0.0, 0.006]))
-    Tc = make_T(np.eye(3), np.array([0.418, 0.0, 0.002]))
-    field = IdealDensity([block.mesh, cube.mesh], [Tb, Tc], table_z=0.0)
+    brick = model_from_mesh(trimesh.creation.box((14.0, 14.0, 8.0)), "brick", "none", units_to_m=1e-3)
+    names = ["block", "brick", "cube"]
     cfg = FitConfig()
-    u = clutter_of(field, [block, cube], np.array([0, 1]), np.stack([Tb, Tc]), cfg, floor_z=0.0006)
-    cands = [Candidate(0, Tb, 0.9, 0, block, hypothesis=0, clutter=float(u[0])),
-             Candidate(1, Tc, 0.8, 0, cube, hypothesis=1, clutter=float(u[1]))]
-    names = ["block", "cube"]
-    first, left = select(cands, names, [None, None], cfg.min_fitness, cfg.nms_translation_m, cfg.nms_rotation_deg,
-                         cfg.nms_overlap, cfg.clutter_weight, cfg.max_clutter)
-    assert [r.model for r in first] == ["block"]          # the cube is refused for the block's matter
-    again, left = _select_beside(field, cands, first, left, names, [None, None], cfg, 0.0006)
-    assert sorted(r.model for r in again) == ["block", "cube"] and not left
-    assert cands[1].clutter < 0.02
+    Tb = make_T(np.eye(3), np.array([0.4, 0.0, 0.006]))
+    for k, (m, Tc) in enumerate([(brick, make_T(np.eye(3), np.array([0.422, 0.0, 0.004]))),
+                                 (cube, make_T(np.eye(3), np.array([0.418, 0.0, 0.002])))]):
+        field = IdealDensity([block.mesh, m.mesh], [Tb, Tc], table_z=0.0)
+        u = clutter_of(field, [block, m], np.array([0, 1]), np.stack([Tb, Tc]), cfg, floor_z=0.0006)
+        cands = [Candidate(0, Tb, 0.9, 0, block, hypothesis=0, clutter=float(u[0])),
+                 Candidate(k + 1, Tc, 0.8, 0, m, hypothesis=1, clutter=float(u[1]))]
+        first, left = select(cands, names, [None] * 3, cfg.min_fitness, cfg.nms_translation_m,
+                             cfg.nms_rotation_deg, cfg.nms_overlap, cfg.clutter_weight, cfg.max_clutter)
+        assert [r.model for r in first] == ["block"]          # refused for the block's matter
+        again, left = _select_beside(field, cands, first, left, names, [None] * 3, cfg, 0.0006)
+        if m is brick:
+            assert sorted(r.model for r in again) == ["block", "brick"] and not left
+            assert cands[1].clutter < 0.02
+        else:
+            assert [r.model for r in again] == ["block"]

@@ -534,8 +534,9 @@ def _select_beside(density_field, cands: list, results: list, unexplained: list,
                    cfg: FitConfig, floor_z: float | None) -> tuple[list, list]:
     """The selection again, with the clutter of the candidates beside accepted parts counted
     without the matter those parts explain (:func:`~fitngp.fitting.clutter.clutter_beside`): two
-    touching parts fill each other's shells. Up to ``clutter_beside_rounds`` rounds, until the
-    accepted set stays the same; a candidate's clutter never rises above its own."""
+    touching parts fill each other's shells. Only neighbours at most 1 / ``beside_volume_ratio``
+    times the candidate's volume count. Up to ``clutter_beside_rounds`` rounds, until the accepted
+    set stays the same; a candidate's clutter never rises above its own."""
     from fitngp.fitting.clutter import clutter_beside
     from fitngp.fitting.results import overlaps, select
 
@@ -549,8 +550,12 @@ def _select_beside(density_field, cands: list, results: list, unexplained: list,
             if c.fitness < cfg.min_fitness or alone[k] <= 0.5 * cfg.max_clutter or c.hypothesis in taken:
                 continue
             reach = [0.5 * (a.diameter + c.diameter) + cfg.clutter_margin_m for a in accepted]
+            # parts of a size: a model far smaller than its neighbour (an M3 nut on an L bracket's
+            # face) finds a patch of the neighbour's surface to sit on anywhere
             beside = [(a.model, a.T) for a, d in zip(accepted, reach)
-                      if np.linalg.norm(a.T[:3, 3] - c.T[:3, 3]) < d and not overlaps(c, a, cfg.nms_overlap)]
+                      if np.linalg.norm(a.T[:3, 3] - c.T[:3, 3]) < d
+                      and c.model.volume_mm3 >= cfg.beside_volume_ratio * a.model.volume_mm3
+                      and not overlaps(c, a, cfg.nms_overlap)]
             if beside:
                 c.clutter = min(alone[k], clutter_beside(density_field, c.model, c.T, beside, cfg, floor_z))
         again, unexplained = select(cands, names, counts, cfg.min_fitness, cfg.nms_translation_m,
