@@ -256,6 +256,9 @@ class FitConfig:
     beside_volume_ratio: float = option(0.1, "clutter beside an accepted part: only for a candidate at least this × "
                                              "the part's volume (an M3 nut on an L bracket's face is not a part "
                                              "beside it: 0.01)", ge=0)
+    beside_min_mm3: float = option(200.0, "clutter beside an accepted part: only for a model of at least this "
+                                          "volume, mm³ (on the realistic suite's r4, M3 nuts, 51 mm³, went in "
+                                          "pairs into specks of fog that way)", ge=0)
     clutter_margin_m: float = option(0.003, "clutter: the model's box grown by this, m", gt=0)
     clutter_gap_m: float = option(0.0015, "clutter: only points this far outside the model count (beyond a "
                                           "trained surface's own blur), m", gt=0)

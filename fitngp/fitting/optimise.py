@@ -534,9 +534,10 @@ def _select_beside(density_field, cands: list, results: list, unexplained: list,
                    cfg: FitConfig, floor_z: float | None) -> tuple[list, list]:
     """The selection again, with the clutter of the candidates beside accepted parts counted
     without the matter those parts explain (:func:`~fitngp.fitting.clutter.clutter_beside`): two
-    touching parts fill each other's shells. Only neighbours at most 1 / ``beside_volume_ratio``
-    times the candidate's volume count. Up to ``clutter_beside_rounds`` rounds, until the accepted
-    set stays the same; a candidate's clutter never rises above its own."""
+    touching parts fill each other's shells. Only candidates of at least ``beside_min_mm3`` count
+    their neighbours, and only those at most 1 / ``beside_volume_ratio`` times their volume. Up to
+    ``clutter_beside_rounds`` rounds, until the accepted set stays the same; a candidate's clutter
+    never rises above its own."""
     from fitngp.fitting.clutter import clutter_beside
     from fitngp.fitting.results import overlaps, select
 
@@ -551,10 +552,12 @@ def _select_beside(density_field, cands: list, results: list, unexplained: list,
                 continue
             reach = [0.5 * (a.diameter + c.diameter) + cfg.clutter_margin_m for a in accepted]
             # parts of a size: a model far smaller than its neighbour (an M3 nut on an L bracket's
-            # face) finds a patch of the neighbour's surface to sit on anywhere
+            # face) finds a patch of the neighbour's surface to sit on anywhere, and a tiny one (two
+            # M3 nuts side by side in one speck of fog) a patch of anything
             beside = [(a.model, a.T) for a, d in zip(accepted, reach)
                       if np.linalg.norm(a.T[:3, 3] - c.T[:3, 3]) < d
-                      and c.model.volume_mm3 >= cfg.beside_volume_ratio * a.model.volume_mm3
+                      and c.model.volume_mm3 >= max(cfg.beside_min_mm3,
+                                                    cfg.beside_volume_ratio * a.model.volume_mm3)
                       and not overlaps(c, a, cfg.nms_overlap)]
             if beside:
                 c.clutter = min(alone[k], clutter_beside(density_field, c.model, c.T, beside, cfg, floor_z))
