@@ -665,10 +665,10 @@ def _models_from_views(views, results: list, models: list, counts: list, cfg: Fi
 
 def _polish(density_field, res: Optimised, batch: Batch, lo: np.ndarray, hi: np.ndarray, samples: SampleSet,
             cfg: FitConfig, dev: torch.device, floor: float | None) -> Optimised:
-    """The fittest ``polish_keep`` hypotheses of every group that can still win its proposal
-    (best within ``polish_gap`` of the proposal's best), refined together in one batch on a finer
-    bake of a tight box around each proposal's polished hypotheses (their band samples plus the
-    room a polish can move them). Groups farther behind keep their best hypothesis unpolished
+    """The fittest ``polish_keep`` hypotheses of every group that can still win its site (its
+    proposal's centre or a seed; best within ``polish_gap`` of the site's best), refined together
+    in one batch on a finer bake of a tight box around each proposal's polished hypotheses (their
+    band samples plus the room a polish can move them). Groups farther behind keep their best hypothesis unpolished
     (the runner-up that sets a result's margin)."""
     from dataclasses import replace
 
