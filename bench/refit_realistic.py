@@ -63,9 +63,8 @@ def main(argv: list[str] | None = None) -> int:
         views = (PosedViews.from_dataset(load_dataset(run / "scan"), getattr(field, "refined_poses", None))
                  if fc.spin_views else None)
         t0 = time.perf_counter()
-        props = proposals_from_json(doc["proposals"])
-        if a.propose:
-            props = propose(field, fc, cfg.scan.centre, cfg.cell.table_z).proposals
+        props = (propose(field, fc, cfg.scan.centre, cfg.cell.table_z).proposals if a.propose
+                 else proposals_from_json(doc["proposals"]))
         with torch.no_grad():
             results, report = fit(field, catalogue, props, fc, doc.get("table_z"), views=views)
         out = Path(a.out) / run.name

@@ -59,32 +59,40 @@ def test_a_small_model_that_fits_one_face_does_not_prune_the_big_part():
     assert not _beaten_by_larger(best, group, site, volume, gap=0.3)[2]
 
 
-@pytest.mark.slow  # two fits of an L bracket and a bolt on an ideal field (~2 min on 2 cores)
-def test_an_l_bracket_and_the_bolt_touching_it_are_both_found():
-    """One 68 × 50 mm cluster whose centre lies in neither part: at its centre alone the bracket
-    comes out turned over and the bolt is missed; with the cluster's seeds both are found."""
+def _bracket_and_bolt(bolt_x: float, sample_seed: int | None = None):
+    """The realistic catalogue's models by name, and the poses of its L bracket resting on the table
+    at x = 0.45 m and of the M6 bolt lying on its side at ``bolt_x``, touching it, not in it."""
     from scipy.spatial.transform import Rotation
 
     from fitngp.fitting.catalogue import load_catalogue
-    from fitngp.fitting.fitness import beta_length
-    from fitngp.fitting.ideal import IdealDensity
-    from fitngp.fitting.optimise import fit_objects
-    from fitngp.fitting.proposals import propose_from_density
     from fitngp.geometry import make_T
     from fitngp.resources import config_dir
 
-    cat = load_catalogue(config_dir() / "realistic" / "catalogue.yaml")
-    by = {m.name: m for m in cat.models}
+    by = {m.name: m for m in load_catalogue(config_dir() / "realistic" / "catalogue.yaml").models}
     bracket, bolt = by["l_bracket_alu"], by["m6x20_hex_bolt"]
 
     def resting(m, R, x, y):
         return make_T(R, [x, y, -(m.mesh.vertices @ R.T)[:, 2].min()])
 
     Ta = resting(bracket, Rotation.from_euler("z", 20, degrees=True).as_matrix(), 0.45, 0.0)
-    Tb = resting(bolt, Rotation.from_euler("zy", [70, 90], degrees=True).as_matrix(), 0.4155, 0.005)
-    field = IdealDensity([bracket.mesh, bolt.mesh], [Ta, Tb])
-    P = bolt.mesh.sample(3000) @ Tb[:3, :3].T + Tb[:3, 3]
+    Tb = resting(bolt, Rotation.from_euler("zy", [70, 90], degrees=True).as_matrix(), bolt_x, 0.005)
+    P = bolt.mesh.sample(3000, seed=sample_seed) @ Tb[:3, :3].T + Tb[:3, 3]
     assert not bracket.mesh.contains((P - Ta[:3, 3]) @ Ta[:3, :3]).any()       # touching, not intersecting
+    return by, Ta, Tb
+
+
+@pytest.mark.slow  # two fits of an L bracket and a bolt on an ideal field (~20 s on 2 cores)
+def test_an_l_bracket_and_the_bolt_touching_it_are_both_found():
+    """One 68 × 50 mm cluster whose centre lies in neither part: at its centre alone the bracket
+    comes out turned over and the bolt is missed; with the cluster's seeds both are found."""
+    from fitngp.fitting.fitness import beta_length
+    from fitngp.fitting.ideal import IdealDensity
+    from fitngp.fitting.optimise import fit_objects
+    from fitngp.fitting.proposals import propose_from_density
+
+    by, Ta, Tb = _bracket_and_bolt(0.4155)
+    bracket, bolt = by["l_bracket_alu"], by["m6x20_hex_bolt"]
+    field = IdealDensity([bracket.mesh, bolt.mesh], [Ta, Tb])
     models = [by[n] for n in ("m3_nut", "m6x20_hex_bolt", "m6_washer", "m10_washer", "l_bracket_alu")]
 
     def found(cfg):
@@ -105,24 +113,11 @@ def test_an_l_bracket_and_the_bolt_touching_it_are_both_found():
 
 
 def test_a_bolt_in_an_l_brackets_corner_does_not_overlap_it_but_a_nut_in_a_bolt_head_does():
-    from scipy.spatial.transform import Rotation
-
-    from fitngp.fitting.catalogue import load_catalogue
     from fitngp.fitting.results import Candidate, _inside_fraction, overlaps
     from fitngp.geometry import make_T
-    from fitngp.resources import config_dir
 
-    cat = load_catalogue(config_dir() / "realistic" / "catalogue.yaml")
-    by = {m.name: m for m in cat.models}
+    by, Ta, Tb = _bracket_and_bolt(0.4535, sample_seed=1)               # it lies beside the bracket
     bracket, bolt = by["l_bracket_alu"], by["m6x20_hex_bolt"]
-
-    def resting(m, R, x, y):
-        return make_T(R, [x, y, -(m.mesh.vertices @ R.T)[:, 2].min()])
-
-    Ta = resting(bracket, Rotation.from_euler("z", 20, degrees=True).as_matrix(), 0.45, 0.0)
-    Tb = resting(bolt, Rotation.from_euler("zy", [70, 90], degrees=True).as_matrix(), 0.4535, 0.005)
-    P = bolt.mesh.sample(3000, seed=1) @ Tb[:3, :3].T + Tb[:3, 3]
-    assert not bracket.mesh.contains((P - Ta[:3, 3]) @ Ta[:3, :3]).any()      # it lies beside the bracket
     a, b = Candidate(6, Ta, 0.9, 0, bracket), Candidate(2, Tb, 0.9, 0, bolt)
     local = (bolt.points.astype(float) @ Tb[:3, :3].T + Tb[:3, 3] - Ta[:3, 3]) @ Ta[:3, :3]
     lo, hi = bracket.mesh.bounds

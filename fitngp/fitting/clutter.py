@@ -37,12 +37,11 @@ def clutter_points(model: ObjectModel, margin: float, gap: float, n: int = 768, 
     key = ("clutter_points", round(margin, 6), round(gap, 6), n, seed)
     if key in model.meta:
         return model.meta[key]
-    mesh = model.mesh if model.mesh.is_watertight else model.mesh.convex_hull
+    mesh = model.solid
     rng = np.random.default_rng(seed)
     lo, hi = mesh.bounds
     P = rng.uniform(lo - margin, hi + margin, size=(6 * n, 3))
-    surface = np.asarray(model.mesh.sample(8000, seed=seed), float)   # the part's own surface, not the hull's
-    dist, _ = cKDTree(surface).query(P)
+    dist, _ = surface_tree(model, seed).query(P)   # the part's own surface, not the hull's
     far = dist > gap
     out = np.zeros(len(P), bool)
     out[far] = ~mesh.contains(P[far])
@@ -63,11 +62,9 @@ def explained_by(points: np.ndarray, model: ObjectModel, T: np.ndarray, gap: flo
     """(N,) whether each base-frame point lies inside ``model`` at pose ``T`` or within ``gap`` of its surface."""
     local = (np.asarray(points, float) - T[:3, 3]) @ T[:3, :3]
     near = surface_tree(model).query(local, distance_upper_bound=gap)[0] <= gap
-    mesh = model.mesh if model.mesh.is_watertight else model.mesh.convex_hull
-    rest = ~near
-    lo, hi = mesh.bounds
-    box = rest & np.all((local >= lo) & (local <= hi), axis=1)
-    near[box] = mesh.contains(local[box])
+    lo, hi = model.solid.bounds
+    box = ~near & np.all((local >= lo) & (local <= hi), axis=1)
+    near[box] = model.solid.contains(local[box])
     return near
 
 

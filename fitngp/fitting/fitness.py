@@ -76,7 +76,7 @@ class SampleSet:
     weights: torch.Tensor
     normal_band: torch.Tensor  # (B,) bool: the band is a normal (free-space) band
     surface: torch.Tensor      # (M, N, 3) the surface points themselves
-    volumes: torch.Tensor | None = None   # (M,) each model's volume, mm³ (who may prune whom)
+    volumes: torch.Tensor      # (M,) each model's volume, mm³ (who may prune whom)
 
     @property
     def n_points(self) -> int:

@@ -69,10 +69,16 @@ class ObjectModel:
         return np.asarray(base_T_file, float) @ self.file_T_model
 
     @property
+    def solid(self) -> trimesh.Trimesh:
+        """The mesh where it is watertight, else its convex hull: what has an inside (cached)."""
+        if "solid" not in self.meta:
+            self.meta["solid"] = self.mesh if self.mesh.is_watertight else self.mesh.convex_hull
+        return self.meta["solid"]
+
+    @property
     def volume_mm3(self) -> float:
         """Enclosed volume (convex hull's for an open mesh), mm³."""
-        m = self.mesh if self.mesh.is_watertight else self.mesh.convex_hull
-        return float(abs(m.volume)) * 1e9
+        return float(abs(self.solid.volume)) * 1e9
 
     @property
     def radius(self) -> float:

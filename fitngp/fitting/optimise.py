@@ -130,22 +130,15 @@ def _prune(f: torch.Tensor, group: torch.Tensor, frac: float, keep_min: int) -> 
 
 
 def _prune_models(f: torch.Tensor, rows: torch.Tensor, group: torch.Tensor, site: torch.Tensor,
-                  gap: float, volume: torch.Tensor | None = None) -> torch.Tensor:
-    """Drop the rows of groups whose best fitness trails the best at their site by more than
-    ``gap`` (a site: a proposal's centre, or one of its seeds, where the models compete).
-
-    ``volume``: (rows,) the volume of each row's model; then a group trails only the models at
-    least as large as its own: a washer fitted to one face of an L bracket scores high, but says
-    nothing against the bracket (a smaller model explains less), while a bigger model that fits
-    better says the small one is sunk into it.
+                  gap: float, volume: torch.Tensor) -> torch.Tensor:
+    """Drop the rows of groups whose best fitness trails the best at their site (a proposal's
+    centre, or one of its seeds, where the models compete) by more than ``gap``, counting only the
+    models at least as large as their own (``volume``: (rows,) each row's model's): a washer
+    fitted to one face of an L bracket scores high, but says nothing against the bracket (a smaller
+    model explains less), while a bigger model that fits better says the small one is sunk into it.
     """
     best_group = torch.full((int(group.max()) + 1,), -1e9, device=f.device).scatter_reduce(
         0, group, f, reduce="amax")
-    if volume is None:
-        best_site = torch.full((int(site.max()) + 1,), -1e9, device=f.device).scatter_reduce(
-            0, site, f, reduce="amax")
-        ok = best_group[group[rows]] >= best_site[site[rows]] - gap
-        return rows[ok]
     beaten = _beaten_by_larger(best_group.cpu().numpy(), group.cpu().numpy(), site.cpu().numpy(),
                                volume.cpu().numpy(), gap)
     return rows[torch.as_tensor(~beaten[group[rows].cpu().numpy()], device=rows.device)]
@@ -224,8 +217,8 @@ def optimise_fast(grids: OccupancyGrids, samples: SampleSet, batch: Batch, cfg: 
             sub = torch.nonzero(alive).flatten()
             rows = _prune(f[sub], group[sub], keep, cfg.keep_min)
             if not pruned_at and prune_models:
-                vol = samples.volumes[model[sub]] if samples.volumes is not None else None
-                rows = _prune_models(f[sub], rows, group[sub], site[sub], cfg.model_gap, vol)
+                rows = _prune_models(f[sub], rows, group[sub], site[sub], cfg.model_gap,
+                                     samples.volumes[model[sub]])
             rows = sub[rows]
             if prune:
                 R, t, model, grid, group, ids = R[rows], t[rows], model[rows], grid[rows], group[rows], ids[rows]
@@ -542,8 +535,8 @@ def _select_beside(density_field, cands: list, results: list, unexplained: list,
     from fitngp.fitting.results import overlaps, select
 
     alone = [c.clutter for c in cands]
+    by_id = {c.hypothesis: c for c in cands}
     for _ in range(cfg.clutter_beside_rounds):
-        by_id = {c.hypothesis: c for c in cands}
         accepted = [by_id[r.hypothesis] for r in results]
         taken = {r.hypothesis for r in results}
         for k, c in enumerate(cands):

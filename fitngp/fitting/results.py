@@ -134,10 +134,9 @@ def _inside_fraction(a: Candidate, b: Candidate, shrink: float = 0.0005, n: int 
     if inside.any() and box_mm3 > 0 and b.model.volume_mm3 < hollow * box_mm3:
         from fitngp.fitting.clutter import surface_tree
 
-        mesh = b.model.mesh if b.model.mesh.is_watertight else b.model.mesh.convex_hull
         k = np.nonzero(inside)[0]
         deep = surface_tree(b.model).query(local[k], distance_upper_bound=shrink)[0] > shrink
-        inside[k] = deep & mesh.contains(local[k])
+        inside[k] = deep & b.model.solid.contains(local[k])
     return float(inside.mean())
 
 
