@@ -180,3 +180,21 @@ def test_the_eta_comes_right_after_the_count():
 
     d = progress_detail(Progress("scan", 3, 78, "re-planned from the arm's joints around view 17", 130.0))
     assert d.startswith("view 3/78 · ETA 2:10")
+
+
+def test_a_job_ending_while_the_app_closes_is_not_an_error(tmp_path):
+    """Closing removes the operator screen's widgets before it unmounts the screen; a job's last message
+    landing in between (as a pause reaching its safe point can) must not raise."""
+    from fitngp.tui.messages import JobEnded
+
+    cell = fake_cell(tmp_path)
+
+    async def main():
+        app = make_app(cell.config, cell, image_renderer="halfcell")
+        async with app.run_test(size=(120, 40)) as pilot:
+            await pilot.pause()
+            await app.operator.query_one("#title").remove()
+            app.on_job_ended(JobEnded("run_job", State.PAUSED))  # raised NoMatches before the guard
+            app.operator.refresh_devices()
+            app.operator.cell_update(object())
+    asyncio.run(main())

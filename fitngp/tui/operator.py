@@ -69,6 +69,12 @@ class OperatorScreen(ExplainsDisabledKeys, Screen):
     def on_unmount(self) -> None:
         self._ready = False  # a job's last message can arrive while the app is closing: nothing to show it on
 
+    @property
+    def _live(self) -> bool:
+        """Mounted and its widgets still there: on closing, Textual removes a screen's widgets before it
+        unmounts the screen, and a job's last message can land in between."""
+        return self._ready and bool(self.query("#title"))
+
     def on_mount(self) -> None:
         self._ready = True
         for item in self._early:
@@ -84,6 +90,8 @@ class OperatorScreen(ExplainsDisabledKeys, Screen):
     def cell_update(self, item: object) -> None:
         if not self._ready:
             self._early.append(item)
+            return
+        if not self._live:
             return
         if isinstance(item, Progress) and item.stage in LOGGED_STAGES:
             self.query_one(CellLog).add(LogLine(f"{item.stage}: {item.message or f'{item.k}/{item.n}'}",
@@ -104,7 +112,7 @@ class OperatorScreen(ExplainsDisabledKeys, Screen):
             self.refresh_devices()
 
     def refresh_state(self) -> None:
-        if not self._ready:
+        if not self._live:
             return
         cell = self.app.cell
         state = cell.machine.state
@@ -145,7 +153,7 @@ class OperatorScreen(ExplainsDisabledKeys, Screen):
         return cell.hand_eye() if hasattr(cell, "hand_eye") else None
 
     def refresh_devices(self) -> None:
-        if not self._ready:
+        if not self._live:
             return
         cell = self.app.cell
         pending = cell.pending() if hasattr(cell, "pending") else None

@@ -125,6 +125,8 @@ class CalibrationWizard(ExplainsDisabledKeys, Screen):
     # -- display ---------------------------------------------------------------------------------
 
     def refresh_view(self) -> None:
+        if not self.query("#wizard-steps"):
+            return  # closing: the widgets went before the screen (a job's last message can land in between)
         marks = {"pending": ("·", "dim"), "running": ("▶", "yellow"), "ok": ("✔", "green"),
                  "failed": ("✘", "red")}
         steps = Text()
