@@ -71,11 +71,16 @@ def _bracket_and_bolt(bolt_x: float, sample_seed: int | None = None):
     by = {m.name: m for m in load_catalogue(config_dir() / "realistic" / "catalogue.yaml").models}
     bracket, bolt = by["l_bracket_alu"], by["m6x20_hex_bolt"]
 
-    def resting(m, R, x, y):
-        return make_T(R, [x, y, -(m.mesh.vertices @ R.T)[:, 2].min()])
+    def resting(vertices, R, x, y):
+        return make_T(R, [x, y, -(vertices @ R.T)[:, 2].min()])
 
-    Ta = resting(bracket, Rotation.from_euler("z", 20, degrees=True).as_matrix(), 0.45, 0.0)
-    Tb = resting(bolt, Rotation.from_euler("zy", [70, 90], degrees=True).as_matrix(), bolt_x, 0.005)
+    # the bracket turned 20° about z from its CAD file's axes (centred on its axis-aligned box), in
+    # the model's canonical frame (its oriented box's axes)
+    in_file = bracket.mesh.vertices @ bracket.file_T_model[:3, :3].T + bracket.file_T_model[:3, 3]
+    centre = (in_file.min(axis=0) + in_file.max(axis=0)) / 2
+    Ta = resting(in_file - centre, Rotation.from_euler("z", 20, degrees=True).as_matrix(), 0.45, 0.0) \
+        @ make_T(np.eye(3), -centre) @ bracket.file_T_model
+    Tb = resting(bolt.mesh.vertices, Rotation.from_euler("zy", [70, 90], degrees=True).as_matrix(), bolt_x, 0.005)
     P = bolt.mesh.sample(3000, seed=sample_seed) @ Tb[:3, :3].T + Tb[:3, 3]
     assert not bracket.mesh.contains((P - Ta[:3, 3]) @ Ta[:3, :3]).any()       # touching, not intersecting
     return by, Ta, Tb
@@ -121,7 +126,7 @@ def test_a_bolt_in_an_l_brackets_corner_does_not_overlap_it_but_a_nut_in_a_bolt_
     a, b = Candidate(6, Ta, 0.9, 0, bracket), Candidate(2, Tb, 0.9, 0, bolt)
     local = (bolt.points.astype(float) @ Tb[:3, :3].T + Tb[:3, 3] - Ta[:3, 3]) @ Ta[:3, :3]
     lo, hi = bracket.mesh.bounds
-    assert np.all((local > lo) & (local < hi), axis=1).mean() > 0.9      # but within the bracket's box
+    assert np.all((local > lo) & (local < hi), axis=1).mean() > 0.5      # but mostly in the bracket's box
     assert _inside_fraction(b, a) < 0.05 and not overlaps(a, b, 0.5)
     # a small model sunk into a solid one still overlaps it
     nut = by["m3_nut"]

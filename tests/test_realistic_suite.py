@@ -40,6 +40,9 @@ def test_catalogue_loads_every_mesh_in_its_source_frame():
         if e.model.symmetry.kind != "none":
             assert d[2, 2] > 0.9999, f"{e.model.name}: axis"
             assert np.linalg.norm(d[:3, 3]) < 1.2e-3, f"{e.model.name}: centre"
+        else:  # however the file turns it, the model's box is as tight as in the generator's frame
+            square = (raw.vertices / 1000 - G[:3, 3]) @ G[:3, :3]
+            assert np.prod(e.model.extents) <= 1.02 * np.prod(np.ptp(square, axis=0)), f"{e.model.name}: box"
         # reported in the file's frame: the file pose carries the model's mesh back onto the file's
         base_T_obj = np.eye(4)
         base_T_obj[:3, 3] = [0.4, 0.1, 0.02]

@@ -157,7 +157,9 @@ def canonical_frame(mesh: trimesh.Trimesh, symmetry: Symmetry, axis: np.ndarray 
     z is the symmetry ``axis`` (a direction in the file's frame; the file's z when None). The
     origin is on that axis — through the surface's area centroid, which a rotationally symmetric
     part has on its axis — at the middle of the part's extent along it. A part without symmetry
-    keeps the file's axes and takes the centre of its bounding box. For dihedral:N the x axis is
+    takes the axes of its smallest oriented bounding box (:func:`_box_axes`) and that box's centre,
+    so that its box is tight however the CAD file turned it: the clutter round a hypothesis and the
+    overlap between two are read in that box (``clutter``, ``results``). For dihedral:N the x axis is
     the in-plane direction about which the half-turn maps the part onto itself (searched).
     Already canonical meshes (the shipped ones) give the identity exactly.
     """
@@ -172,6 +174,8 @@ def canonical_frame(mesh: trimesh.Trimesh, symmetry: Symmetry, axis: np.ndarray 
         else:
             x = _perpendicular(a)
             R = np.c_[x, np.cross(a, x), a]
+    if symmetry.kind == "none" and axis is None:
+        R = _box_axes(mesh)
     local = v @ R  # coordinates along the frame's axes
     if symmetry.kind == "none":
         c_local = (local.min(axis=0) + local.max(axis=0)) / 2
@@ -189,6 +193,28 @@ def canonical_frame(mesh: trimesh.Trimesh, symmetry: Symmetry, axis: np.ndarray 
     if np.allclose(T, np.eye(4), atol=1e-7 * max(size, 1e-9), rtol=0):
         return np.eye(4)
     return T
+
+
+def _box_axes(mesh: trimesh.Trimesh, keep: float = 1.1) -> np.ndarray:
+    """The axes (columns, in the file's frame) of the mesh's smallest oriented bounding box, as the
+    proper rotation nearest the file's own axes (of the 24 that the box's axes allow), so that a
+    mesh already square to its axes keeps them: the identity whenever the file's axis-aligned box
+    is at most ``keep`` × the oriented box's volume."""
+    from trimesh.bounds import oriented_bounds
+
+    to_box, ext = oriented_bounds(mesh)
+    if float(np.prod(mesh.extents)) <= keep * float(np.prod(ext)):
+        return np.eye(3)
+    R_box = np.linalg.inv(to_box)[:3, :3]
+    best, best_tr = np.eye(3), -np.inf
+    for perm in ((0, 1, 2), (1, 2, 0), (2, 0, 1), (0, 2, 1), (2, 1, 0), (1, 0, 2)):
+        for signs in np.ndindex(2, 2, 2):
+            P = np.zeros((3, 3))
+            P[list(perm), [0, 1, 2]] = np.where(np.array(signs) == 0, 1.0, -1.0)
+            R = R_box @ P
+            if np.linalg.det(R) > 0 and np.trace(R) > best_tr:
+                best, best_tr = R, float(np.trace(R))
+    return best
 
 
 def _dihedral_x(mesh: trimesh.Trimesh, T: np.ndarray, symmetry: Symmetry, seed: int) -> np.ndarray:

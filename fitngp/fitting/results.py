@@ -123,7 +123,7 @@ def same_pose(a: Candidate, b: Candidate, t_thr: float, r_thr_deg: float) -> boo
 
 def _inside_fraction(a: Candidate, b: Candidate, shrink: float = 0.0005, n: int = 256, hollow: float = 0.25) -> float:
     """Fraction of a's surface points inside b's (slightly shrunk) model bounding box, or, where
-    b's model fills less than ``hollow`` of its box (an L bracket: 6 %), inside b's model itself
+    b's model fills less than ``hollow`` of its box (an L bracket: 18 %), inside b's model itself
     (farther than ``shrink`` from its surface): a bolt lying in the bracket's corner is inside the
     bracket's box but not in the bracket."""
     P = a.model.points[:n].astype(float) @ a.T[:3, :3].T + a.T[:3, 3]
