@@ -177,3 +177,56 @@ def test_cells_a_late_view_first_sees_are_not_pruned_before_their_warm_up():
         model.update_occupancy(0.01, keep=seen.keep(model, step, grace=80))
         assert bool(model.occupancy[far].all()) is kept, step
         assert not model.occupancy[near].any()
+
+
+def test_a_streamed_cell_gets_the_pruning_schedule_the_whole_box_gets_after_the_scan():
+    """Each cell, counted from the step a view first saw it: kept whatever its density for
+    ``early_prune_step`` steps, then pruned at the lenient threshold until ``warmup_steps``, then at
+    the full one. The first views' cells are no longer kept through the whole warm-up (a stream's
+    first 80 steps were full-box steps)."""
+    from types import SimpleNamespace
+
+    from fitngp.camera import Intrinsics
+    from fitngp.fitting.config import FieldConfig
+    from fitngp.fitting.field.model import FieldModel
+    from fitngp.fitting.field.stream import SeenCells
+    from fitngp.fitting.field.train import _Trainer
+
+    lo, hi = torch.tensor([0.0, 0.0, 0.0]), torch.tensor([0.2, 0.2, 0.04])
+    model = FieldModel(lo, hi, 0.004)
+    K = Intrinsics(fx=200.0, fy=200.0, cx=32.0, cy=24.0, width=64, height=48)
+    cfg = FieldConfig()
+    assert (cfg.early_prune_step, cfg.warmup_steps, cfg.early_prune_ratio) == (20, 80, 0.5)
+    # a density between the lenient threshold and the full one everywhere
+    opacity = 0.75 * cfg.occupancy_threshold
+    sigma = -np.log(1 - opacity) / float(model.step)
+    model.vertex_sigma = lambda: torch.full(tuple(n + 1 for n in model.occupancy.shape), float(sigma))
+    T = np.eye(4)
+    T[:3, :3] = np.diag([1.0, -1.0, -1.0])
+    T[:3, 3] = [0.1, 0.1, 0.3]
+    seen = SeenCells(lo, hi)
+    tr = SimpleNamespace(cfg=cfg, step=0, pruned=False, seen=seen, model=model)
+    xs, ys, _ = model.cell_centres_axes()
+
+    def around(x, y):
+        return (torch.abs(xs - x) < 0.01)[:, None] & (torch.abs(ys - y) < 0.01)[None, :]
+
+    first, late = around(0.1, 0.1), around(0.17, 0.17)   # seen by the first view / by a late one only
+
+    def occupied_at(step, density=sigma):
+        model.vertex_sigma = lambda: torch.full(tuple(n + 1 for n in model.occupancy.shape), float(density))
+        tr.step = step
+        _Trainer.update_occupancy(tr)
+        return bool(model.occupancy[first].all()), bool(model.occupancy[late].all())
+
+    seen.mark(K, T, step=0)
+    assert occupied_at(20) == (True, True)      # the lenient first pruning: the whole box alike
+    assert occupied_at(20, 0.0) == (False, False)   # nothing kept at it (it was kept to step 80)
+    tr.pruned = True
+    assert occupied_at(100) == (False, False)   # past the warm-up: the full threshold
+    # a late view first sees the far corner at step 200: kept to 220, lenient to 280, then full
+    T2 = T.copy()
+    T2[:3, 3] = [0.17, 0.17, 0.3]
+    seen.mark(K, T2, step=200)
+    assert occupied_at(219, 0.0) == (False, True) and occupied_at(220, 0.0) == (False, False)
+    assert occupied_at(279) == (False, True) and occupied_at(280) == (False, False)

@@ -135,7 +135,8 @@ class FieldModel(nn.Module):
         return self.density_scale * F.softplus(self.density.vertex_values()[..., 0])
 
     @torch.no_grad()
-    def update_occupancy(self, threshold: float, dilate: bool = True, keep: torch.Tensor | None = None) -> float:
+    def update_occupancy(self, threshold: float | torch.Tensor, dilate: bool = True,
+                         keep: torch.Tensor | None = None) -> float:
         """Recompute the occupancy of every cell from the density; returns the occupied fraction.
 
         A cell is occupied when the opacity of one marching step at the largest σ of its 8
@@ -143,6 +144,7 @@ class FieldModel(nn.Module):
         no sample that matters is pruned). Dilating by one cell lets surfaces still forming
         grow into their neighbours. ``keep``: a bool mask over the cells that stay occupied
         whatever their density (cells no training view has looked at yet, while a scan streams in).
+        ``threshold``: one for every cell, or a tensor of the occupancy grid's shape.
         """
         s = self.vertex_sigma()[None, None]
         cell_max = F.max_pool3d(s, kernel_size=2, stride=1)

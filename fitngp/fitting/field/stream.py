@@ -142,11 +142,13 @@ class SeenCells:
     occupancy update prunes every cell whose density is still the initial one. After the scan
     that is right: every cell a view sees has been trained. While the scan streams in it is not:
     a part that only the later views see would be pruned before its first ray lands, and a
-    pruned cell gets no gradient, so it never grows back. :meth:`keep` gives the cells the
-    occupancy must keep: those a view first saw fewer than ``grace`` steps ago (the warm-up the
-    whole box had). Cells no view has seen yet may be pruned (no training ray reaches them, and
-    keeping them would raise the marching start to the box's top), and are occupied again when
-    the first view that sees them lands: their density is still the initial one.
+    pruned cell gets no gradient, so it never grows back. :meth:`keep` gives the cells a view
+    first saw fewer than ``grace`` steps ago: the trainer keeps those occupied for
+    ``early_prune_step`` steps and prunes them leniently until ``warmup_steps`` (the schedule the
+    whole box has after the scan; ``_Trainer.update_occupancy``). Cells no view has seen yet may
+    be pruned (no training ray reaches them, and keeping them would raise the marching start to
+    the box's top), and are occupied again when the first view that sees them lands: their
+    density is still the initial one.
     """
 
     def __init__(self, box_min: torch.Tensor, box_max: torch.Tensor, cell_m: float = 0.004):

@@ -131,12 +131,26 @@ class _Trainer:
         self.seen: SeenCells | None = None  # streaming: where the landed views have looked
 
     def update_occupancy(self) -> float:
-        """The model's occupancy from its density; while a scan streams in, the cells the views
-        have not looked at for ``warmup_steps`` yet stay occupied (stream.SeenCells)."""
-        keep = None if self.seen is None else self.seen.keep(self.model, self.step, self.cfg.warmup_steps)
-        thr = self.cfg.occupancy_threshold
-        if self.step < self.cfg.warmup_steps and not self.pruned:
-            thr *= self.cfg.early_prune_ratio   # the lenient early pruning (FieldConfig.early_prune_step)
+        """The model's occupancy from its density. While a scan streams in, a cell a view first
+        saw fewer than ``early_prune_step`` steps ago stays occupied whatever its density, and one
+        it first saw fewer than ``warmup_steps`` ago is pruned at the lenient threshold: each cell
+        gets the schedule the whole box gets after the scan (stream.SeenCells). Keeping the first
+        views' cells for the whole warm-up made a stream's first 80 steps full-box steps (~4× a
+        pruned one's cost): the scan's whole minute on 2 cores."""
+        c = self.cfg
+        thr: float | torch.Tensor = c.occupancy_threshold
+        lenient = self.step < c.warmup_steps and not self.pruned
+        if lenient:
+            thr = c.occupancy_threshold * c.early_prune_ratio   # the lenient early pruning (early_prune_step)
+        if self.seen is None:
+            return self.model.update_occupancy(thr, keep=None)
+        e = c.early_prune_step
+        if not 0 < e < c.warmup_steps:
+            return self.model.update_occupancy(thr, keep=self.seen.keep(self.model, self.step, c.warmup_steps))
+        keep = self.seen.keep(self.model, self.step, e)
+        young = None if lenient else self.seen.keep(self.model, self.step, c.warmup_steps)
+        if young is not None:
+            thr = torch.where(young, c.occupancy_threshold * c.early_prune_ratio, c.occupancy_threshold)
         return self.model.update_occupancy(thr, keep=keep)
 
     def prunes_now(self) -> bool:
