@@ -54,6 +54,10 @@ class FieldConfig:
     early_prune_step: int = option(
         20, "a first, lenient pruning at this step, before the warm-up's end (0: none): until the first pruning "
             "every cell is occupied and a step costs ~8x a pruned one (docs/field.md)", ge=0)
+    early_prune_floor_m: float = option(
+        0.004, "until warmup_steps the cells this close to the table stay occupied: a washer or a nut 2 mm tall "
+               "forms there more slowly than the table's texture paints it, and the lenient pruning at "
+               "early_prune_step removed its cells for good (docs/field.md)", ge=0)
     early_prune_ratio: float = option(
         0.5, "until warmup_steps the pruning threshold is occupancy_threshold × this (the transparent start sits "
              "at the full threshold: a part still forming stays)", gt=0, le=1)

@@ -101,6 +101,18 @@ def _tv_loss(model: FieldModel, n: int, generator: torch.Generator) -> torch.Ten
     return ((data[base + Y * Z] - v) ** 2 + (data[base + Z] - v) ** 2 + (data[base + 1] - v) ** 2).mean()
 
 
+def floor_cells(model: FieldModel, height: float) -> torch.Tensor | None:
+    """The occupancy cells within ``height`` of the table (the box's floor; at least the lowest
+    layer), as a bool mask over the occupancy grid; None for a height of 0. They stay occupied
+    through the lenient pruning (``FieldConfig.early_prune_floor_m``)."""
+    if height <= 0:
+        return None
+    xs, ys, zs = model.cell_centres_axes()
+    low = (zs - model.box_min[2]) < height
+    low[0] = True
+    return low[None, None, :].expand(len(xs), len(ys), len(zs))
+
+
 class _Trainer:
     """One field (global or local) trained on a ray table, with optional pose refinement."""
 
@@ -140,17 +152,21 @@ class _Trainer:
         c = self.cfg
         thr: float | torch.Tensor = c.occupancy_threshold
         lenient = self.step < c.warmup_steps and not self.pruned
+        floor = floor_cells(self.model, c.early_prune_floor_m) if lenient else None
         if lenient:
             thr = c.occupancy_threshold * c.early_prune_ratio   # the lenient early pruning (early_prune_step)
         if self.seen is None:
-            return self.model.update_occupancy(thr, keep=None)
+            return self.model.update_occupancy(thr, keep=floor)
         e = c.early_prune_step
         if not 0 < e < c.warmup_steps:
-            return self.model.update_occupancy(thr, keep=self.seen.keep(self.model, self.step, c.warmup_steps))
-        keep = self.seen.keep(self.model, self.step, e)
-        young = None if lenient else self.seen.keep(self.model, self.step, c.warmup_steps)
-        if young is not None:
-            thr = torch.where(young, c.occupancy_threshold * c.early_prune_ratio, c.occupancy_threshold)
+            keep = self.seen.keep(self.model, self.step, c.warmup_steps)
+        else:
+            keep = self.seen.keep(self.model, self.step, e)
+            young = None if lenient else self.seen.keep(self.model, self.step, c.warmup_steps)
+            if young is not None:
+                thr = torch.where(young, c.occupancy_threshold * c.early_prune_ratio, c.occupancy_threshold)
+        if floor is not None:
+            keep = floor if keep is None else keep | floor
         return self.model.update_occupancy(thr, keep=keep)
 
     def prunes_now(self) -> bool:
