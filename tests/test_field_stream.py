@@ -230,3 +230,31 @@ def test_a_streamed_cell_gets_the_pruning_schedule_the_whole_box_gets_after_the_
     seen.mark(K, T2, step=200)
     assert occupied_at(219, 0.0) == (False, True) and occupied_at(220, 0.0) == (False, False)
     assert occupied_at(279) == (False, True) and occupied_at(280) == (False, False)
+
+
+def test_the_lenient_pruning_keeps_the_cells_next_to_the_table():
+    """A washer or a small nut is 2 mm tall: the table's texture paints it before the density forms,
+    and the lenient pruning at ``early_prune_step`` removed its cells for good (on the realistic suite's
+    r1 both washers and the M3 nut had no density at all). The cells within ``early_prune_floor_m`` of
+    the table stay occupied until the warm-up's end; then the full threshold decides."""
+    from types import SimpleNamespace
+
+    from fitngp.fitting.config import FieldConfig
+    from fitngp.fitting.field.model import FieldModel
+    from fitngp.fitting.field.train import _Trainer
+
+    lo, hi = torch.tensor([0.0, 0.0, 0.0]), torch.tensor([0.2, 0.2, 0.04])
+    model = FieldModel(lo, hi, 0.004)
+    model.vertex_sigma = lambda: torch.zeros(tuple(n + 1 for n in model.occupancy.shape))   # transparent
+    cfg = FieldConfig()
+    assert cfg.early_prune_floor_m == 0.004
+    tr = SimpleNamespace(cfg=cfg, step=20, pruned=False, seen=None, model=model)
+    _Trainer.update_occupancy(tr)
+    _, _, zs = model.cell_centres_axes()
+    assert bool(model.occupancy[:, :, zs < 0.004].all()) and not model.occupancy[:, :, zs > 0.004].any()
+    tr.step = 80   # the warm-up is over: nothing formed there, nothing kept
+    _Trainer.update_occupancy(tr)
+    assert not model.occupancy.any()
+    tr.step, tr.cfg = 20, FieldConfig(early_prune_floor_m=0.0)   # off: the floor goes with the rest
+    _Trainer.update_occupancy(tr)
+    assert not model.occupancy.any()
