@@ -205,7 +205,7 @@ def test_a_streamed_cell_gets_the_pruning_schedule_the_whole_box_gets_after_the_
     T[:3, :3] = np.diag([1.0, -1.0, -1.0])
     T[:3, 3] = [0.1, 0.1, 0.3]
     seen = SeenCells(lo, hi)
-    tr = SimpleNamespace(cfg=cfg, step=0, pruned=False, seen=seen, model=model)
+    tr = SimpleNamespace(cfg=cfg, step=0, pruned=False, seen=seen, model=model, scan_open=False)
     xs, ys, _ = model.cell_centres_axes()
 
     def around(x, y):
@@ -222,8 +222,10 @@ def test_a_streamed_cell_gets_the_pruning_schedule_the_whole_box_gets_after_the_
     seen.mark(K, T, step=0)
     assert occupied_at(20) == (True, True)      # the lenient first pruning: the whole box alike
     assert occupied_at(20, 0.0) == (False, False)   # nothing kept at it (it was kept to step 80)
-    tr.pruned = True
-    assert occupied_at(100) == (False, False)   # past the warm-up: the full threshold
+    tr.scan_open = True
+    assert occupied_at(100) == (True, True)     # past the warm-up, views still to land: still lenient
+    tr.scan_open = False
+    assert occupied_at(100) == (False, False)   # past the warm-up, the scan in: the full threshold
     # a late view first sees the far corner at step 200: kept to 220, lenient to 280, then full
     T2 = T.copy()
     T2[:3, 3] = [0.17, 0.17, 0.3]

@@ -141,6 +141,7 @@ class _Trainer:
         self.occupied = 1.0
         self.pruned = False  # True once the occupancy reflects a trained density (warm start)
         self.seen: SeenCells | None = None  # streaming: where the landed views have looked
+        self.scan_open = False  # streaming: views are still to land (no pruning at the full threshold yet)
 
     def update_occupancy(self) -> float:
         """The model's occupancy from its density. While a scan streams in, a cell a view first
@@ -148,10 +149,13 @@ class _Trainer:
         it first saw fewer than ``warmup_steps`` ago is pruned at the lenient threshold: each cell
         gets the schedule the whole box gets after the scan (stream.SeenCells). Keeping the first
         views' cells for the whole warm-up made a stream's first 80 steps full-box steps (~4× a
-        pruned one's cost): the scan's whole minute on 2 cores."""
+        pruned one's cost): the scan's whole minute on 2 cores. And no cell is pruned at the full
+        threshold before the last view has landed (``scan_open``): a part that the first views saw
+        only badly (one of the default scene's M8 nuts, by step 80 of a stream with 44 of 78 views in)
+        has not formed by the warm-up's end, as it has after the scan."""
         c = self.cfg
         thr: float | torch.Tensor = c.occupancy_threshold
-        lenient = self.step < c.warmup_steps and not self.pruned
+        lenient = (self.step < c.warmup_steps or getattr(self, "scan_open", False)) and not self.pruned
         floor = floor_cells(self.model, c.early_prune_floor_m) if lenient else None
         if lenient:
             thr = c.occupancy_threshold * c.early_prune_ratio   # the lenient early pruning (early_prune_step)
@@ -715,9 +719,11 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
             intake.landed_at.append((tr.step, len(dataset)))
         if done:
             streaming = False
+            tr.scan_open = False
 
     expected = intake.expected if intake is not None else len(dataset)
     if streaming:
+        tr.scan_open = True
         tr.seen = SeenCells(model.box_min, model.box_max)
         tr.mark_seen(dataset, train_frames, nominal)
     while True:
