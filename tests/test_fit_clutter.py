@@ -109,3 +109,31 @@ def test_the_selection_counts_clutter_again_beside_the_parts_it_accepted():
             assert cands[1].clutter < 0.02
         else:
             assert [r.model for r in again] == ["block"]
+
+
+def test_a_small_model_needs_a_higher_fitness_to_be_accepted():
+    """An M3 nut (6.5 mm) covers few voxels: a speck, or a feature of a bigger part, fits it nearly as
+    well as a nut does. Under ``fit.small_model_m`` a model needs ``fit.small_min_fitness``; a larger
+    model (every M8 part: 15.9 mm and up) keeps ``fit.min_fitness``."""
+    from fitngp.fitting.catalogue import load_catalogue
+    from fitngp.fitting.config import FitConfig
+    from fitngp.fitting.results import Candidate, select
+    from fitngp.geometry import make_T
+    from fitngp.resources import config_dir
+
+    by = {m.name: m for m in load_catalogue(config_dir() / "realistic" / "catalogue.yaml", n_points=64).models}
+    nut, washer = by["m3_nut"], by["m6_washer"]
+    cfg = FitConfig()
+    assert nut.diameter < cfg.small_model_m < washer.diameter
+    names, counts = ["m3_nut", "m6_washer"], [None, None]
+
+    def accepted(fit_nut, fit_washer, small=(cfg.small_model_m, cfg.small_min_fitness)):
+        cands = [Candidate(0, make_T(np.eye(3), [0.40, 0.0, 0.001]), fit_nut, 0, nut),
+                 Candidate(1, make_T(np.eye(3), [0.45, 0.0, 0.001]), fit_washer, 1, washer)]
+        res, _ = select(cands, names, counts, cfg.min_fitness, 0.005, 10.0, cfg.nms_overlap, small=small)
+        return sorted(r.model for r in res)
+
+    assert accepted(0.40, 0.40) == ["m6_washer"]                 # the nut's 0.40 is a speck's
+    assert accepted(0.50, 0.40) == ["m3_nut", "m6_washer"]
+    assert accepted(0.40, 0.40, small=(0.0, 0.0)) == ["m3_nut", "m6_washer"]   # the rule off
+    assert accepted(0.25, 0.25) == []                            # min_fitness for everyone

@@ -244,6 +244,12 @@ class FitConfig:
     chunk_points: int = option(2_000_000, "point lookups per evaluation chunk (memory bound)", ge=10_000)
     min_fitness: float = option(0.3, "a cluster whose best fitness is below this is reported, not fitted",
                                 ge=-1, le=1)
+    small_model_m: float = option(0.008, "a model whose diameter is under this needs small_min_fitness to be "
+                                         "accepted (0: no such rule)", ge=0)
+    small_min_fitness: float = option(
+        0.45, "the fitness a small model needs: it covers few voxels of the field, so a speck of matter or a "
+              "feature of a bigger part fits it nearly as well as the part (on the realistic suite, 13 of the 22 "
+              "false results were M3 nuts at 0.31-0.54; the three true ones read 0.47-0.63)", ge=-1, le=1)
     max_volume_ratio: float = option(2.5, "a density cluster more than this × the volume of the models fitted in "
                                           "it is not explained by them (an unknown object): its fits are "
                                           "withdrawn and it is reported", gt=1)

@@ -441,7 +441,8 @@ def fit_objects(density_field, catalogue, proposals: list, config: FitConfig | N
     t_clutter = time.perf_counter() - t_clutter
     names = [m.name for m in models]
     results, unexplained = select(cands, names, counts, cfg.min_fitness, cfg.nms_translation_m,
-                                  cfg.nms_rotation_deg, cfg.nms_overlap, cfg.clutter_weight, cfg.max_clutter)
+                                  cfg.nms_rotation_deg, cfg.nms_overlap, cfg.clutter_weight, cfg.max_clutter,
+                                  (cfg.small_model_m, cfg.small_min_fitness))
     if cfg.clutter_weight > 0 and cfg.clutter_beside_rounds > 0 and results:
         t0 = time.perf_counter()
         results, unexplained = _select_beside(density_field, cands, results, unexplained, names, counts, cfg,
@@ -555,7 +556,8 @@ def _select_beside(density_field, cands: list, results: list, unexplained: list,
             if beside:
                 c.clutter = min(alone[k], clutter_beside(density_field, c.model, c.T, beside, cfg, floor_z))
         again, unexplained = select(cands, names, counts, cfg.min_fitness, cfg.nms_translation_m,
-                                    cfg.nms_rotation_deg, cfg.nms_overlap, cfg.clutter_weight, cfg.max_clutter)
+                                    cfg.nms_rotation_deg, cfg.nms_overlap, cfg.clutter_weight, cfg.max_clutter,
+                                    (cfg.small_model_m, cfg.small_min_fitness))
         same = [r.hypothesis for r in again] == [r.hypothesis for r in results]
         results = again
         if same:

@@ -154,11 +154,12 @@ def overlaps(a: Candidate, b: Candidate, factor: float, max_inside: float = 0.25
 
 def select(cands: list[Candidate], names: list[str], counts: list[int | None], min_fitness: float,
            t_thr: float, r_thr_deg: float, overlap: float, clutter_weight: float = 0.0, max_clutter: float = 1.0,
-           ) -> tuple[list[FitResult], list[Candidate]]:
+           small: tuple[float, float] = (0.0, 0.0)) -> tuple[list[FitResult], list[Candidate]]:
     """Greedy SE(3) non-maximum suppression with expected counts; margins to distinct runners-up.
 
     Candidates are taken in the order of ``fitness − clutter_weight × clutter``; a candidate
-    needs ``fitness ≥ min_fitness`` (the fitness alone) and ``clutter ≤ max_clutter``. A
+    needs ``fitness ≥ min_fitness`` (the fitness alone; a model of diameter under ``small[0]``:
+    ``small[1]``, FitConfig.small_model_m) and ``clutter ≤ max_clutter``. A
     result's margin is that score's lead over its runner-up. Returns (accepted results, the
     best candidate of every proposal that nothing explains).
     """
@@ -170,7 +171,8 @@ def select(cands: list[Candidate], names: list[str], counts: list[int | None], m
     used = [0] * len(names)
     for k in order:
         c = cands[k]
-        if c.fitness < min_fitness or c.clutter > max_clutter:
+        need = max(min_fitness, small[1]) if c.diameter < small[0] else min_fitness
+        if c.fitness < need or c.clutter > max_clutter:
             continue
         cap = counts[c.model_index]
         if cap is not None and used[c.model_index] >= cap:
