@@ -250,7 +250,7 @@ def test_the_lenient_pruning_keeps_the_cells_next_to_the_table():
     model.vertex_sigma = lambda: torch.zeros(tuple(n + 1 for n in model.occupancy.shape))   # transparent
     cfg = FieldConfig()
     assert cfg.early_prune_floor_m == 0.004
-    tr = SimpleNamespace(cfg=cfg, step=20, pruned=False, seen=None, model=model)
+    tr = SimpleNamespace(cfg=cfg, step=20, pruned=False, seen=None, model=model, scan_open=False)
     _Trainer.update_occupancy(tr)
     _, _, zs = model.cell_centres_axes()
     assert bool(model.occupancy[:, :, zs < 0.004].all()) and not model.occupancy[:, :, zs > 0.004].any()

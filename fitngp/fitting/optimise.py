@@ -355,7 +355,7 @@ def fit_objects(density_field, catalogue, proposals: list, config: FitConfig | N
     from fitngp.fitting.bake import bake_occupancy_boxes, proposal_boxes
     from fitngp.fitting.fitness import beta_length
     from fitngp.fitting.hypotheses import rotation_hypotheses, symmetric_hypotheses
-    from fitngp.fitting.results import Candidate, select
+    from fitngp.fitting.results import Candidate
 
     cfg = _bands_for(density_field, config or FitConfig())
     t_start = time.perf_counter()
@@ -440,9 +440,7 @@ def fit_objects(density_field, catalogue, proposals: list, config: FitConfig | N
             c.clutter = float(u)
     t_clutter = time.perf_counter() - t_clutter
     names = [m.name for m in models]
-    results, unexplained = select(cands, names, counts, cfg.min_fitness, cfg.nms_translation_m,
-                                  cfg.nms_rotation_deg, cfg.nms_overlap, cfg.clutter_weight, cfg.max_clutter,
-                                  (cfg.small_model_m, cfg.small_min_fitness))
+    results, unexplained = _select(cands, names, counts, cfg)
     if cfg.clutter_weight > 0 and cfg.clutter_beside_rounds > 0 and results:
         t0 = time.perf_counter()
         results, unexplained = _select_beside(density_field, cands, results, unexplained, names, counts, cfg,
@@ -524,6 +522,14 @@ def fit_objects(density_field, catalogue, proposals: list, config: FitConfig | N
     return results
 
 
+def _select(cands: list, names: list[str], counts: list, cfg: FitConfig) -> tuple[list, list]:
+    """:func:`~fitngp.fitting.results.select` with the fit's thresholds from ``cfg``."""
+    from fitngp.fitting.results import select
+
+    return select(cands, names, counts, cfg.min_fitness, cfg.nms_translation_m, cfg.nms_rotation_deg,
+                  cfg.nms_overlap, cfg.clutter_weight, cfg.max_clutter, (cfg.small_model_m, cfg.small_min_fitness))
+
+
 def _select_beside(density_field, cands: list, results: list, unexplained: list, names: list[str], counts: list,
                    cfg: FitConfig, floor_z: float | None) -> tuple[list, list]:
     """The selection again, with the clutter of the candidates beside accepted parts counted
@@ -533,7 +539,7 @@ def _select_beside(density_field, cands: list, results: list, unexplained: list,
     ``clutter_beside_rounds`` rounds, until the accepted set stays the same; a candidate's clutter
     never rises above its own."""
     from fitngp.fitting.clutter import clutter_beside
-    from fitngp.fitting.results import overlaps, select
+    from fitngp.fitting.results import overlaps
 
     alone = [c.clutter for c in cands]
     by_id = {c.hypothesis: c for c in cands}
@@ -555,9 +561,7 @@ def _select_beside(density_field, cands: list, results: list, unexplained: list,
                       and not overlaps(c, a, cfg.nms_overlap)]
             if beside:
                 c.clutter = min(alone[k], clutter_beside(density_field, c.model, c.T, beside, cfg, floor_z))
-        again, unexplained = select(cands, names, counts, cfg.min_fitness, cfg.nms_translation_m,
-                                    cfg.nms_rotation_deg, cfg.nms_overlap, cfg.clutter_weight, cfg.max_clutter,
-                                    (cfg.small_model_m, cfg.small_min_fitness))
+        again, unexplained = _select(cands, names, counts, cfg)
         same = [r.hypothesis for r in again] == [r.hypothesis for r in results]
         results = again
         if same:

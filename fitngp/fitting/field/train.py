@@ -154,23 +154,20 @@ class _Trainer:
         only badly (one of the default scene's M8 nuts, by step 80 of a stream with 44 of 78 views in)
         has not formed by the warm-up's end, as it has after the scan."""
         c = self.cfg
-        thr: float | torch.Tensor = c.occupancy_threshold
-        lenient = (self.step < c.warmup_steps or getattr(self, "scan_open", False)) and not self.pruned
-        floor = floor_cells(self.model, c.early_prune_floor_m) if lenient else None
-        if lenient:
-            thr = c.occupancy_threshold * c.early_prune_ratio   # the lenient early pruning (early_prune_step)
-        if self.seen is None:
-            return self.model.update_occupancy(thr, keep=floor)
-        e = c.early_prune_step
-        if not 0 < e < c.warmup_steps:
-            keep = self.seen.keep(self.model, self.step, c.warmup_steps)
-        else:
-            keep = self.seen.keep(self.model, self.step, e)
-            young = None if lenient else self.seen.keep(self.model, self.step, c.warmup_steps)
+        lenient_thr = c.occupancy_threshold * c.early_prune_ratio   # the lenient early pruning (early_prune_step)
+        lenient = (self.step < c.warmup_steps or self.scan_open) and not self.pruned
+        thr: float | torch.Tensor = lenient_thr if lenient else c.occupancy_threshold
+        keep = floor_cells(self.model, c.early_prune_floor_m) if lenient else None
+        if self.seen is not None:
+            e = c.early_prune_step
+            hold = e if 0 < e < c.warmup_steps else c.warmup_steps   # kept whatever the density
+            seen = self.seen.keep(self.model, self.step, hold)
+            if seen is not None:
+                keep = seen if keep is None else keep | seen
+            young = None if lenient or hold == c.warmup_steps else self.seen.keep(self.model, self.step,
+                                                                                  c.warmup_steps)
             if young is not None:
-                thr = torch.where(young, c.occupancy_threshold * c.early_prune_ratio, c.occupancy_threshold)
-        if floor is not None:
-            keep = floor if keep is None else keep | floor
+                thr = torch.where(young, lenient_thr, c.occupancy_threshold)
         return self.model.update_occupancy(thr, keep=keep)
 
     def prunes_now(self) -> bool:
