@@ -29,7 +29,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from fitngp.dataset import cam_to_gl, load_dataset  # noqa: E402
-from fitngp.geometry import pose_error  # noqa: E402
+from fitngp.geometry import common_motion, pose_error  # noqa: E402
 
 
 def rotvec(v: np.ndarray) -> np.ndarray:
@@ -69,24 +69,6 @@ def perturbed_dataset(src: Path, dst: Path, trans_mm: float, rot_deg: float, com
         v = int(fr.get("fitngp", {}).get("view_index", fr.get("view_index", i)))
         fr["transform_matrix"] = cam_to_gl(true_by_view[v] @ E[i]).tolist()
     (dst / "transforms.json").write_text(json.dumps(doc))
-
-
-def common_motion(P: np.ndarray, T: np.ndarray, arm: float = 0.05) -> np.ndarray:
-    """The rigid G (base frame) that best maps the poses ``P`` onto the truth ``T`` (camera centres
-    and points ``arm`` m along each camera's axes, least squares)."""
-    def pts(X):
-        c = X[:, :3, 3]
-        return np.concatenate([c] + [c + arm * X[:, :3, k] for k in range(3)])
-
-    a, b = pts(P), pts(T)
-    ma, mb = a.mean(0), b.mean(0)
-    U, _, Vt = np.linalg.svd((a - ma).T @ (b - mb))
-    D = np.diag([1, 1, np.sign(np.linalg.det(Vt.T @ U.T))])
-    R = Vt.T @ D @ U.T
-    G = np.eye(4)
-    G[:3, :3] = R
-    G[:3, 3] = mb - R @ ma
-    return G
 
 
 def errors(P: np.ndarray, T: np.ndarray, box: tuple[np.ndarray, np.ndarray]) -> dict[str, float]:

@@ -73,3 +73,46 @@ def pose_error(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
     """(translation error mm, rotation error deg) between two poses (no symmetry)."""
     return (float(np.linalg.norm(T_est[:3, 3] - T_true[:3, 3]) * 1000.0),
             rotation_angle_deg(T_est[:3, :3], T_true[:3, :3]))
+
+
+def common_motion(P: np.ndarray, T: np.ndarray, arm: float = 0.05, scale: bool = False) -> np.ndarray:
+    """The one motion G (base frame, 4 × 4) that best maps the camera poses ``P`` (N, 4, 4) onto
+    ``T``: least squares over the camera centres and the points ``arm`` m along each camera's axes.
+    Rigid by default; ``scale``: a similarity (G's 3 × 3 block is s·R) whose turn is the mean of
+    the cameras' turns and whose scale and shift come from their centres (a camera's axes do not
+    scale). Images cannot see this motion: it moves every camera and the scene alike, and a scale
+    about a point of the table keeps the table where it is."""
+    P, T = np.asarray(P, float), np.asarray(T, float)
+
+    def nearest_rotation(M: np.ndarray) -> np.ndarray:
+        U, _, Vt = np.linalg.svd(M)
+        return U @ np.diag([1, 1, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+
+    if scale:
+        R = nearest_rotation(np.einsum("nij,nkj->ik", T[:, :3, :3], P[:, :3, :3]))
+        a, b = P[:, :3, 3], T[:, :3, 3]
+        ma, mb = a.mean(0), b.mean(0)
+        s = float(np.sum((b - mb) * ((a - ma) @ R.T)) / max(float(((a - ma) ** 2).sum()), 1e-30))
+    else:
+        def pts(X):
+            c = X[:, :3, 3]
+            return np.concatenate([c] + [c + arm * X[:, :3, k] for k in range(3)])
+
+        a, b = pts(P), pts(T)
+        ma, mb = a.mean(0), b.mean(0)
+        R = nearest_rotation((b - mb).T @ (a - ma))
+        s = 1.0
+    G = np.eye(4)
+    G[:3, :3] = s * R
+    G[:3, 3] = mb - s * R @ ma
+    return G
+
+
+def apply_motion(G: np.ndarray, P: np.ndarray) -> np.ndarray:
+    """``G · P_i`` for camera poses (N, 4, 4), with G's scale (if any) kept off the rotations."""
+    s = float(np.cbrt(np.linalg.det(G[:3, :3])))
+    R = G[:3, :3] / s
+    out = np.array(P, float)
+    out[:, :3, :3] = R @ out[:, :3, :3]
+    out[:, :3, 3] = (G[:3, :3] @ out[:, :3, 3].T).T + G[:3, 3]
+    return out

@@ -142,3 +142,36 @@ def test_workspace_error_sees_a_sideways_offset_that_a_turn_compensates():
     e2 = _pose_errors(np.stack([both]), {0: truth}, [0], box)
     assert abs(e2["translation_mm_median"] - 1.0) < 1e-9
     assert e2["workspace_mm_median"] < 0.25
+
+
+def test_the_camera_error_without_the_common_motion_leaves_only_what_each_frame_has_of_its_own():
+    """A hemisphere of cameras, all moved by one similarity (1 mm, 0.3°, and 0.4 % closer to the
+    scan centre, as a real arm's link lengths do), two of them also by their own 0.3 mm: the raw
+    median sees the common motion, the rigid one the scale, the similarity one little more than
+    those two frames' pull on the least squares."""
+    from fitngp.fitting.field.train import _pose_errors
+    from fitngp.geometry import apply_motion, common_motion, look_at
+
+    centre = np.array([0.45, 0.0, 0.0])
+    truth = []
+    for k in range(12):
+        az, el = 2 * np.pi * k / 12, np.radians(45 + 10 * (k % 3))
+        eye = centre + 0.3 * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+        truth.append(look_at(eye, centre, (0.0, 0.0, 1.0)))
+    T = np.stack(truth)
+    a = np.radians(0.3)
+    G = np.eye(4)
+    G[:3, :3] = 0.996 * np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    G[:3, 3] = [0.001, 0.0, 0.0]
+    G[:3, 3] += centre - G[:3, :3] @ centre          # scaled about the scan centre
+    P = apply_motion(G, T)
+    assert np.allclose(np.linalg.det(P[:, :3, :3]), 1.0)
+    P[:2, :3, 3] += 0.0003 / np.sqrt(3)              # two frames' own error
+    e = _pose_errors(P, dict(enumerate(T)), list(range(12)))
+    assert e["translation_mm_median"] > 1.0 and e["rotation_deg_median"] > 0.25
+    assert 0.3 < e["rigid_translation_mm_median"] < 1.5          # the scale: 0.4 % of 0.3 m
+    assert e["similarity_translation_mm_median"] < 0.08 and e["similarity_rotation_deg_median"] < 0.01
+    assert abs(e["common_scale"] - 1 / 0.996) < 3e-4
+    # the fitted motion undoes the common one exactly where no frame has its own error
+    Q = apply_motion(common_motion(P[2:], T[2:], scale=True), P[2:])
+    assert np.abs(Q - T[2:]).max() < 1e-9

@@ -137,3 +137,55 @@ def test_a_small_model_needs_a_higher_fitness_to_be_accepted():
     assert accepted(0.50, 0.40) == ["m3_nut", "m6_washer"]
     assert accepted(0.40, 0.40, small=(0.0, 0.0)) == ["m3_nut", "m6_washer"]   # the rule off
     assert accepted(0.25, 0.25) == []                            # min_fitness for everyone
+
+
+def _bar_scene():
+    """A 60 × 5 × 5 mm bar on the table (a hex key, a zip tie) and a cube a catalogue knows."""
+    block, cube = _models()
+    bar = model_from_mesh(trimesh.creation.box((60.0, 5.0, 5.0)), "bar", "none", units_to_m=1e-3)
+    T_bar = make_T(np.eye(3), np.array([0.4, 0.0, 0.0025]))
+    T_cube = make_T(np.eye(3), np.array([0.45, 0.05, 0.002]))
+    field = IdealDensity([bar.mesh, cube.mesh], [T_bar, T_cube], table_z=0.0)
+    return field, bar, cube, T_bar, T_cube
+
+
+def test_a_part_on_one_end_of_something_longer_explains_little_of_its_cluster():
+    from fitngp.fitting.clutter import cluster_coverage
+
+    field, bar, cube, T_bar, T_cube = _bar_scene()
+    cfg = FitConfig()
+    ext_bar, ext_cube = np.array([0.062, 0.007, 0.007]), np.array([0.008, 0.008, 0.006])
+    on_end = make_T(np.eye(3), np.array([0.4 - 0.027, 0.0, 0.002]))      # the cube over the bar's end
+    low = cluster_coverage(field, T_bar[:3, 3], ext_bar, [(cube, on_end)], cfg, 0.0015)
+    assert low is not None and low < 0.2, low                 # 6 of 60 mm, the gap on each side
+    assert cluster_coverage(field, T_bar[:3, 3], ext_bar, [(bar, T_bar)], cfg, 0.0015) > 0.95
+    assert cluster_coverage(field, T_cube[:3, 3], ext_cube, [(cube, T_cube)], cfg, 0.0015) > 0.95
+    # a neighbour's part counts too; an empty box has nothing to explain
+    both = [(cube, on_end), (bar, T_bar)]
+    assert cluster_coverage(field, T_bar[:3, 3], ext_bar, both, cfg, 0.0015) > 0.95
+    assert cluster_coverage(field, np.array([0.3, 0.05, 0.003]), ext_cube, both, cfg, 0.0015) is None
+
+
+def test_the_fit_withdraws_parts_that_explain_too_little_of_their_cluster():
+    from types import SimpleNamespace
+
+    from fitngp.fitting.optimise import _withdraw_uncovered
+
+    field, bar, cube, T_bar, T_cube = _bar_scene()
+    cfg = FitConfig()
+    on_end = make_T(np.eye(3), np.array([0.4 - 0.027, 0.0, 0.002]))
+    cands = [Candidate(1, on_end, 0.6, 0, cube, hypothesis=0), Candidate(1, T_cube, 0.7, 1, cube, hypothesis=1)]
+    results, _ = select(cands, ["bar", "cube"], [None, None], cfg.min_fitness, cfg.nms_translation_m,
+                        cfg.nms_rotation_deg, cfg.nms_overlap)
+    assert len(results) == 2
+    centres = np.stack([T_bar[:3, 3], T_cube[:3, 3]])
+    extents = np.array([[0.062, 0.007, 0.007], [0.008, 0.008, 0.006]])
+    props = [SimpleNamespace(centre=c, extent=e) for c, e in zip(centres, extents)]
+    kept, gone = _withdraw_uncovered(field, results, props, centres, extents, [bar, cube], cfg, 0.0015)
+    assert [r.proposal for r in kept] == [1]                  # the cube alone on the table stays
+    assert [g["proposal"] for g in gone] == [0]
+    assert "fit.min_coverage" in gone[0]["why"] and "cube" in gone[0]["why"]
+    from dataclasses import replace
+    kept, gone = _withdraw_uncovered(field, results, props, centres, extents, [bar, cube],
+                                     replace(cfg, min_coverage=0.05), 0.0015)
+    assert len(kept) == 2 and not gone

@@ -84,6 +84,12 @@ def _train(args) -> int:
               f"{a['rotation_deg_median']:.3f}°"
               + (f"; workspace in the camera frames {b['workspace_mm_median']:.2f} → {a['workspace_mm_median']:.2f} mm"
                  if "workspace_mm_median" in b else ""))
+        if "rigid_translation_mm_median" in a:
+            print(f"  without the motion common to all frames (images cannot see it): rigid "
+                  f"{b['rigid_translation_mm_median']:.2f} mm / {b['rigid_rotation_deg_median']:.3f}° → "
+                  f"{a['rigid_translation_mm_median']:.2f} mm / {a['rigid_rotation_deg_median']:.3f}°; with a common "
+                  f"scale {a['similarity_translation_mm_median']:.2f} mm / {a['similarity_rotation_deg_median']:.3f}° "
+                  f"(scale {a['common_scale']:.4f})")
     for i, lf in enumerate(report.get("local_fields", [])):
         print(f"local field {i}: {lf['steps']} steps, {lf['seconds']:.1f} s, voxel {lf['voxel_m'] * 1000:.2f} mm")
     return 130 if report["stopped_by"] == "stopped" else 0

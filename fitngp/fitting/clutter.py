@@ -18,6 +18,14 @@ Parts that touch fill each other's shells: a bolt lying against an L bracket rea
 matter as clutter. Once the selection has accepted a part, :func:`clutter_beside` counts again the
 clutter of the candidates next to it, leaving out the points that part explains (inside it or
 within ``clutter_gap_m`` of its surface), and the selection runs again.
+
+The clutter looks only at the shell about a model. A part that fits one end of something longer
+(a socket screw on a hex key or a zip tie, an M6 bolt in an L bracket's corner) leaves the rest of
+that thing outside its shell. :func:`cluster_coverage` asks the cluster's side of the question:
+how much of the matter in the proposal's box the accepted parts explain (inside them or within
+``clutter_gap_m`` of their surface). On the realistic suite's fields the right parts explained
+51–100 % of their clusters, the socket screws on distractors 37–54 %
+(docs/fit.md, "Clusters the parts do not explain").
 """
 
 from __future__ import annotations
@@ -66,6 +74,47 @@ def explained_by(points: np.ndarray, model: ObjectModel, T: np.ndarray, gap: flo
     box = ~near & np.all((local >= lo) & (local <= hi), axis=1)
     near[box] = model.solid.contains(local[box])
     return near
+
+
+COVERAGE_MAX_POINTS = 150_000
+"""At most this many grid points per proposal box for :func:`cluster_coverage` (the grid's step grows)."""
+
+
+def cluster_coverage(density_field, centre: np.ndarray, extent: np.ndarray,
+                     placed: list[tuple[ObjectModel, np.ndarray]], cfg: FitConfig, floor_z: float | None,
+                     step: float = 0.0007) -> float | None:
+    """The fraction of the matter in a proposal's box that the ``placed`` parts ((model, pose) in
+    the base frame) explain, or None where the box holds no matter.
+
+    Matter is the grid points of the box (``centre`` ± ``extent`` / 2, a ``step`` grid, coarser
+    where the box is large) whose occupancy reaches ``cfg.proposal_occupancy`` (the proposals' own
+    threshold) and that lie above ``floor_z``; a point is explained when it is inside a part or
+    within ``cfg.clutter_gap_m`` of its surface (:func:`explained_by`)."""
+    centre, extent = np.asarray(centre, float), np.asarray(extent, float)
+    if not np.all(extent > 0):
+        return None
+    step = max(step, float(np.prod(extent) / COVERAGE_MAX_POINTS) ** (1.0 / 3.0))
+    axes = [np.arange(c - e / 2, c + e / 2 + 1e-9, step) for c, e in zip(centre, extent)]
+    P = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    if floor_z is not None:
+        P = P[P[:, 2] > floor_z]
+    if not len(P):
+        return None
+    with torch.no_grad():
+        occ = occupancy(density_field.density(torch.as_tensor(P, dtype=torch.float32,
+                                                               device=density_field.device)).float(),
+                        beta_length(cfg)).cpu().numpy()
+    P = P[occ >= cfg.proposal_occupancy]
+    if not len(P):
+        return None
+    covered = np.zeros(len(P), bool)
+    reach = 0.5 * float(np.linalg.norm(extent))
+    for m, T in placed:
+        if np.linalg.norm(T[:3, 3] - centre) > reach + m.radius + cfg.clutter_gap_m:
+            continue
+        left = ~covered
+        covered[left] = explained_by(P[left], m, T, cfg.clutter_gap_m)
+    return float(covered.mean())
 
 
 def clutter_beside(density_field, model: ObjectModel, T: np.ndarray, neighbours: list[tuple[ObjectModel, np.ndarray]],

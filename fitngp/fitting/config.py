@@ -253,6 +253,10 @@ class FitConfig:
     max_volume_ratio: float = option(2.5, "a density cluster more than this × the volume of the models fitted in "
                                           "it is not explained by them (an unknown object): its fits are "
                                           "withdrawn and it is reported", gt=1)
+    min_coverage: float = option(0.45, "the parts accepted at a proposal must explain at least this fraction of the "
+                                       "matter in its box (inside them or within clutter_gap_m of their surface), "
+                                       "else they are withdrawn and the cluster is reported: a socket screw fitted "
+                                       "to one end of a hex key (fitting/clutter.py; 0 = off)", ge=0, le=1)
     clutter_weight: float = option(1.0, "candidates are ranked by fitness − this × their clutter, the matter in the "
                                         "shell about the model that it does not explain (a small model sunk into a "
                                         "bigger part: fitting/clutter.py); 0 = by the fitness alone", ge=0)

@@ -461,6 +461,10 @@ def fit_objects(density_field, catalogue, proposals: list, config: FitConfig | N
                               "why": f"cluster of {vol:.0f} mm³, the fitted {', '.join(r.model for r in mine)} "
                                      f"explain {explained:.0f} mm³"})
             results = [r for r in results if r.proposal != p]
+    if cfg.min_coverage > 0 and results:
+        results, gone = _withdraw_uncovered(density_field, results, proposals, centres, extents, models, cfg,
+                                            None if table_z is None else table_z + cfg.clutter_gap_m)
+        withdrawn += gone
     if cfg.fallback_min_fitness > 0:
         results = _fallback(cands, results, proposals, models, counts, cfg, report)
     t_spin = time.perf_counter()
@@ -520,6 +524,30 @@ def fit_objects(density_field, catalogue, proposals: list, config: FitConfig | N
     if progress:
         progress("fit", 1.0)
     return results
+
+
+def _withdraw_uncovered(density_field, results: list, proposals: list, centres: np.ndarray, extents: np.ndarray,
+                        models: list, cfg: FitConfig, floor_z: float | None) -> tuple[list, list[dict]]:
+    """(the results kept, the proposals withdrawn for the report): where the accepted parts explain
+    less than ``cfg.min_coverage`` of the matter in a proposal's box
+    (:func:`~fitngp.fitting.clutter.cluster_coverage`; every accepted part counts, a neighbour's
+    too), that proposal's results are withdrawn: they fit a piece of something the catalogue
+    does not hold (a socket screw on one end of a hex key)."""
+    from fitngp.fitting.clutter import cluster_coverage
+
+    placed = [(models[r.model_index], r.base_T_obj) for r in results]
+    gone = []
+    for p in sorted({r.proposal for r in results}):
+        cov = cluster_coverage(density_field, centres[p], extents[p], placed, cfg, floor_z)
+        if cov is None or cov >= cfg.min_coverage:
+            continue
+        mine = [r for r in results if r.proposal == p]
+        gone.append({"proposal": p, "centre_m": [float(v) for v in centres[p]], "best_model": mine[0].model,
+                     "best_fitness": round(mine[0].fitness, 4),
+                     "why": f"the fitted {', '.join(r.model for r in mine)} explain {100 * cov:.0f} % of the "
+                            f"cluster's matter (fit.min_coverage {cfg.min_coverage:g}): the rest is something else"})
+    drop = {g["proposal"] for g in gone}
+    return [r for r in results if r.proposal not in drop], gone
 
 
 def _select(cands: list, names: list[str], counts: list, cfg: FitConfig) -> tuple[list, list]:

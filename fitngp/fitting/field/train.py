@@ -41,7 +41,7 @@ from fitngp.fitting.field.stream import (
     reorder_frames,
     step_cap,
 )
-from fitngp.geometry import pose_error
+from fitngp.geometry import apply_motion, common_motion, pose_error
 from fitngp.io import atomic_write_json
 
 
@@ -431,6 +431,18 @@ def _pose_errors(poses: np.ndarray, truth_cams: dict[int, np.ndarray], frames: l
     e = np.asarray(errs)
     out = {"translation_mm_median": float(np.median(e[:, 0])), "translation_mm_mean": float(e[:, 0].mean()),
            "rotation_deg_median": float(np.median(e[:, 1])), "rotation_deg_mean": float(e[:, 1].mean())}
+    # what the images can see: the errors once the one motion common to every frame is removed,
+    # rigid (the measure) and with a common scale too (an arm's link lengths: the realistic
+    # suite's nominal poses are ~0.4 % too close to the scan centre, which no image can tell)
+    ks = [i for i in frames if i in truth_cams]
+    if len(ks) >= 3:
+        P, T = np.stack([poses[i] for i in ks]), np.stack([truth_cams[i] for i in ks])
+        for name, scaled in (("rigid", False), ("similarity", True)):
+            G = common_motion(P, T, scale=scaled)
+            a = np.asarray([pose_error(p, t) for p, t in zip(apply_motion(G, P), T)])
+            out[f"{name}_translation_mm_median"] = float(np.median(a[:, 0]))
+            out[f"{name}_rotation_deg_median"] = float(np.median(a[:, 1]))
+        out["common_scale"] = float(np.cbrt(np.linalg.det(common_motion(P, T, scale=True)[:3, :3])))
     if box is not None:
         lo, hi = (np.asarray(b, float) for b in box)
         axes = [np.linspace(lo[k], hi[k], n) for k, n in enumerate((5, 5, 3))]
