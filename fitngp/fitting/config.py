@@ -120,6 +120,10 @@ class FieldConfig:
                                            "fraction of its box's other rays (table only; 1 = all)", gt=0, le=1)
     local_margin: float = option(0.006, "margin around each cluster for its local box, m", ge=0)
     max_local_fields: int = option(12, "at most this many local fields", ge=0)
+    local_lambda_distortion: float = option(
+        0.3, "weight of the distortion loss in the local fields (the global field's is lambda_distortion): it "
+             "pulls each ray's weight onto one surface, so a part's density rises from clear to solid within "
+             "a voxel or two instead of over ~3 mm, which the fitness's ±1 mm bands read (docs/field.md)", ge=0)
     max_local_box: float = option(0.09, "clusters whose local box would exceed this side, m, keep the global field",
                                   gt=0)
     # --- training while the scan runs (fitting/field/stream.py)
@@ -253,7 +257,7 @@ class FitConfig:
     max_volume_ratio: float = option(2.5, "a density cluster more than this × the volume of the models fitted in "
                                           "it is not explained by them (an unknown object): its fits are "
                                           "withdrawn and it is reported", gt=1)
-    min_coverage: float = option(0.45, "the parts accepted at a proposal must explain at least this fraction of the "
+    min_coverage: float = option(0.6, "the parts accepted at a proposal must explain at least this fraction of the "
                                        "matter in its box (inside them or within clutter_gap_m of their surface), "
                                        "else they are withdrawn and the cluster is reported: a socket screw fitted "
                                        "to one end of a hex key (fitting/clutter.py; 0 = off)", ge=0, le=1)

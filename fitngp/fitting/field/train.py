@@ -1162,8 +1162,8 @@ def _focus_rays(rays: RayTable, model: FieldModel, poses: np.ndarray, other_frac
 def _local_cfg(cfg: FieldConfig) -> FieldConfig:
     from dataclasses import replace
 
-    # a warm-started local field needs no warm-up before pruning
-    return replace(cfg, warmup_steps=min(cfg.warmup_steps, 16))
+    # a warm-started local field needs no warm-up before pruning; its surfaces are pulled sharp
+    return replace(cfg, warmup_steps=min(cfg.warmup_steps, 16), lambda_distortion=cfg.local_lambda_distortion)
 
 
 @torch.no_grad()
