@@ -24,8 +24,8 @@ The clutter looks only at the shell about a model. A part that fits one end of s
 that thing outside its shell. :func:`cluster_coverage` asks the cluster's side of the question:
 how much of the matter in the proposal's box the accepted parts explain (inside them or within
 ``clutter_gap_m`` of their surface). On the realistic suite's fields the right parts explained
-51–100 % of their clusters, the socket screws on distractors 37–54 %
-(docs/fit.md, "Clusters the parts do not explain").
+51–100 % of their clusters, the false results 28–100 % (a socket screw on a zip tie: 38 %;
+docs/fit.md, "Clusters the parts do not explain").
 """
 
 from __future__ import annotations

@@ -442,7 +442,7 @@ def _pose_errors(poses: np.ndarray, truth_cams: dict[int, np.ndarray], frames: l
             a = np.asarray([pose_error(p, t) for p, t in zip(apply_motion(G, P), T)])
             out[f"{name}_translation_mm_median"] = float(np.median(a[:, 0]))
             out[f"{name}_rotation_deg_median"] = float(np.median(a[:, 1]))
-        out["common_scale"] = float(np.cbrt(np.linalg.det(common_motion(P, T, scale=True)[:3, :3])))
+        out["common_scale"] = float(np.cbrt(np.linalg.det(G[:3, :3])))   # the similarity's
     if box is not None:
         lo, hi = (np.asarray(b, float) for b in box)
         axes = [np.linspace(lo[k], hi[k], n) for k, n in enumerate((5, 5, 3))]
