@@ -193,6 +193,35 @@ def test_an_unknown_object_is_reported_not_forced():
     assert fitness_direct(ideal, nut, buried, cfg)[0] < 0.9
 
 
+def test_a_thin_part_in_its_blurred_cluster_is_kept_with_the_volume_blur():
+    """A trained field blurs a 2 mm washer's surfaces, so its cluster holds ~3x the washer's
+    volume (the realistic suite's M10 washer: 1321 against 455 mm³). Against the bare volume that
+    reads as an unknown object and the washer is withdrawn; with the surface grown by
+    ``fit.volume_blur_m`` it is kept, and a block three times the blurred washer still is not."""
+    from fitngp.fitting.models import model_from_mesh
+    from fitngp.fitting.proposals import Proposal
+
+    washer = model_from_mesh(trimesh.creation.annulus(0.00525, 0.010, 0.002), "m10_washer", "revolution_flip")
+    T = make_T(np.eye(3), [0.45, 0.0, 0.001])
+    ideal = IdealDensity([washer.mesh], [T], table_z=0.0)
+    cfg = replace(FitConfig(), min_coverage=0.0, spin_refine=False)
+
+    def fit_at(volume_mm3: float, c: FitConfig):
+        prop = Proposal(centre=np.array([0.4502, -0.0001, 0.001]), extent=np.array([0.022, 0.022, 0.004]),
+                        volume_mm3=volume_mm3)
+        report: dict = {}
+        return fit_objects(ideal, [washer], [prop], c, table_z=0.0, report=report), report
+
+    blurred = 3.0 * washer.volume_mm3
+    gone, report = fit_at(blurred, replace(cfg, volume_blur_m=0.0))
+    assert gone == [] and "mm³" in report["unexplained"][0]["why"]
+    kept, _ = fit_at(blurred, replace(cfg, volume_blur_m=0.0005))
+    assert len(kept) == 1 and np.linalg.norm(kept[0].base_T_obj[:3, 3] - T[:3, 3]) < 0.0005
+    grown = washer.volume_mm3 + 0.5 * washer.area_mm2
+    gone, report = fit_at(3.0 * grown, replace(cfg, volume_blur_m=0.0005))
+    assert gone == [] and "volume_blur_m" in report["unexplained"][0]["why"]
+
+
 def test_cli_fit_searches_where_the_cameras_look_with_no_config(table, tmp_path, monkeypatch, capsys):
     """A dataset from elsewhere: its table 0.9 m from the cell's scan centre, no --config. The
     search box comes from the data (the cameras' look point), so its objects are found."""

@@ -134,3 +134,59 @@ def test_the_views_decide_between_models_the_field_cannot_tell_apart(scene, mode
     assert entry["runner_up_score"] != entry["score"]
     assert out[0].model_from == ("views" if entry["switched"] else "field")
     assert models["m8x25_socket_screw"].symmetry.rotation_error_deg(out[0].base_T_obj[:3, :3], T[:3, :3]) < 2.0
+
+
+@pytest.fixture(scope="module")
+def pulley_scene():
+    """The realistic catalogue's pulley standing on its flange (a part whose turn-over the field's
+    fitness barely sees, a 1.5 mm flange), rendered from 16 scan-like views."""
+    from fitngp.sim.scene import Scene, SceneObject
+
+    pulley = load_catalogue(ROOT / "config" / "realistic" / "catalogue.yaml").models
+    m = next(p for p in pulley if p.name == "pulley_alu")
+    T = np.eye(4)
+    T[:3, :3] = _rot_z(np.radians(20.0))
+    T[:3, 3] = [0.45, 0.0, -float(m.mesh.vertices[:, 2].min())]   # the flange on the table
+    obj = SceneObject("pulley_alu_1", "pulley_alu", T, "revolution", m.mesh)
+    sc = Scene("pulley", [obj])
+    K = sim_intrinsics(640, 480)
+    centre = np.array([0.45, 0.0, 0.0])
+    poses = []
+    for elev, n in ((40.0, 10), (60.0, 6)):
+        for az in np.linspace(0.0, 360.0, n, endpoint=False) + 11.0:
+            e, a = np.radians(elev), np.radians(az)
+            poses.append(look_at(centre + 0.3 * np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)]),
+                                 centre))
+    r = Renderer(sc)
+    rng = np.random.default_rng(5)
+    images = [r.render(P, K, rng).rgb for P in poses]
+    return m, obj, PosedViews(np.stack(poses), [K] * len(poses), lambda i: images[i])
+
+
+@pytest.mark.parametrize("turned", [False, True])
+def test_the_views_turn_over_a_part_the_field_fitted_upside_down(pulley_scene, turned):
+    """A pulley fitted flange up (turned over) is turned back by the views; fitted right, it is
+    left alone. The margin lets every result be compared (the ideal field tells the two apart)."""
+    from fitngp.fitting.ideal import IdealDensity
+    from fitngp.fitting.optimise import _flips_from_views
+    from fitngp.fitting.results import FitResult
+
+    m, obj, views = pulley_scene
+    T = obj.base_T_obj.copy()
+    if turned:
+        T = T @ np.diag([1.0, -1.0, -1.0, 1.0])
+    T[:3, 3] += [0.0003, -0.0002, 0.0]     # the fit's position is never exact
+    assert (m.symmetry.rotation_error_deg(T[:3, :3], obj.base_T_obj[:3, :3]) > 170) is turned
+    r = FitResult(name="pulley_alu_1", model="pulley_alu", model_index=0, base_T_obj=T.copy(), fitness=0.5,
+                  margin=0.1, symmetry=m.symmetry)
+    field = IdealDensity([m.mesh], [obj.base_T_obj], table_z=0.0)
+    report: dict = {}
+    out = _flips_from_views(field, views, [r], [m], FitConfig(views_flip_margin=1.0), report)
+    entry = report["flip_from_views"]["pulley_alu_1"]
+    assert entry["switched"] is turned, entry
+    assert entry["scores"][0]["views"] >= 3
+    assert m.symmetry.rotation_error_deg(out[0].base_T_obj[:3, :3], obj.base_T_obj[:3, :3]) < 1.0
+    assert np.allclose(out[0].base_T_obj[:3, 3], T[:3, 3])
+    # the turned pose scores worse in the views than the right one, whichever was fitted
+    s = entry["scores"][0]
+    assert (s["turned_score"] < s["score"]) is turned

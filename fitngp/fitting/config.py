@@ -243,6 +243,12 @@ class FitConfig:
                                              "margin, the captured views decide between them (0 = never)", ge=0)
     views_model_gain: float = option(0.03, "the views switch to the runner-up only where it explains them this "
                                            "fraction better (relative score)", ge=0, lt=1)
+    views_flip_margin: float = option(0.05, "a part whose symmetry has no half-turn (a pulley, a knob, a bracket) "
+                                           "is also scored turned over, where the field's fitness of that pose is "
+                                           "within this margin of the result's; the captured views decide "
+                                           "(0 = never)", ge=0)
+    views_flip_gain: float = option(0.05, "the views turn a part over only where the turned pose explains them this "
+                                          "fraction better (relative score)", ge=0, lt=1)
     prune: bool = option(True, "fast fit: prune hypotheses (and hopeless models) after each coarse stage")
     keep_min: int = option(8, "never prune a group below this many hypotheses", ge=1)
     chunk_points: int = option(2_000_000, "point lookups per evaluation chunk (memory bound)", ge=10_000)
@@ -257,6 +263,9 @@ class FitConfig:
     max_volume_ratio: float = option(2.5, "a density cluster more than this × the volume of the models fitted in "
                                           "it is not explained by them (an unknown object): its fits are "
                                           "withdrawn and it is reported", gt=1)
+    volume_blur_m: float = option(0.0005, "the field blurs a part's surface by about this much: for max_volume_ratio a "
+                                       "model's volume counts grown by its surface area times this (a 2 mm "
+                                       "washer's cluster is ~3x its volume), m", ge=0)
     min_coverage: float = option(0.6, "the parts accepted at a proposal must explain at least this fraction of the "
                                        "matter in its box (inside them or within clutter_gap_m of their surface), "
                                        "else they are withdrawn and the cluster is reported: a socket screw fitted "

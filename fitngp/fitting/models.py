@@ -81,6 +81,11 @@ class ObjectModel:
         return float(abs(self.solid.volume)) * 1e9
 
     @property
+    def area_mm2(self) -> float:
+        """Surface area of the mesh, mm²."""
+        return float(self.mesh.area) * 1e6
+
+    @property
     def radius(self) -> float:
         """Largest distance of a surface point from the model origin, m."""
         return float(np.linalg.norm(self.mesh.vertices, axis=1).max())

@@ -454,12 +454,15 @@ def fit_objects(density_field, catalogue, proposals: list, config: FitConfig | N
         mine = [r for r in results if r.proposal == p]
         if vol <= 0 or not mine:
             continue
-        explained = sum(models[r.model_index].volume_mm3 for r in mine)
+        explained = sum(models[r.model_index].volume_mm3 + cfg.volume_blur_m * 1e3 * models[r.model_index].area_mm2
+                        for r in mine)
         if vol > cfg.max_volume_ratio * explained + 30.0:
             withdrawn.append({"proposal": p, "centre_m": [float(v) for v in centres[p]],
                               "best_model": mine[0].model, "best_fitness": round(mine[0].fitness, 4),
                               "why": f"cluster of {vol:.0f} mm³, the fitted {', '.join(r.model for r in mine)} "
-                                     f"explain {explained:.0f} mm³"})
+                                     f"explain {explained:.0f} mm³"
+                                     + (f" (their surfaces grown by fit.volume_blur_m, {cfg.volume_blur_m * 1e3:g} mm)"
+                                        if cfg.volume_blur_m > 0 else "")})
             results = [r for r in results if r.proposal != p]
     if cfg.min_coverage > 0 and results:
         results, gone = _withdraw_uncovered(density_field, results, proposals, centres, extents, models, cfg,
@@ -505,6 +508,8 @@ def fit_objects(density_field, catalogue, proposals: list, config: FitConfig | N
                 r.spin_from = "views"
         if cfg.views_model_margin > 0:
             results = _models_from_views(views, results, models, counts, cfg, report)
+        if cfg.views_flip_margin > 0:
+            results = _flips_from_views(density_field, views, results, models, cfg, report)
     t_views = time.perf_counter() - t_views
     report["results"] = len(results)
     report["hypotheses"] = len(batch)
@@ -687,6 +692,63 @@ def _models_from_views(views, results: list, models: list, counts: list, cfg: Fi
     for r in results:
         seq[r.model] = seq.get(r.model, 0) + 1
         r.name = f"{r.model}_{seq[r.model]}"
+    return results
+
+
+def _half_turns(symmetry) -> list[np.ndarray]:
+    """The half-turns (3×3, about the model's origin) that the model's symmetry does not contain:
+    the part turned over. One about x for a part with an axis but no flip (a pulley's flange
+    below or above, a knob's grip), three about the box's axes for a part without symmetry."""
+    if symmetry.has_flip:
+        return []
+    if symmetry.kind == "none":
+        return [np.diag([1.0, -1.0, -1.0]), np.diag([-1.0, 1.0, -1.0]), np.diag([-1.0, -1.0, 1.0])]
+    return [np.diag([1.0, -1.0, -1.0])]
+
+
+def _flips_from_views(density_field, views, results: list, models: list, cfg: FitConfig, report: dict) -> list:
+    """Where the field barely tells a part from the same part turned over (fitness of the turned pose
+    within ``views_flip_margin`` of the result's, both read from the field itself), score both on
+    the same crops of the captured views (:func:`~fitngp.fitting.spin_views.compare_models`; a
+    turned part with a spin has it read from the views first) and keep the turned one where it
+    explains them better by ``views_flip_gain``. The turn is about the model's origin, the middle
+    of its extent: the part's envelope stays where the field put it."""
+    from fitngp.fitting.fitness import fitness_direct
+    from fitngp.fitting.spin_views import compare_models, refine_spin_views
+
+    decided = report.setdefault("flip_from_views", {})
+    for r in results:
+        m = models[r.model_index]
+        turns = _half_turns(m.symmetry)
+        if not turns:
+            continue
+        T0 = np.asarray(r.base_T_obj, float)
+        turned = np.stack([T0 @ np.block([[F, np.zeros((3, 1))], [np.zeros((1, 3)), np.ones((1, 1))]])
+                           for F in turns])
+        f = fitness_direct(density_field, m, np.concatenate([T0[None], turned]), cfg)
+        entry: dict = {"fitness": round(float(f[0]), 4), "turned_fitness": [round(float(v), 4) for v in f[1:]],
+                       "switched": False}
+        close = [k for k in range(len(turns)) if f[1 + k] >= f[0] - cfg.views_flip_margin]
+        others = _others(results, models, r)
+        best, best_T, best_score, base_score = None, None, np.inf, None
+        for k in close:
+            Tb = turned[k]
+            if not m.symmetry.continuous and m.symmetry.kind != "none":
+                Tb, _, _ = refine_spin_views(views, m, Tb, cfg, others)
+            sa, sb, n = compare_models(views, (m, T0), (m, Tb), cfg, others)
+            entry.setdefault("scores", []).append({"turn": k, "views": n, "score": None if np.isnan(sa) else round(sa, 5),
+                                                   "turned_score": None if np.isnan(sb) else round(sb, 5)})
+            if np.isnan(sa):
+                continue
+            base_score = sa
+            if sb < best_score:
+                best, best_T, best_score = k, Tb, sb
+        if best is not None and base_score is not None and best_score < base_score * (1.0 - cfg.views_flip_gain):
+            r.base_T_obj = best_T
+            r.extra["turned_over_by_views"] = True
+            entry["switched"] = True
+            entry["turn"] = best
+        decided[r.name] = entry
     return results
 
 
