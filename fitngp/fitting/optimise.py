@@ -736,7 +736,8 @@ def _flips_from_views(density_field, views, results: list, models: list, cfg: Fi
             if not m.symmetry.continuous and m.symmetry.kind != "none":
                 Tb, _, _ = refine_spin_views(views, m, Tb, cfg, others)
             sa, sb, n = compare_models(views, (m, T0), (m, Tb), cfg, others)
-            entry.setdefault("scores", []).append({"turn": k, "views": n, "score": None if np.isnan(sa) else round(sa, 5),
+            entry.setdefault("scores", []).append({"turn": k, "views": n,
+                                                   "score": None if np.isnan(sa) else round(sa, 5),
                                                    "turned_score": None if np.isnan(sb) else round(sb, 5)})
             if np.isnan(sa):
                 continue
