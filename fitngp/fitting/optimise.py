@@ -723,14 +723,14 @@ def _flips_from_views(density_field, views, results: list, models: list, cfg: Fi
         if not turns:
             continue
         T0 = np.asarray(r.base_T_obj, float)
-        turned = np.stack([T0 @ np.block([[F, np.zeros((3, 1))], [np.zeros((1, 3)), np.ones((1, 1))]])
-                           for F in turns])
+        turned = np.stack([T0 @ make_pose(F, np.zeros(3)) for F in turns])
         f = fitness_direct(density_field, m, np.concatenate([T0[None], turned]), cfg)
         entry: dict = {"fitness": round(float(f[0]), 4), "turned_fitness": [round(float(v), 4) for v in f[1:]],
                        "switched": False}
         close = [k for k in range(len(turns)) if f[1 + k] >= f[0] - cfg.views_flip_margin]
-        others = _others(results, models, r)
-        best, best_T, best_score, base_score = None, None, np.inf, None
+        others = _others(results, models, r) if close else []
+        # each turn against the fitted pose on its own crops (they hold both): the best relative gain wins
+        best, best_T, best_ratio = None, None, 1.0 - cfg.views_flip_gain
         for k in close:
             Tb = turned[k]
             if not m.symmetry.continuous and m.symmetry.kind != "none":
@@ -739,12 +739,9 @@ def _flips_from_views(density_field, views, results: list, models: list, cfg: Fi
             entry.setdefault("scores", []).append({"turn": k, "views": n,
                                                    "score": None if np.isnan(sa) else round(sa, 5),
                                                    "turned_score": None if np.isnan(sb) else round(sb, 5)})
-            if np.isnan(sa):
-                continue
-            base_score = sa
-            if sb < best_score:
-                best, best_T, best_score = k, Tb, sb
-        if best is not None and base_score is not None and best_score < base_score * (1.0 - cfg.views_flip_gain):
+            if not np.isnan(sa) and sb < sa * best_ratio:
+                best, best_T, best_ratio = k, Tb, sb / sa
+        if best is not None:
             r.base_T_obj = best_T
             r.extra["turned_over_by_views"] = True
             entry["switched"] = True
