@@ -249,6 +249,13 @@ class FitConfig:
                                            "(0 = never)", ge=0)
     views_flip_gain: float = option(0.05, "the views turn a part over only where the turned pose explains them this "
                                           "fraction better (relative score)", ge=0, lt=1)
+    settle_tilt_deg: float = option(15.0, "a part alone on the table, within this of one of its resting poses, is "
+                                          "settled: turned onto that pose and lowered or raised until it touches "
+                                          "the table (fitting/settle.py; 0: off)", ge=0, le=45)
+    settle_max_m: float = option(0.003, "only a part whose lowest point is within this of the table plane is "
+                                        "settled (higher: it rests on something else), m", gt=0)
+    settle_gap_m: float = option(0.0015, "a part closer than this to another fitted part is not settled (it may "
+                                         "lean on it), m", ge=0)
     prune: bool = option(True, "fast fit: prune hypotheses (and hopeless models) after each coarse stage")
     keep_min: int = option(8, "never prune a group below this many hypotheses", ge=1)
     chunk_points: int = option(2_000_000, "point lookups per evaluation chunk (memory bound)", ge=10_000)

@@ -511,6 +511,11 @@ def fit_objects(density_field, catalogue, proposals: list, config: FitConfig | N
         if cfg.views_flip_margin > 0:
             results = _flips_from_views(density_field, views, results, models, cfg, report)
     t_views = time.perf_counter() - t_views
+    if cfg.settle_tilt_deg > 0 and table_z is not None:
+        # last: the views read the spin and the sense on the fitted pose; settling keeps both
+        from fitngp.fitting.settle import settle_results
+
+        report["settled"] = settle_results(results, models, table_z, cfg)
     report["results"] = len(results)
     report["hypotheses"] = len(batch)
     report["groups"] = group
