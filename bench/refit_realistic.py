@@ -78,7 +78,8 @@ def main(argv: list[str] | None = None) -> int:
                                                          "hypotheses": report.get("hypotheses"),
                                                          "seconds": report.get("seconds"),
                                                          "model_from_views": report.get("model_from_views"),
-                                                         "flip_from_views": report.get("flip_from_views")}))
+                                                         "flip_from_views": report.get("flip_from_views"),
+                                                         "settled": report.get("settled")}))
         sc = score_realistic(out, load_catalogue(cfg.resolve(cfg.objects.catalogue), n_points=256))
         within = sum(1 for r in sc["per_object"]
                      if r["found"] and r["translation_mm"] <= 5 and r["rotation_deg"] <= 5)

@@ -249,7 +249,7 @@ class FitConfig:
                                            "(0 = never)", ge=0)
     views_flip_gain: float = option(0.05, "the views turn a part over only where the turned pose explains them this "
                                           "fraction better (relative score)", ge=0, lt=1)
-    settle_tilt_deg: float = option(15.0, "a part alone on the table, within this of one of its resting poses, is "
+    settle_tilt_deg: float = option(30.0, "a part alone on the table, within this of one of its resting poses, is "
                                           "settled: turned onto that pose and lowered or raised until it touches "
                                           "the table (fitting/settle.py; 0: off)", ge=0, le=45)
     settle_max_m: float = option(0.003, "only a part whose lowest point is within this of the table plane is "

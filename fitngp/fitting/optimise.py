@@ -470,6 +470,13 @@ def fit_objects(density_field, catalogue, proposals: list, config: FitConfig | N
         withdrawn += gone
     if cfg.fallback_min_fitness > 0:
         results = _fallback(cands, results, proposals, models, counts, cfg, report)
+    settle = cfg.settle_tilt_deg > 0 and table_z is not None
+    if settle:
+        # before the spin is read: the field's edges and the views' crops about a part that rests
+        # on the table (fitting/settle.py)
+        from fitngp.fitting.settle import settle_results
+
+        settle_results(results, models, table_z, cfg)
     t_spin = time.perf_counter()
     if cfg.spin_refine:
         from fitngp.fitting.spin import refine_spin
@@ -511,10 +518,8 @@ def fit_objects(density_field, catalogue, proposals: list, config: FitConfig | N
         if cfg.views_flip_margin > 0:
             results = _flips_from_views(density_field, views, results, models, cfg, report)
     t_views = time.perf_counter() - t_views
-    if cfg.settle_tilt_deg > 0 and table_z is not None:
-        # last: the views read the spin and the sense on the fitted pose; settling keeps both
-        from fitngp.fitting.settle import settle_results
-
+    if settle:
+        # again: the views may have turned a part over, and settling keeps their spin and sense
         report["settled"] = settle_results(results, models, table_z, cfg)
     report["results"] = len(results)
     report["hypotheses"] = len(batch)

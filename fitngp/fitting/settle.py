@@ -24,8 +24,10 @@ of the four M8 scenes (78 views each), every nut was fitted 0.7 mm too high and 
   it (a bolt whose head rests on a nut), and so is one higher above the table than
   ``fit.settle_max_m`` (it rests on something else).
 
-The fitness and margin stay those of the fitted pose; poses.json marks a settled result with its
-tilt and lift (``settled``).
+The fit settles twice: before the spin is read (the field's edges and the views' crops are
+then those of a part on the table) and last (the views may have turned a part over). The fitness
+and margin stay those of the fitted pose; poses.json marks a settled result with its tilt and
+lift, summed over both (``settled``).
 """
 
 from __future__ import annotations
@@ -127,6 +129,8 @@ def settle_results(results: list, models: list, table_z: float, cfg) -> dict:
             out[r.name] = {"left": "not resting on the table"}
             continue
         r.base_T_obj, tilt, lift = got
-        r.extra["settled"] = {"tilt_deg": round(tilt, 2), "lift_mm": round(lift * 1000, 2)}
+        was = r.extra.get("settled", {"tilt_deg": 0.0, "lift_mm": 0.0})   # settled before: the sum
+        r.extra["settled"] = {"tilt_deg": round(was["tilt_deg"] + tilt, 2),
+                              "lift_mm": round(was["lift_mm"] + lift * 1000, 2)}
         out[r.name] = dict(r.extra["settled"])
     return out
