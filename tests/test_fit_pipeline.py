@@ -33,11 +33,14 @@ def table():
     """Two nuts and a bolt on the table at z = 0, a top-down camera, truth depth and instance masks."""
     cat = load_catalogue(ROOT / "config" / "objects" / "m8.yaml")
     nut, bolt = cat.models[0], cat.models[1]
-    flat = Rotation.from_euler("x", 90, degrees=True).as_matrix()  # a bolt lies on its side
+    import trimesh
+
+    # a bolt lies on its side, as it rests: on its head's edge and its thread's end (its axis 5.7° up)
+    rest = trimesh.poses.compute_stable_poses(bolt.mesh, n_samples=1, threshold=0.0)[0][0]
+    lying = make_T(Rotation.from_euler("z", 25, degrees=True).as_matrix(), [0.445, -0.03, 0.0]) @ rest
     objs = [(nut, make_T(Rotation.from_euler("z", 17, degrees=True).as_matrix(), [0.43, 0.01, 0.0034])),
             (nut, make_T(Rotation.from_euler("xz", [180, 41], degrees=True).as_matrix(), [0.465, -0.012, 0.0034])),
-            (bolt, make_T(Rotation.from_euler("z", 25, degrees=True).as_matrix() @ flat,
-                          [0.445, -0.03, 0.0072]))]
+            (bolt, lying)]
     cam = look_at(np.array([0.45, 0.0, 0.16]), np.array([0.45, 0.0, 0.0]), (1.0, 0.0, 0.0))
     world = [m.mesh.copy().apply_transform(T) for m, T in objs]
     depth = np.full((K.height, K.width), np.inf, np.float32)

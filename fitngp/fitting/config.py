@@ -256,6 +256,15 @@ class FitConfig:
                                         "settled (higher: it rests on something else), m", gt=0)
     settle_gap_m: float = option(0.0015, "a part closer than this to another fitted part is not settled (it may "
                                          "lean on it), m", ge=0)
+    residual_min_mm3: float = option(200.0, "a second pass fits the matter that the accepted parts leave in their "
+                                            "clusters, where a cluster of it holds this much (a washer beside a "
+                                            "nut; fitting/residual.py), mm^3; 0: off", ge=0)
+    residual_min_fitness: float = option(0.6, "the second pass accepts a part at this fitness or more (the matter a "
+                                              "part leaves is also its field's blur and shadow: a socket screw fitted "
+                                              "there at 0.44-0.52 beside a bracket on the realistic suite's r5, the "
+                                              "washer beside a nut at 0.93)", ge=0, le=1)
+    residual_gap_m: float = option(0.001, "an accepted part explains the matter inside it and within this of its "
+                                           "surface (the field's blur), m", ge=0, le=0.01)
     prune: bool = option(True, "fast fit: prune hypotheses (and hopeless models) after each coarse stage")
     keep_min: int = option(8, "never prune a group below this many hypotheses", ge=1)
     chunk_points: int = option(2_000_000, "point lookups per evaluation chunk (memory bound)", ge=10_000)

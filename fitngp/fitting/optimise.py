@@ -329,7 +329,8 @@ def _bands_for(density_field, cfg: FitConfig) -> FitConfig:
 
     from fitngp.fitting.field import Field
 
-    if isinstance(density_field, Field) and len(cfg.trained_field_bands) == 2:
+    base = getattr(density_field, "base", density_field)   # a field with parts explained away (residual.py)
+    if isinstance(base, Field) and len(cfg.trained_field_bands) == 2:
         return replace(cfg, delta_in=float(cfg.trained_field_bands[0]), delta_n=float(cfg.trained_field_bands[1]))
     return cfg
 

@@ -1,0 +1,67 @@
+"""The second pass on the matter the accepted parts leave (fitting/residual.py): a small part
+touching a larger one is one cluster with it; the first pass finds the larger part, the second
+finds the small one in what is left, and holds it to a stricter fitness."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from fitngp.fitting.catalogue import load_catalogue
+from fitngp.fitting.config import FitConfig
+from fitngp.fitting.ideal import IdealDensity
+from fitngp.fitting.models import model_from_mesh
+from fitngp.fitting.proposals import propose_from_density
+from fitngp.fitting.residual import ExplainedAway
+from fitngp.fitting.workflow import fit
+from fitngp.geometry import make_T
+
+torch.set_num_threads(1)  # see test_fit_core.py
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def scene():
+    nut = next(m for m in load_catalogue(ROOT / "config" / "objects" / "m8.yaml").models if m.name == "m8_nut")
+    washer = model_from_mesh(trimesh.creation.annulus(0.0027, 0.0050, 0.0012), "m5_washer", "revolution_flip")
+    T_nut = make_T(np.eye(3), [0.45, 0.0, 0.0034])
+    # the washer 0.3 mm from the nut's corner: one cluster at the proposals' 1 mm voxels
+    T_washer = make_T(np.eye(3), [0.45 + 0.0075 + 0.0050 + 0.0003, 0.002, 0.0006])
+    ideal = IdealDensity([nut.mesh, washer.mesh], [T_nut, T_washer], table_z=0.0)
+    props, _ = propose_from_density(ideal, np.array([0.40, -0.05, 0.0]), np.array([0.50, 0.05, 0.03]), 0.0)
+    return nut, washer, T_nut, T_washer, ideal, props
+
+
+def test_the_field_without_a_fitted_part_keeps_only_what_it_leaves(scene):
+    nut, washer, T_nut, T_washer, ideal, _ = scene
+    residual = ExplainedAway(ideal, [(nut, T_nut)], 0.001)
+    q = torch.tensor(np.array([T_nut[:3, 3] + [-0.0054, 0.0, 0.0], T_nut[:3, 3] + [-0.0054, 0.0, 0.0040],
+                               T_washer[:3, 3] + [0.0038, 0.0, 0.0], [0.40, 0.04, 0.002]]), dtype=torch.float32)
+    # inside the nut's wall, 0.6 mm above its top face (within the gap), the washer's far ring, empty space
+    assert residual.explained(q).tolist() == [True, True, False, False]
+    s0, s1 = ideal.density(q), residual.density(q)
+    assert float(s1[0]) == 0.0 and float(s1[1]) == 0.0
+    assert float(s1[2]) == pytest.approx(float(s0[2])) and float(s0[2]) > 1000.0
+
+
+def test_a_small_part_touching_a_fitted_one_is_found_in_what_it_leaves(scene):
+    nut, washer, T_nut, T_washer, ideal, props = scene
+    assert len(props) == 1   # one cluster holds both
+    cfg = replace(FitConfig(), min_coverage=0.0, residual_min_mm3=40.0)
+    first, _ = fit(ideal, [nut, washer], props, replace(cfg, residual_min_mm3=0.0), 0.0)
+    assert [r.model for r in first] == ["m8_nut"]
+    both, report = fit(ideal, [nut, washer], props, cfg, 0.0)
+    got = {r.model: r for r in both}
+    assert sorted(got) == ["m5_washer", "m8_nut"]
+    assert np.linalg.norm(got["m8_nut"].base_T_obj[:3, 3] - T_nut[:3, 3]) < 0.0003
+    assert np.linalg.norm(got["m5_washer"].base_T_obj[:3, 3] - T_washer[:3, 3]) < 0.0003
+    assert report["residual"]["results"] == ["m5_washer_1"] and got["m5_washer"].extra["from_residual"]
+    # held to the second pass's bar, the same washer is not an object, but a cluster left unexplained
+    strict, report = fit(ideal, [nut, washer], props, replace(cfg, residual_min_fitness=0.95), 0.0)
+    assert [r.model for r in strict] == ["m8_nut"]
+    assert any(u.get("residual") for u in report["unexplained"])
