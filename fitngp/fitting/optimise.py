@@ -471,13 +471,6 @@ def fit_objects(density_field, catalogue, proposals: list, config: FitConfig | N
         withdrawn += gone
     if cfg.fallback_min_fitness > 0:
         results = _fallback(cands, results, proposals, models, counts, cfg, report)
-    settle = cfg.settle_tilt_deg > 0 and table_z is not None
-    if settle:
-        # before the spin is read: the field's edges and the views' crops about a part that rests
-        # on the table (fitting/settle.py)
-        from fitngp.fitting.settle import settle_results
-
-        settle_results(results, models, table_z, cfg)
     t_spin = time.perf_counter()
     if cfg.spin_refine:
         from fitngp.fitting.spin import refine_spin
@@ -519,8 +512,11 @@ def fit_objects(density_field, catalogue, proposals: list, config: FitConfig | N
         if cfg.views_flip_margin > 0:
             results = _flips_from_views(density_field, views, results, models, cfg, report)
     t_views = time.perf_counter() - t_views
-    if settle:
-        # again: the views may have turned a part over, and settling keeps their spin and sense
+    if cfg.settle_tilt_deg > 0 and table_z is not None:
+        # last: the spin and the sense are read on the fitted pose, and settling keeps both (settled
+        # before the spin as well, the realistic suite's rotation median went 1.58 to 1.81 deg)
+        from fitngp.fitting.settle import settle_results
+
         report["settled"] = settle_results(results, models, table_z, cfg)
     report["results"] = len(results)
     report["hypotheses"] = len(batch)

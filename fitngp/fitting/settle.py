@@ -24,10 +24,10 @@ of the four M8 scenes (78 views each), every nut was fitted 0.7 mm too high and 
   it (a bolt whose head rests on a nut), and so is one higher above the table than
   ``fit.settle_max_m`` (it rests on something else).
 
-The fit settles twice: before the spin is read (the field's edges and the views' crops are
-then those of a part on the table) and last (the views may have turned a part over). The fitness
-and margin stay those of the fitted pose; poses.json marks a settled result with its tilt and
-lift, summed over both (``settled``).
+The fit settles last, after the spin and the sense are read (settling keeps both); settled before
+the spin as well, the realistic suite's rotation median was worse (docs/fit.md). The fitness and
+margin stay those of the fitted pose; poses.json marks a settled result with its tilt and lift
+(``settled``).
 """
 
 from __future__ import annotations
