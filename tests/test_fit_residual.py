@@ -61,7 +61,8 @@ def test_a_small_part_touching_a_fitted_one_is_found_in_what_it_leaves(scene):
     assert np.linalg.norm(got["m8_nut"].base_T_obj[:3, 3] - T_nut[:3, 3]) < 0.0003
     assert np.linalg.norm(got["m5_washer"].base_T_obj[:3, 3] - T_washer[:3, 3]) < 0.0003
     assert report["residual"]["results"] == ["m5_washer_1"] and got["m5_washer"].extra["from_residual"]
-    # held to the second pass's bar, the same washer is not an object, but a cluster left unexplained
+    # held to the second pass's bar, the same washer is not an object: the second pass reports its
+    # cluster, apart from the fit's unexplained clusters (what a part leaves is mostly its blur)
     strict, report = fit(ideal, [nut, washer], props, replace(cfg, residual_min_fitness=0.95), 0.0)
     assert [r.model for r in strict] == ["m8_nut"]
-    assert any(u.get("residual") for u in report["unexplained"])
+    assert report["residual"]["unexplained"] and not report.get("unexplained")

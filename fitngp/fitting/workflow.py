@@ -173,7 +173,9 @@ def _fit_residual(field: Any, catalogue: Any, proposals: list[Proposal], results
             r.extra["from_residual"] = True
             results.append(r)
             entry["results"].append(r.name)
-        report.setdefault("unexplained", []).extend({**u, "residual": True} for u in rep2.get("unexplained", []))
+        # kept apart: what a part leaves is mostly its blur, in a cluster the first pass found
+        # explained (fit.min_coverage); listed as unexplained, M8 scans gave the rescans fog to look at
+        entry["unexplained"] = rep2.get("unexplained", [])
         for k in ("spin_views", "settled", "flip_from_views", "model_from_views", "spin_deg"):
             if isinstance(rep2.get(k), dict):
                 report.setdefault(k, {}).update({f"residual:{n}": v for n, v in rep2[k].items()})
