@@ -269,7 +269,7 @@ def _refit(ctx: Any, cfg: Any, catalogue: Any, results: list, entry: dict, run: 
     from fitngp.cell.pipeline import StageStopped
     from fitngp.dataset import load_dataset
     from fitngp.fitting.field import load_field
-    from fitngp.fitting.results import load_truth, write_poses_json
+    from fitngp.fitting.results import load_truth, renumber, write_poses_json
     from fitngp.fitting.spin_views import PosedViews
     from fitngp.fitting.workflow import assess, fit, propose, score
 
@@ -302,11 +302,7 @@ def _refit(ctx: Any, cfg: Any, catalogue: Any, results: list, entry: dict, run: 
     dropped = [r for r in results if r.name in unsure]
     # an unsure object whose place the refit left empty keeps its pose: a rescan never loses one
     lost = [r for r in dropped if all(np.linalg.norm(r.base_T_obj[:3, 3] - n.base_T_obj[:3, 3]) > 0.01 for n in new)]
-    merged = keep + new + lost
-    seq: dict[str, int] = {}
-    for r in merged:  # names again: model_k in the order of the list
-        seq[r.model] = seq.get(r.model, 0) + 1
-        r.name = f"{r.model}_{seq[r.model]}"
+    merged = renumber(keep + new + lost)
     fit_report = _read(run.root / "fit_report.json", {})
     assess(merged, models, dataset, fld.refined_poses, fc, found.table_z, fit_report)
     truth_path = run.scan_dir / "truth.json"

@@ -660,7 +660,7 @@ def _models_from_views(views, results: list, models: list, counts: list, cfg: Fi
     ``views_model_margin``: an M8x25 socket screw and an M8x25 hex bolt lying down), score both on
     the same crops of the captured views (:func:`~fitngp.fitting.spin_views.compare_models`) and
     keep the one that explains them better by ``views_model_gain``. Names are renumbered."""
-    from fitngp.fitting.results import Candidate, overlaps
+    from fitngp.fitting.results import Candidate, overlaps, renumber
     from fitngp.fitting.spin_views import compare_models, refine_spin_views
 
     decided = report.setdefault("model_from_views", {})
@@ -695,11 +695,7 @@ def _models_from_views(views, results: list, models: list, counts: list, cfg: Fi
             r.model_from = "views"
             r.runner_up_model, r.runner_up_T = -1, None
         decided[r.name] = entry
-    seq: dict[str, int] = {}
-    for r in results:
-        seq[r.model] = seq.get(r.model, 0) + 1
-        r.name = f"{r.model}_{seq[r.model]}"
-    return results
+    return renumber(results)
 
 
 def _half_turns(symmetry) -> list[np.ndarray]:

@@ -97,8 +97,8 @@ def residual_proposals(residual: ExplainedAway, proposals: list, results: list, 
     held = sorted({r.proposal for r in results if 0 <= r.proposal < len(proposals)})
     for p in held:
         prop = proposals[p]
-        ext = np.asarray(getattr(prop, "extent", None) if getattr(prop, "extent", None) is not None
-                         else np.full(3, 0.03), float)
+        extent = getattr(prop, "extent", None)
+        ext = np.full(3, 0.03) if extent is None else np.asarray(extent, float)
         lo = np.asarray(prop.centre, float) - 0.5 * ext - 0.002
         hi = np.asarray(prop.centre, float) + 0.5 * ext + 0.002
         lo[2] = table_z

@@ -211,6 +211,16 @@ def select(cands: list[Candidate], names: list[str], counts: list[int | None], m
     return results, unexplained
 
 
+def renumber(results: list[FitResult]) -> list[FitResult]:
+    """Name the results ``model_k`` again, k counting each model's results in list order (after
+    results were merged or dropped); returns the list."""
+    seq: dict[str, int] = {}
+    for r in results:
+        seq[r.model] = seq.get(r.model, 0) + 1
+        r.name = f"{r.model}_{seq[r.model]}"
+    return results
+
+
 def result_from_json(d: dict, names: list[str]) -> FitResult:
     """A result of poses.json (:meth:`FitResult.to_json`) again; raises InputError naming the field."""
     try:

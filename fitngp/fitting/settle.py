@@ -129,8 +129,6 @@ def settle_results(results: list, models: list, table_z: float, cfg) -> dict:
             out[r.name] = {"left": "not resting on the table"}
             continue
         r.base_T_obj, tilt, lift = got
-        was = r.extra.get("settled", {"tilt_deg": 0.0, "lift_mm": 0.0})   # settled before: the sum
-        r.extra["settled"] = {"tilt_deg": round(was["tilt_deg"] + tilt, 2),
-                              "lift_mm": round(was["lift_mm"] + lift * 1000, 2)}
+        r.extra["settled"] = {"tilt_deg": round(tilt, 2), "lift_mm": round(lift * 1000, 2)}
         out[r.name] = dict(r.extra["settled"])
     return out

@@ -145,20 +145,20 @@ def _fit_residual(field: Any, catalogue: Any, proposals: list[Proposal], results
     """The second pass (:mod:`fitngp.fitting.residual`): the fit again on the matter the accepted
     parts leave in their clusters; the results of both, named again in order."""
     import time
+    from dataclasses import replace
 
     from fitngp.fitting.optimise import fit_objects
     from fitngp.fitting.residual import ExplainedAway, residual_proposals
+    from fitngp.fitting.results import renumber
 
     t0 = time.perf_counter()
     models = catalogue.models if hasattr(catalogue, "models") else list(catalogue)
     residual = ExplainedAway(field, [(models[r.model_index], r.base_T_obj) for r in results], cfg.residual_gap_m)
     found = residual_proposals(residual, proposals, results, table_z, cfg)
-    entry: dict[str, Any] = {"clusters": [{"in_proposal": p, **c.to_json()} for p, c in found], "results": []}
+    entry: dict[str, Any] = {"clusters": [{"in_proposal": p, **c.to_json()} for p, c in found]}
     report["residual"] = entry
     if found:
         rep2: dict[str, Any] = {}
-        from dataclasses import replace
-
         strict = replace(cfg, min_fitness=max(cfg.min_fitness, cfg.residual_min_fitness))
         more = fit_objects(residual, catalogue, [c for _, c in found], strict, table_z=table_z, report=rep2,
                            views=views)
@@ -172,17 +172,13 @@ def _fit_residual(field: Any, catalogue: Any, proposals: list[Proposal], results
             r.proposal = found[r.proposal][0] if 0 <= r.proposal < len(found) else -1
             r.extra["from_residual"] = True
             results.append(r)
-            entry["results"].append(r.name)
         # kept apart: what a part leaves is mostly its blur, in a cluster the first pass found
         # explained (fit.min_coverage); listed as unexplained, M8 scans gave the rescans fog to look at
         entry["unexplained"] = rep2.get("unexplained", [])
         for k in ("spin_views", "settled", "flip_from_views", "model_from_views", "spin_deg"):
             if isinstance(rep2.get(k), dict):
                 report.setdefault(k, {}).update({f"residual:{n}": v for n, v in rep2[k].items()})
-    seq: dict[str, int] = {}
-    for r in results:   # names again: model_k in the order of the list
-        seq[r.model] = seq.get(r.model, 0) + 1
-        r.name = f"{r.model}_{seq[r.model]}"
+    renumber(results)
     entry["results"] = [r.name for r in results if r.extra.get("from_residual")]
     entry["seconds"] = round(time.perf_counter() - t0, 2)
     report.setdefault("seconds", {})["residual"] = entry["seconds"]
