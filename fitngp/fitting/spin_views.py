@@ -146,6 +146,7 @@ class _Scorer:
             P, N = spin_points(model, cfg) if points is None else points
             self.views = self._select(views, P, N, others, crop_world)
         self.shift: dict[int, tuple[int, int]] = {}
+        self._labels: dict[tuple[int, bytes], np.ndarray] = {}
 
     def _select(self, views: PosedViews, P: np.ndarray, N: np.ndarray, others,
                 crop_world: np.ndarray | None = None) -> list[_View]:
@@ -216,18 +217,32 @@ class _Scorer:
         return out
 
     def _label_image(self, view: _View, T: np.ndarray) -> np.ndarray:
+        key = (view.index, T.tobytes())
+        if key in self._labels:   # the search scores some spins twice (the coarse optimum, once per view set)
+            return self._labels[key]
         mesh = self.model.mesh
         om = (view.origins_m - T[:3, 3]) @ T[:3, :3]
         dm = view.dirs_m @ T[:3, :3]
-        locs, ray_idx, tri = mesh.ray.intersects_location(om, dm, multiple_hits=False)
+        # the first face each ray hits (embree's fast path: no hit points); the distance only where
+        # another fitted object lies on the ray, from the hit face's plane
+        tri = np.asarray(mesh.ray.intersects_first(om, dm), np.int64)
+        hit = tri >= 0
         lab = np.full(len(om), self.n_labels - 1, np.int64)            # background
-        t_model = np.full(len(om), np.inf)
-        if len(ray_idx):
-            t_model[ray_idx] = np.linalg.norm(locs - om[ray_idx], axis=1)
-            lab[ray_idx] = self.labels[tri]
-        lab[view.other_t < t_model] = self.n_labels - 2                 # another object in front
+        lab[hit] = self.labels[tri[hit]]
+        other = np.isfinite(view.other_t)
+        lab[other & ~hit] = self.n_labels - 2                           # another object, the model missed
+        k = np.nonzero(other & hit)[0]
+        if len(k):
+            n = np.asarray(mesh.face_normals)[tri[k]]
+            d = dm[k] / np.linalg.norm(dm[k], axis=1, keepdims=True)
+            den = np.einsum("ij,ij->i", d, n)
+            t = np.einsum("ij,ij->i", np.asarray(mesh.triangles)[tri[k], 0] - om[k], n) / np.where(
+                np.abs(den) > 1e-12, den, 1e-12)
+            lab[k[view.other_t[k] < t]] = self.n_labels - 2            # another object in front
         u0, v0, u1, v1 = view.box
-        return lab.reshape((v1 - v0 + 2 * self.pad) * self.S, (u1 - u0 + 2 * self.pad) * self.S)
+        out = lab.reshape((v1 - v0 + 2 * self.pad) * self.S, (u1 - u0 + 2 * self.pad) * self.S)
+        self._labels[key] = out
+        return out
 
     def _view_score(self, view: _View, lab: np.ndarray) -> float:
         """min over shifts of the normalised residual of the piecewise-constant colour model.
@@ -238,7 +253,12 @@ class _Scorer:
         S = self.S
         u0, v0, u1, v1 = view.box
         H, W = v1 - v0, u1 - u0
-        present, inv = np.unique(lab, return_inverse=True)
+        # the labels present, in order, and each supersample's index among them (np.unique's
+        # answer, by counting: the labels are small integers)
+        present = np.flatnonzero(np.bincount(lab.ravel(), minlength=self.n_labels))
+        remap = np.zeros(self.n_labels, np.int64)
+        remap[present] = np.arange(len(present))
+        inv = remap[lab]
         # float32 throughout the products (exact for these areas; half the time of float64),
         # the small normal equations solved in float64
         onehot = np.eye(len(present), dtype=np.float32)[inv.reshape(lab.shape)]      # (Hs, Ws, Lp)
