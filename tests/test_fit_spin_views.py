@@ -190,3 +190,33 @@ def test_the_views_turn_over_a_part_the_field_fitted_upside_down(pulley_scene, t
     # the turned pose scores worse in the views than the right one, whichever was fitted
     s = entry["scores"][0]
     assert (s["turned_score"] < s["score"]) is turned
+
+
+def test_the_label_image_marks_another_part_in_front_as_a_full_ray_cast_does(scene, models, views):
+    """The facet labels of a crop, with another fitted part lying across it, agree with labels made
+    from every ray's hit points (the distances to both parts compared along each ray)."""
+    from fitngp.fitting.spin_views import _Scorer
+
+    obj = next(o for o in scene.objects if o.name == "m8x30_hex_bolt_1")
+    m = models[obj.model]
+    # a nut lying on the bolt's head, between the head and the cameras that look at it most
+    T_nut = obj.base_T_obj.copy()
+    T_nut[:3, 3] += obj.base_T_obj[:3, :3] @ np.array([0.0, 0.0, 0.004]) + np.array([0.0, 0.0, 0.009])
+    nut = models["m8_nut"].mesh
+    sc = _Scorer(views, m, obj.base_T_obj, FitConfig(), [(nut, T_nut)])
+    assert sc.views
+    seen_other = 0
+    for v in sc.views:
+        lab = sc._label_image(v, obj.base_T_obj).ravel()
+        T = obj.base_T_obj
+        om = (v.origins_m - T[:3, 3]) @ T[:3, :3]
+        dm = v.dirs_m @ T[:3, :3]
+        locs, ray, tri = m.mesh.ray.intersects_location(om, dm, multiple_hits=False)
+        want = np.full(len(om), sc.n_labels - 1)
+        t_model = np.full(len(om), np.inf)
+        t_model[ray] = np.linalg.norm(locs - om[ray], axis=1)
+        want[ray] = sc.labels[tri]
+        want[v.other_t < t_model] = sc.n_labels - 2
+        assert np.mean(lab == want) > 0.999
+        seen_other += int(np.sum(want == sc.n_labels - 2))
+    assert seen_other > 100   # the nut does lie in front in some views
