@@ -65,7 +65,8 @@ objects:
   - name: shim_plate
     mesh: meshes/shim_plate.ply
     units: mm
-    symmetry: none
+    symmetry: cyclic:2
+    axis: [0.833156, 0.524924, -0.174086]
     count: any
   - name: z_bracket_sheet
     mesh: meshes/z_bracket_sheet.ply

@@ -39,10 +39,12 @@ from fitngp.fitting.fitness import beta_length, occupancy
 from fitngp.fitting.models import ObjectModel
 
 
-def clutter_points(model: ObjectModel, margin: float, gap: float, n: int = 768, seed: int = 0) -> np.ndarray:
+def clutter_points(model: ObjectModel, margin: float, gap: float, n: int = 768, seed: int = 0,
+                   thin: float = 0.0) -> np.ndarray:
     """(≤ n, 3) points of the model's box grown by ``margin`` and more than ``gap`` outside the
-    model, model frame, m (cached on the model)."""
-    key = ("clutter_points", round(margin, 6), round(gap, 6), n, seed)
+    model, model frame, m (cached on the model). A model whose smallest oriented box has a side
+    under ``thin`` (a plate) keeps only the points beside its outline, none over or under it."""
+    key = ("clutter_points", round(margin, 6), round(gap, 6), n, seed, round(thin, 6))
     if key in model.meta:
         return model.meta[key]
     mesh = model.solid
@@ -53,6 +55,16 @@ def clutter_points(model: ObjectModel, margin: float, gap: float, n: int = 768, 
     far = dist > gap
     out = np.zeros(len(P), bool)
     out[far] = ~mesh.contains(P[far])
+    if thin > 0:
+        from trimesh.bounds import oriented_bounds
+
+        to_box, size = oriented_bounds(mesh)   # the plate's own box, however its frame is turned
+        if float(np.min(size)) < thin:
+            # a plate: what lies over its faces is the field's blur of them, not another part
+            ax = int(np.argmin(size))
+            o = [i for i in range(3) if i != ax]
+            Q = P @ to_box[:3, :3].T + to_box[:3, 3]
+            out &= ~np.all(np.abs(Q[:, o]) <= np.asarray(size)[o] / 2, axis=1)
     pts = P[out][:n].astype(np.float32)
     model.meta[key] = pts
     return pts
@@ -121,7 +133,7 @@ def clutter_beside(density_field, model: ObjectModel, T: np.ndarray, neighbours:
                    cfg: FitConfig, floor_z: float | None) -> float:
     """The clutter of ``model`` at ``T`` without the matter that ``neighbours`` ((model, pose) of
     accepted parts beside it) explain: the mean occupancy over the other clutter points (0 if none)."""
-    P = clutter_points(model, cfg.clutter_margin_m, cfg.clutter_gap_m).astype(float) @ T[:3, :3].T + T[:3, 3]
+    P = clutter_points(model, cfg.clutter_margin_m, cfg.clutter_gap_m, thin=cfg.clutter_thin_m).astype(float) @ T[:3, :3].T + T[:3, 3]
     keep = P[:, 2] > floor_z if floor_z is not None else np.ones(len(P), bool)
     for m, Tn in neighbours:
         keep &= ~explained_by(P, m, Tn, cfg.clutter_gap_m)
@@ -142,7 +154,7 @@ def clutter(density_field, models: list[ObjectModel], model_index: np.ndarray, p
         return np.zeros(0)
     bl = beta_length(cfg)
     out = np.zeros(H)
-    pts = [clutter_points(m, cfg.clutter_margin_m, cfg.clutter_gap_m) for m in models]
+    pts = [clutter_points(m, cfg.clutter_margin_m, cfg.clutter_gap_m, thin=cfg.clutter_thin_m) for m in models]
     dev = density_field.device
     per = max(1, chunk // max(len(p) for p in pts))
     for s in range(0, H, per):

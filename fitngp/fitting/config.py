@@ -263,6 +263,14 @@ class FitConfig:
                                               "part leaves is also its field's blur and shadow: a socket screw fitted "
                                               "there at 0.44-0.52 beside a bracket on the realistic suite's r5, the "
                                               "washer beside a nut at 0.93)", ge=0, le=1)
+    split_seeds: int = option(4, "a cluster where the first pass accepted nothing is fitted again with its "
+                                 "hypotheses started at the k-means centres of its matter as well, k = 2 … this "
+                                 "(parts that touch, a part beside matter no model explains); there a part is "
+                                 "accepted at residual_min_fitness or more, on its own fitness and clutter, "
+                                 "not the cluster's volume or coverage (fitting/residual.py); 0 or 1: off",
+                              ge=0, le=8)
+    split_min_mm3: float = option(3000.0, "only clusters of at least this volume are fitted again that way, mm^3 "
+                                          "(smaller ones hold one part at most)", ge=0)
     residual_gap_m: float = option(0.001, "an accepted part explains the matter inside it and within this of its "
                                            "surface (the field's blur), m", ge=0, le=0.01)
     prune: bool = option(True, "fast fit: prune hypotheses (and hopeless models) after each coarse stage")
@@ -305,6 +313,11 @@ class FitConfig:
     clutter_margin_m: float = option(0.003, "clutter: the model's box grown by this, m", gt=0)
     clutter_gap_m: float = option(0.0015, "clutter: only points this far outside the model count (beyond a "
                                           "trained surface's own blur), m", gt=0)
+    clutter_thin_m: float = option(0.0015, "a model thinner than this (its box's smallest side: a sheet-metal shim) "
+                                          "counts no clutter over or under its outline, only beside it: the field "
+                                          "thickens a thin plate's top face by 2-3 mm (a 1 mm steel shim on the "
+                                          "realistic suite reads 3.5 mm thick), which is not another part (0 = off)",
+                                   ge=0)
     fallback_min_fitness: float = option(0.0, "a cluster left unexplained (nothing above min_fitness, or its fit "
                                               "withdrawn by max_volume_ratio) gets the fittest model whose volume "
                                               "matches the cluster's within max_volume_ratio, where its fitness "

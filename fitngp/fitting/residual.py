@@ -111,3 +111,30 @@ def residual_proposals(residual: ExplainedAway, proposals: list, results: list, 
                                             min_volume_mm3=cfg.residual_min_mm3, merge=cfg.proposal_merge_m)
         out += [(p, c) for c in found]
     return out
+
+
+def split_proposals(field_, proposals: list, results: list, table_z: float, cfg: FitConfig
+                    ) -> list[tuple[int, Proposal]]:
+    """(index, the cluster again with its seeds) for each proposal of at least ``cfg.split_min_mm3``
+    where no part was accepted: its box's matter proposed again on ``field_`` with the k-means
+    seeds (:func:`~fitngp.fitting.proposals.cluster_seeds`, k = 2 … ``cfg.split_seeds``), the
+    largest cluster of it kept."""
+    out: list[tuple[int, Proposal]] = []
+    held = {r.proposal for r in results}
+    for p, prop in enumerate(proposals):
+        if p in held or float(getattr(prop, "volume_mm3", 0.0) or 0.0) < cfg.split_min_mm3:
+            continue
+        extent = getattr(prop, "extent", None)
+        if extent is None or not np.all(np.asarray(extent, float) > 0):
+            continue
+        lo = np.asarray(prop.centre, float) - 0.5 * np.asarray(extent, float) - 0.002
+        hi = np.asarray(prop.centre, float) + 0.5 * np.asarray(extent, float) + 0.002
+        lo[2] = table_z
+        with torch.no_grad():
+            found, _ = propose_from_density(field_, lo, hi, table_z, voxel=cfg.proposal_voxel_m,
+                                            beta_len=beta_length(cfg), occupied=cfg.proposal_occupancy,
+                                            clearance=cfg.table_clearance_m, min_volume_mm3=cfg.split_min_mm3,
+                                            merge=cfg.proposal_merge_m, seeds=cfg.split_seeds)
+        if found:
+            out.append((p, found[0]))
+    return out

@@ -135,9 +135,70 @@ def fit(field: Any, catalogue: Any, proposals: list[Proposal], cfg: FitConfig, t
     with torch.no_grad():
         results = fit_objects(field, catalogue, proposals, cfg, progress=progress, table_z=table_z,
                               report=report, views=views)
+        if cfg.split_seeds >= 2 and table_z is not None:
+            results = _fit_split(field, catalogue, proposals, results, cfg, table_z, views, report)
         if cfg.residual_min_mm3 > 0 and results and table_z is not None:
             results = _fit_residual(field, catalogue, proposals, results, cfg, table_z, views, report)
     return results, report
+
+
+def _add_results(results: list, more: list, catalogue: Any, models: list, where: list, tag: str) -> list:
+    """``results`` with those of ``more`` that the catalogue's counts allow (fittest first), each
+    put back in its first-pass proposal (``where[i]``: the index of the proposal of the second
+    pass's i-th) and marked ``extra[tag]``."""
+    counts = ([e.count for e in catalogue.entries] if hasattr(catalogue, "entries") else [None] * len(models))
+    used = [sum(r.model_index == k for r in results) for k in range(len(models))]
+    for r in sorted(more, key=lambda r: -r.fitness):
+        k = r.model_index
+        if isinstance(counts[k], int) and used[k] >= counts[k]:
+            continue
+        used[k] += 1
+        r.proposal = where[r.proposal] if 0 <= r.proposal < len(where) else -1
+        r.extra[tag] = True
+        results.append(r)
+    return results
+
+
+def _merge_reports(report: dict[str, Any], rep2: dict[str, Any], prefix: str) -> None:
+    for k in ("spin_views", "settled", "flip_from_views", "model_from_views", "spin_deg"):
+        if isinstance(rep2.get(k), dict):
+            report.setdefault(k, {}).update({f"{prefix}:{n}": v for n, v in rep2[k].items()})
+
+
+def _fit_split(field: Any, catalogue: Any, proposals: list[Proposal], results: list, cfg: FitConfig,
+               table_z: float, views: Any, report: dict[str, Any]) -> list:
+    """The clusters where the first pass accepted nothing, fitted again from their k-means seeds
+    (``fit.split_seeds``): parts that touch, or a part beside matter that no model explains (a
+    shim under a pulley and a spacer whose fields came out thin; the realistic suite's r5). The
+    cluster-level checks (its volume, its coverage) withdrew everything there, so a part is taken
+    on its own: fitness at least ``fit.residual_min_fitness``, clutter within ``fit.max_clutter``.
+    What stays unexplained stays in ``report["unexplained"]``."""
+    import time
+    from dataclasses import replace
+
+    from fitngp.fitting.optimise import fit_objects
+    from fitngp.fitting.residual import split_proposals
+    from fitngp.fitting.results import renumber
+
+    t0 = time.perf_counter()
+    found = split_proposals(field, proposals, results, table_z, cfg)
+    entry: dict[str, Any] = {"clusters": [p for p, _ in found], "results": []}
+    report["split"] = entry
+    if found:
+        rep2: dict[str, Any] = {}
+        alone = replace(cfg, min_fitness=max(cfg.min_fitness, cfg.residual_min_fitness), cluster_seeds=cfg.split_seeds,
+                        max_volume_ratio=float("inf"), min_coverage=0.0)
+        more = fit_objects(field, catalogue, [c for _, c in found], alone, table_z=table_z, report=rep2, views=views)
+        models = catalogue.models if hasattr(catalogue, "models") else list(catalogue)
+        results = _add_results(results, more, catalogue, models, [p for p, _ in found], "from_split")
+        _merge_reports(report, rep2, "split")
+        explained = {r.proposal for r in results if r.extra.get("from_split")}
+        report["unexplained"] = [u for u in report.get("unexplained", []) if u.get("proposal") not in explained]
+    renumber(results)
+    entry["results"] = [r.name for r in results if r.extra.get("from_split")]
+    entry["seconds"] = round(time.perf_counter() - t0, 2)
+    report.setdefault("seconds", {})["split"] = entry["seconds"]
+    return results
 
 
 def _fit_residual(field: Any, catalogue: Any, proposals: list[Proposal], results: list, cfg: FitConfig,
@@ -162,22 +223,11 @@ def _fit_residual(field: Any, catalogue: Any, proposals: list[Proposal], results
         strict = replace(cfg, min_fitness=max(cfg.min_fitness, cfg.residual_min_fitness))
         more = fit_objects(residual, catalogue, [c for _, c in found], strict, table_z=table_z, report=rep2,
                            views=views)
-        counts = ([e.count for e in catalogue.entries] if hasattr(catalogue, "entries") else [None] * len(models))
-        used = [sum(r.model_index == k for r in results) for k in range(len(models))]
-        for r in sorted(more, key=lambda r: -r.fitness):
-            k = r.model_index
-            if isinstance(counts[k], int) and used[k] >= counts[k]:
-                continue
-            used[k] += 1
-            r.proposal = found[r.proposal][0] if 0 <= r.proposal < len(found) else -1
-            r.extra["from_residual"] = True
-            results.append(r)
+        results = _add_results(results, more, catalogue, models, [p for p, _ in found], "from_residual")
         # kept apart: what a part leaves is mostly its blur, in a cluster the first pass found
         # explained (fit.min_coverage); listed as unexplained, M8 scans gave the rescans fog to look at
         entry["unexplained"] = rep2.get("unexplained", [])
-        for k in ("spin_views", "settled", "flip_from_views", "model_from_views", "spin_deg"):
-            if isinstance(rep2.get(k), dict):
-                report.setdefault(k, {}).update({f"residual:{n}": v for n, v in rep2[k].items()})
+        _merge_reports(report, rep2, "residual")
     renumber(results)
     entry["results"] = [r.name for r in results if r.extra.get("from_residual")]
     entry["seconds"] = round(time.perf_counter() - t0, 2)

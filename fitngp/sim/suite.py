@@ -54,13 +54,17 @@ MODELS: dict[str, tuple[str, str, str, tuple[float, float, float]]] = {
     "motor_mount_printed": ("brackets", "none", "plastic", DARK),
     "gripper_finger_printed": ("brackets", "none", "plastic", (0.05, 0.06, 0.08)),
     "base_plate_alu": ("brackets", "none", "aluminium", ALU),
-    "shim_plate": ("thin", "none", "steel", (0.7, 0.7, 0.72)),
+    # the slot and the hole lie on the plate's long axis: turned over about that axis it is the same
+    # plate (a half-turn, cyclic:2 about canonical x, not z: SYMMETRY_AXES)
+    "shim_plate": ("thin", "cyclic:2", "steel", (0.7, 0.7, 0.72)),
     "z_bracket_sheet": ("thin", "none", "aluminium", (0.8, 0.8, 0.82)),
     "alu_spacer": ("turned", "revolution_flip", "aluminium", ALU),
     "pulley_alu": ("turned", "revolution", "aluminium", ALU),
     "knob_plastic": ("turned", "cyclic:5", "plastic", DARK),
 }
 FAMILIES = tuple(dict.fromkeys(v[0] for v in MODELS.values()))
+SYMMETRY_AXES: dict[str, tuple[float, float, float]] = {"shim_plate": (1.0, 0.0, 0.0)}
+"""The symmetry axis in the canonical frame where it is not z (the catalogue gives it in the file's)."""
 
 DISTRACTORS: dict[str, tuple[str, tuple[float, float, float]]] = {
     "cable": ("plastic", (0.02, 0.02, 0.025)),
@@ -349,7 +353,7 @@ def write_suite(out: Path = SUITE_DIR) -> list[Path]:
         entry: dict[str, Any] = {"name": name, "mesh": f"meshes/{name}.ply", "units": "mm", "symmetry": sym,
                                  "count": "any"}
         if sym != "none":
-            axis = cad_frame(name)[:3, 2]
+            axis = cad_frame(name)[:3, :3] @ np.asarray(SYMMETRY_AXES.get(name, (0.0, 0.0, 1.0)))
             entry["axis"] = [round(float(a), 6) for a in axis]
         cat.append((family, entry))
     for name in DISTRACTORS:

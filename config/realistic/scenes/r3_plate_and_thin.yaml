@@ -18,7 +18,7 @@ objects:
     mesh: ../meshes/shim_plate.ply
     units: mm
     frame: file
-    symmetry: none
+    symmetry: cyclic:2
     material: steel
     colour: [0.7, 0.7, 0.72]
   - model: z_bracket_sheet
