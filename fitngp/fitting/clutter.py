@@ -133,7 +133,8 @@ def clutter_beside(density_field, model: ObjectModel, T: np.ndarray, neighbours:
                    cfg: FitConfig, floor_z: float | None) -> float:
     """The clutter of ``model`` at ``T`` without the matter that ``neighbours`` ((model, pose) of
     accepted parts beside it) explain: the mean occupancy over the other clutter points (0 if none)."""
-    P = clutter_points(model, cfg.clutter_margin_m, cfg.clutter_gap_m, thin=cfg.clutter_thin_m).astype(float) @ T[:3, :3].T + T[:3, 3]
+    P = clutter_points(model, cfg.clutter_margin_m, cfg.clutter_gap_m, thin=cfg.clutter_thin_m).astype(float)
+    P = P @ T[:3, :3].T + T[:3, 3]
     keep = P[:, 2] > floor_z if floor_z is not None else np.ones(len(P), bool)
     for m, Tn in neighbours:
         keep &= ~explained_by(P, m, Tn, cfg.clutter_gap_m)
