@@ -3,6 +3,8 @@ the selection that ranks by fitness minus clutter."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import trimesh
 
@@ -189,3 +191,47 @@ def test_the_fit_withdraws_parts_that_explain_too_little_of_their_cluster():
     kept, gone = _withdraw_uncovered(field, results, props, centres, extents, [bar, cube],
                                      replace(cfg, min_coverage=0.05), 0.0015)
     assert len(kept) == 2 and not gone
+
+
+def test_a_plate_counts_the_matter_beside_it_not_the_blur_over_its_faces():
+    """The field thickens a thin plate's top face by 2-3 mm (a 1 mm steel shim reads 3.5 mm): a plate
+    (its oriented box under fit.clutter_thin_m thick) counts no clutter over its outline, only
+    beside it, however its frame is turned; a plate sunk into a larger block still has clutter."""
+    from scipy.spatial.transform import Rotation
+
+    cfg = FitConfig()
+    plate = model_from_mesh(trimesh.creation.box((40.0, 24.0, 1.0)), "plate", "none", units_to_m=1e-3)
+    R = Rotation.from_euler("xyz", [30.0, -20.0, 50.0], degrees=True).as_matrix()
+    turned = trimesh.creation.box((40.0, 24.0, 1.0))
+    turned.apply_transform(make_T(R, np.zeros(3)))
+    tilted = model_from_mesh(turned, "plate_turned", "cyclic:2", axis=R[:, 0], units_to_m=1e-3)
+    for m in (plate, tilted):
+        P = clutter_points(m, cfg.clutter_margin_m, cfg.clutter_gap_m, thin=cfg.clutter_thin_m)
+        assert len(P) > 100
+        # in the plate's own axes: every point lies beyond its outline, none over or under it
+        from trimesh.bounds import oriented_bounds
+
+        to_box, size = oriented_bounds(m.solid)
+        Q = P.astype(float) @ to_box[:3, :3].T + to_box[:3, 3]
+        ax = int(np.argmin(size))
+        o = [i for i in range(3) if i != ax]
+        assert np.all(np.any(np.abs(Q[:, o]) > np.asarray(size)[o] / 2, axis=1))
+    # thicker parts keep their whole shell
+    _block, cube = _models()
+    assert len(clutter_points(cube, 0.002, 0.001, thin=cfg.clutter_thin_m)) == len(clutter_points(cube, 0.002, 0.001))
+    # fog 1-3 mm over the plate (its top face blurred upwards) is not clutter; a block around it is
+    T = make_T(np.eye(3), np.array([0.4, 0.0, 0.0005]))
+    fog = trimesh.creation.box((37.0, 21.0, 2.5))   # within the outline, as on the suite (beside: 0.03)
+    fog.apply_translation([0.0, 0.0, 1.75])
+    fog.apply_scale(1e-3)
+    blur = IdealDensity([plate.mesh, fog], [T, T], table_z=0.0)
+    big = trimesh.creation.box((60.0, 44.0, 6.0))
+    big.apply_translation([0.0, 0.0, 2.5])
+    big.apply_scale(1e-3)
+    sunk = IdealDensity([big], [T], table_z=0.0)
+    floor = cfg.table_clearance_m
+    blurred = clutter(blur, [plate], np.array([0]), T[None], cfg, floor)[0]
+    whole = clutter(blur, [plate], np.array([0]), T[None], replace(cfg, clutter_thin_m=0.0), floor)[0]
+    in_block = clutter(sunk, [plate], np.array([0]), T[None], cfg, floor)[0]
+    assert blurred < 0.02 < cfg.max_clutter < whole
+    assert in_block > 3 * cfg.max_clutter

@@ -66,3 +66,28 @@ def test_a_small_part_touching_a_fitted_one_is_found_in_what_it_leaves(scene):
     strict, report = fit(ideal, [nut, washer], props, replace(cfg, residual_min_fitness=0.95), 0.0)
     assert [r.model for r in strict] == ["m8_nut"]
     assert report["residual"]["unexplained"] and not report.get("unexplained")
+
+
+def test_a_part_beside_matter_no_model_explains_is_found_from_the_clusters_seeds():
+    """A nut 0.6 mm from an unknown rod standing on the table: one cluster, four times the nut's
+    volume, where the first pass, its hypotheses started at the cluster's centre, accepts nothing;
+    fitted again from the cluster's k-means seeds (fit.split_seeds), the nut is taken on its own
+    fitness and clutter, and the cluster leaves the unexplained list."""
+    nut = next(m for m in load_catalogue(ROOT / "config" / "objects" / "m8.yaml").models if m.name == "m8_nut")
+    T_nut = make_T(np.eye(3), [0.45, 0.0, 0.0034])
+    block = trimesh.creation.cylinder(radius=0.004, height=0.060)
+    T_block = make_T(np.eye(3), [0.45 + 0.0072 + 0.0006 + 0.004, 0.0, 0.030])
+    ideal = IdealDensity([nut.mesh, block], [T_nut, T_block], table_z=0.0)
+    props, _ = propose_from_density(ideal, np.array([0.40, -0.05, 0.0]), np.array([0.50, 0.05, 0.03]), 0.0)
+    assert len(props) == 1 and props[0].volume_mm3 > 3.0 * nut.volume_mm3
+    cfg = replace(FitConfig(), split_min_mm3=1000.0)
+    first, report = fit(ideal, [nut], props, replace(cfg, split_seeds=0), 0.0)
+    assert first == [] and report["unexplained"]
+    found, report = fit(ideal, [nut], props, cfg, 0.0)
+    assert [r.model for r in found] == ["m8_nut"] and found[0].extra["from_split"]
+    assert np.linalg.norm(found[0].base_T_obj[:3, 3] - T_nut[:3, 3]) < 0.0003
+    assert nut.symmetry.rotation_error_deg(found[0].base_T_obj[:3, :3], T_nut[:3, :3]) < 1.0
+    assert report["split"]["results"] == ["m8_nut_1"] and not report["unexplained"]
+    # held to a fitness it cannot reach, the nut is not taken and the cluster stays unexplained
+    strict, report = fit(ideal, [nut], props, replace(cfg, residual_min_fitness=0.99), 0.0)
+    assert strict == [] and report["unexplained"]
