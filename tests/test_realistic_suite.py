@@ -38,7 +38,8 @@ def test_catalogue_loads_every_mesh_in_its_source_frame():
         # the model's mesh is centred in its own frame
         assert np.abs(e.model.mesh.bounds.mean(axis=0)).max() < 0.01 * e.model.diameter + 1e-3
         if e.model.symmetry.kind != "none":
-            assert d[2, 2] > 0.9999, f"{e.model.name}: axis"
+            want = np.asarray(suite.SYMMETRY_AXES.get(e.model.name, (0.0, 0.0, 1.0)))
+            assert d[:3, 2] @ want > 0.9999, f"{e.model.name}: axis"
             assert np.linalg.norm(d[:3, 3]) < 1.2e-3, f"{e.model.name}: centre"
         else:  # however the file turns it, the model's box is as tight as in the generator's frame
             square = (raw.vertices / 1000 - G[:3, 3]) @ G[:3, :3]
@@ -50,6 +51,32 @@ def test_catalogue_loads_every_mesh_in_its_source_frame():
         v = np.c_[e.model.mesh.vertices, np.ones(len(e.model.mesh.vertices))]
         in_file = (np.linalg.inv(base_T_file) @ base_T_obj @ v.T).T[:, :3]
         assert np.allclose(np.sort(in_file, axis=0), np.sort(raw.vertices / 1000, axis=0), atol=1e-7)
+
+
+def test_no_part_declared_without_symmetry_looks_the_same_turned_half_about_its_box_axes():
+    """A part the catalogue calls asymmetric must not be the same part turned half about an axis
+    of its box: the scoring would count the half-turn as 180° of error that no image can see (the
+    shim's slot and hole lie on its long axis: it is cyclic:2 about that axis)."""
+    from scipy.spatial import cKDTree
+    from trimesh.bounds import oriented_bounds
+
+    from fitngp.fitting.models import sample_surface
+
+    for m in load_catalogue(CAT, n_points=400).models:
+        # the 99th percentile of the distances, not their mean: a hole or a slot is a small part of
+        # the surface (the shim's: a mean 1.04 × the sampling's own against 2.1 × at this percentile)
+        to_box, _ = oriented_bounds(m.mesh)
+        local = np.asarray(sample_surface(m.mesh, 6000, seed=1, check_normals=False)[0], float) @ to_box[:3, :3].T
+        local += to_box[:3, 3]
+        tree = cKDTree(local)
+        other = np.asarray(sample_surface(m.mesh, 6000, seed=2, check_normals=False)[0], float)
+        noise = float(np.percentile(tree.query(other @ to_box[:3, :3].T + to_box[:3, 3])[0], 99))
+        same = [float(np.percentile(tree.query(local @ (2.0 * np.outer(a, a) - np.eye(3)).T)[0], 99)) <= 1.25 * noise
+                for a in np.eye(3)]   # the half-turn about each axis of its box
+        if m.symmetry.kind == "none":
+            assert not any(same), f"{m.name}: the same turned half about an axis of its box, declared none"
+        if m.name == "shim_plate":
+            assert m.symmetry.name == "cyclic:2" and sum(same) == 1
 
 
 def test_catalogue_errors_name_the_file_and_field(tmp_path):
