@@ -11,8 +11,9 @@ manifold3d booleans), millimetres:
 | brackets | ``l_bracket_alu`` (machined angle, holes, a slot, one gusset), ``motor_mount_printed``
   (plate with an off-centre boss and a rib), ``gripper_finger_printed`` (a tapered finger with a
   pad), ``base_plate_alu`` (150 × 80 × 8 plate, pocket, holes, a notch) | none | aluminium / dark plastic |
-| thin | ``shim_plate`` (54 × 34 × 1 steel shim, slot and hole), ``z_bracket_sheet`` (1.5 mm bent
-  sheet) | none | steel / aluminium |
+| thin | ``shim_plate`` (54 × 34 × 1 steel shim, slot and hole on its long axis: the same turned
+  over about that axis), ``z_bracket_sheet`` (1.5 mm bent sheet) | cyclic:2 about the long axis /
+  none | steel / aluminium |
 | turned | ``alu_spacer`` (Ø10 × 20, bore 5.3), ``pulley_alu`` (hub, teeth, one flange),
   ``knob_plastic`` (five-lobed knob) | revolution_flip / revolution / cyclic:5 | aluminium / dark plastic |
 
