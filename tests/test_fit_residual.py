@@ -91,3 +91,25 @@ def test_a_part_beside_matter_no_model_explains_is_found_from_the_clusters_seeds
     # held to a fitness it cannot reach, the nut is not taken and the cluster stays unexplained
     strict, report = fit(ideal, [nut], props, replace(cfg, residual_min_fitness=0.99), 0.0)
     assert strict == [] and report["unexplained"]
+
+
+def test_only_the_largest_unexplained_clusters_are_fitted_again():
+    """fit.split_max_clusters bounds the cost: of two clusters where nothing was accepted, a cap of
+    one fits again only the larger (an unknown block, where nothing is taken), and the nut beside
+    the rod stays unfound; the default cap takes both."""
+    from fitngp.fitting.residual import split_proposals
+
+    nut = next(m for m in load_catalogue(ROOT / "config" / "objects" / "m8.yaml").models if m.name == "m8_nut")
+    T_nut = make_T(np.eye(3), [0.45, 0.0, 0.0034])
+    rod = trimesh.creation.cylinder(radius=0.004, height=0.060)
+    T_rod = make_T(np.eye(3), [0.45 + 0.0072 + 0.0006 + 0.004, 0.0, 0.030])
+    block = trimesh.creation.box((0.030, 0.030, 0.010))
+    T_block = make_T(np.eye(3), [0.45, -0.035, 0.005])
+    ideal = IdealDensity([nut.mesh, rod, block], [T_nut, T_rod, T_block], table_z=0.0)
+    props, _ = propose_from_density(ideal, np.array([0.40, -0.06, 0.0]), np.array([0.50, 0.05, 0.07]), 0.0)
+    assert len(props) == 2 and props[0].volume_mm3 > props[1].volume_mm3   # the block's is the larger
+    cfg = replace(FitConfig(), split_min_mm3=1000.0)
+    assert [p for p, _ in split_proposals(ideal, props, [], 0.0, replace(cfg, split_max_clusters=1))] == [0]
+    assert [p for p, _ in split_proposals(ideal, props, [], 0.0, cfg)] == [0, 1]
+    one, report = fit(ideal, [nut], props, replace(cfg, split_max_clusters=1), 0.0)
+    assert one == [] and report["split"]["clusters"] == [0]

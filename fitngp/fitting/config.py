@@ -271,6 +271,9 @@ class FitConfig:
                               ge=0, le=8)
     split_min_mm3: float = option(3000.0, "only clusters of at least this volume are fitted again that way, mm^3 "
                                           "(smaller ones hold one part at most)", ge=0)
+    split_max_clusters: int = option(4, "at most this many of those clusters, the largest first: each costs every "
+                                        "model at ten starts (50-270 s a scene on the realistic suite's 2 cores), "
+                                        "and a foggy scan has many", ge=1)
     residual_gap_m: float = option(0.001, "an accepted part explains the matter inside it and within this of its "
                                            "surface (the field's blur), m", ge=0, le=0.01)
     prune: bool = option(True, "fast fit: prune hypotheses (and hopeless models) after each coarse stage")

@@ -116,14 +116,16 @@ def residual_proposals(residual: ExplainedAway, proposals: list, results: list, 
 def split_proposals(field_, proposals: list, results: list, table_z: float, cfg: FitConfig
                     ) -> list[tuple[int, Proposal]]:
     """(index, the cluster again with its seeds) for each proposal of at least ``cfg.split_min_mm3``
-    where no part was accepted: its box's matter proposed again on ``field_`` with the k-means
-    seeds (:func:`~fitngp.fitting.proposals.cluster_seeds`, k = 2 … ``cfg.split_seeds``), the
-    largest cluster of it kept."""
+    where no part was accepted, the ``cfg.split_max_clusters`` largest: its box's matter proposed
+    again on ``field_`` with the k-means seeds (:func:`~fitngp.fitting.proposals.cluster_seeds`,
+    k = 2 … ``cfg.split_seeds``), the largest cluster of it kept."""
     out: list[tuple[int, Proposal]] = []
     held = {r.proposal for r in results}
-    for p, prop in enumerate(proposals):
-        if p in held or float(getattr(prop, "volume_mm3", 0.0) or 0.0) < cfg.split_min_mm3:
-            continue
+    vol = [float(getattr(prop, "volume_mm3", 0.0) or 0.0) for prop in proposals]
+    left = sorted((p for p in range(len(proposals)) if p not in held and vol[p] >= cfg.split_min_mm3),
+                  key=lambda p: -vol[p])[:cfg.split_max_clusters]
+    for p in sorted(left):
+        prop = proposals[p]
         extent = getattr(prop, "extent", None)
         if extent is None or not np.all(np.asarray(extent, float) > 0):
             continue
