@@ -89,6 +89,24 @@ class ExplainedAway:
         return getattr(self.base, name)
 
 
+def _clusters_in_box(field_, prop, extent: np.ndarray, table_z: float, cfg: FitConfig, min_mm3: float,
+                     seeds: int = 0) -> list[Proposal]:
+    """The clusters of ``field_``'s matter in ``prop``'s box (``extent`` about its centre, 2 mm
+    more each side, down to the table), the proposals' own threshold, of at least ``min_mm3``;
+    largest first (none where the box does not reach above the table's clearance)."""
+    lo = np.asarray(prop.centre, float) - 0.5 * extent - 0.002
+    hi = np.asarray(prop.centre, float) + 0.5 * extent + 0.002
+    lo[2] = table_z
+    if hi[2] <= table_z + cfg.table_clearance_m + cfg.proposal_voxel_m:
+        return []
+    with torch.no_grad():
+        found, _ = propose_from_density(field_, lo, hi, table_z, voxel=cfg.proposal_voxel_m,
+                                        beta_len=beta_length(cfg), occupied=cfg.proposal_occupancy,
+                                        clearance=cfg.table_clearance_m, min_volume_mm3=min_mm3,
+                                        merge=cfg.proposal_merge_m, seeds=seeds)
+    return found
+
+
 def residual_proposals(residual: ExplainedAway, proposals: list, results: list, table_z: float,
                        cfg: FitConfig) -> list[tuple[int, Proposal]]:
     """(index of the proposal it lies in, cluster) for each cluster of at least
@@ -96,20 +114,9 @@ def residual_proposals(residual: ExplainedAway, proposals: list, results: list, 
     out: list[tuple[int, Proposal]] = []
     held = sorted({r.proposal for r in results if 0 <= r.proposal < len(proposals)})
     for p in held:
-        prop = proposals[p]
-        extent = getattr(prop, "extent", None)
+        extent = getattr(proposals[p], "extent", None)
         ext = np.full(3, 0.03) if extent is None else np.asarray(extent, float)
-        lo = np.asarray(prop.centre, float) - 0.5 * ext - 0.002
-        hi = np.asarray(prop.centre, float) + 0.5 * ext + 0.002
-        lo[2] = table_z
-        if hi[2] <= table_z + cfg.table_clearance_m + cfg.proposal_voxel_m:
-            continue
-        with torch.no_grad():
-            found, _ = propose_from_density(residual, lo, hi, table_z, voxel=cfg.proposal_voxel_m,
-                                            beta_len=beta_length(cfg), occupied=cfg.proposal_occupancy,
-                                            clearance=cfg.table_clearance_m,
-                                            min_volume_mm3=cfg.residual_min_mm3, merge=cfg.proposal_merge_m)
-        out += [(p, c) for c in found]
+        out += [(p, c) for c in _clusters_in_box(residual, proposals[p], ext, table_z, cfg, cfg.residual_min_mm3)]
     return out
 
 
@@ -125,18 +132,11 @@ def split_proposals(field_, proposals: list, results: list, table_z: float, cfg:
     left = sorted((p for p in range(len(proposals)) if p not in held and vol[p] >= cfg.split_min_mm3),
                   key=lambda p: -vol[p])[:cfg.split_max_clusters]
     for p in sorted(left):
-        prop = proposals[p]
-        extent = getattr(prop, "extent", None)
+        extent = getattr(proposals[p], "extent", None)
         if extent is None or not np.all(np.asarray(extent, float) > 0):
             continue
-        lo = np.asarray(prop.centre, float) - 0.5 * np.asarray(extent, float) - 0.002
-        hi = np.asarray(prop.centre, float) + 0.5 * np.asarray(extent, float) + 0.002
-        lo[2] = table_z
-        with torch.no_grad():
-            found, _ = propose_from_density(field_, lo, hi, table_z, voxel=cfg.proposal_voxel_m,
-                                            beta_len=beta_length(cfg), occupied=cfg.proposal_occupancy,
-                                            clearance=cfg.table_clearance_m, min_volume_mm3=cfg.split_min_mm3,
-                                            merge=cfg.proposal_merge_m, seeds=cfg.split_seeds)
+        found = _clusters_in_box(field_, proposals[p], np.asarray(extent, float), table_z, cfg, cfg.split_min_mm3,
+                                 seeds=cfg.split_seeds)
         if found:
             out.append((p, found[0]))
     return out
