@@ -113,3 +113,35 @@ def test_only_the_largest_unexplained_clusters_are_fitted_again():
     assert [p for p, _ in split_proposals(ideal, props, [], 0.0, cfg)] == [0, 1]
     one, report = fit(ideal, [nut], props, replace(cfg, split_max_clusters=1), 0.0)
     assert one == [] and report["split"]["clusters"] == [0]
+
+
+def test_the_split_pass_reports_its_progress_and_a_stop_reaches_it():
+    """The split pass can take minutes: it reports its own fraction as ``split`` after the first
+    pass's ``fit`` reached 1, up to 1; a caller whose progress raises (the cell's stop check) ends the
+    fit inside that pass."""
+    nut = next(m for m in load_catalogue(ROOT / "config" / "objects" / "m8.yaml").models if m.name == "m8_nut")
+    T_nut = make_T(np.eye(3), [0.45, 0.0, 0.0034])
+    rod = trimesh.creation.cylinder(radius=0.004, height=0.060)
+    T_rod = make_T(np.eye(3), [0.45 + 0.0072 + 0.0006 + 0.004, 0.0, 0.030])
+    ideal = IdealDensity([nut.mesh, rod], [T_nut, T_rod], table_z=0.0)
+    props, _ = propose_from_density(ideal, np.array([0.40, -0.05, 0.0]), np.array([0.50, 0.05, 0.03]), 0.0)
+    cfg = replace(FitConfig(), split_min_mm3=1000.0)
+    calls: list[tuple[str, float]] = []
+    found, _ = fit(ideal, [nut], props, cfg, 0.0, progress=lambda ph, f: calls.append((ph, f)))
+    assert [r.model for r in found] == ["m8_nut"]
+    phases = [ph for ph, _ in calls]
+    k = phases.index("split")
+    assert set(phases[:k]) <= {"bake", "fit"} and calls[k - 1] == ("fit", 1.0)
+    split = [f for ph, f in calls[k:] if ph == "split"]
+    assert len(split) >= 3 and split[-1] == 1.0 and split == sorted(split)
+    assert set(phases[k:]) <= {"split", "residual"}
+
+    class Stop(Exception):
+        pass
+
+    def stop_in_split(ph: str, f: float) -> None:
+        if ph == "split":
+            raise Stop
+
+    with pytest.raises(Stop):
+        fit(ideal, [nut], props, cfg, 0.0, progress=stop_in_split)

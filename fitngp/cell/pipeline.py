@@ -394,10 +394,19 @@ def fit_stage(ctx: StageContext) -> bool:
         if _injected(ctx, "fit_device_lost_at", frac, f"device lost at {frac:.2f} of the fit"):
             raise ComputeDeviceLost(f"the compute device was lost at {100 * frac:.0f}% of the fit (simulated)")
 
+    later = {"split": "split pass: the clusters where nothing was accepted, fitted again from their seeds",
+             "residual": "residual pass: the matter the accepted parts leave, fitted again"}
+    seen = {"phase": ""}
+
     def progress(phase: str, frac: float) -> None:
-        # the bar counts objects (the proposals fitted together in one batch), not per mille
+        # the bar counts objects (the proposals fitted together in one batch), not per mille; a
+        # later pass (workflow.fit) fills it again under its own name
         frac = min(max(float(frac), 0.0), 1.0)
-        ctx.progress(int(frac * n_objects), n_objects, str(phase), proposals=len(proposals), fraction=round(frac, 3))
+        if phase in later and phase != seen["phase"]:
+            ctx.log(later[phase])
+        seen["phase"] = phase
+        ctx.progress(int(frac * n_objects), n_objects, f"{phase} pass" if phase in later else str(phase),
+                     proposals=len(proposals), fraction=round(frac, 3))
         if ctx.should_stop():  # the fit's batch has no safe point of its own: end it here, write nothing
             raise StageStopped(f"the fit stopped at {phase} {100 * frac:.0f}%")
         fault_at(min(frac, 0.99))

@@ -126,7 +126,12 @@ def fit(field: Any, catalogue: Any, proposals: list[Proposal], cfg: FitConfig, t
         views: Any = None, progress: Callable[[str, float], None] | None = None) -> tuple[list, dict[str, Any]]:
     """Every catalogue model at every proposal in one batch: ``(results, report)`` (see
     :func:`fitngp.fitting.optimise.fit_objects`). ``views``: the captured views
-    (:class:`~fitngp.fitting.spin_views.PosedViews`) that read each spin, or None."""
+    (:class:`~fitngp.fitting.spin_views.PosedViews`) that read each spin, or None.
+
+    ``progress(phase, fraction)``: the first pass reports ``bake`` and ``fit``; the passes after it,
+    when they have clusters to fit again, report their own fraction from 0 to 1 as ``split`` and
+    ``residual`` (minutes on a realistic scene: the caller's stop check in ``progress`` must reach
+    them as it reaches the first pass)."""
     import torch
 
     from fitngp.fitting.optimise import fit_objects
@@ -136,10 +141,19 @@ def fit(field: Any, catalogue: Any, proposals: list[Proposal], cfg: FitConfig, t
         results = fit_objects(field, catalogue, proposals, cfg, progress=progress, table_z=table_z,
                               report=report, views=views)
         if cfg.split_seeds >= 2 and table_z is not None:
-            results = _fit_split(field, catalogue, proposals, results, cfg, table_z, views, report)
+            results = _fit_split(field, catalogue, proposals, results, cfg, table_z, views, report,
+                                 _as_phase(progress, "split"))
         if cfg.residual_min_mm3 > 0 and results and table_z is not None:
-            results = _fit_residual(field, catalogue, proposals, results, cfg, table_z, views, report)
+            results = _fit_residual(field, catalogue, proposals, results, cfg, table_z, views, report,
+                                    _as_phase(progress, "residual"))
     return results, report
+
+
+def _as_phase(progress: Callable[[str, float], None] | None, phase: str) -> Callable[[str, float], None] | None:
+    """A later pass's progress: whatever its fit reports (bake, fit), as ``phase`` and its fraction."""
+    if progress is None:
+        return None
+    return lambda _inner, frac: progress(phase, frac)
 
 
 def _add_results(results: list, more: list, catalogue: Any, models: list, where: list, tag: str) -> list:
@@ -166,7 +180,8 @@ def _merge_reports(report: dict[str, Any], rep2: dict[str, Any], prefix: str) ->
 
 
 def _fit_split(field: Any, catalogue: Any, proposals: list[Proposal], results: list, cfg: FitConfig,
-               table_z: float, views: Any, report: dict[str, Any]) -> list:
+               table_z: float, views: Any, report: dict[str, Any],
+               progress: Callable[[str, float], None] | None = None) -> list:
     """The clusters where the first pass accepted nothing, fitted again from their k-means seeds
     (``fit.split_seeds``): parts that touch, or a part beside matter that no model explains (a
     shim under a pulley and a spacer whose fields came out thin; the realistic suite's r5). The
@@ -188,7 +203,8 @@ def _fit_split(field: Any, catalogue: Any, proposals: list[Proposal], results: l
         rep2: dict[str, Any] = {}
         alone = replace(cfg, min_fitness=max(cfg.min_fitness, cfg.residual_min_fitness), cluster_seeds=cfg.split_seeds,
                         max_volume_ratio=float("inf"), min_coverage=0.0)
-        more = fit_objects(field, catalogue, [c for _, c in found], alone, table_z=table_z, report=rep2, views=views)
+        more = fit_objects(field, catalogue, [c for _, c in found], alone, table_z=table_z, report=rep2, views=views,
+                           progress=progress)
         models = catalogue.models if hasattr(catalogue, "models") else list(catalogue)
         results = _add_results(results, more, catalogue, models, [p for p, _ in found], "from_split")
         _merge_reports(report, rep2, "split")
@@ -202,7 +218,8 @@ def _fit_split(field: Any, catalogue: Any, proposals: list[Proposal], results: l
 
 
 def _fit_residual(field: Any, catalogue: Any, proposals: list[Proposal], results: list, cfg: FitConfig,
-                  table_z: float, views: Any, report: dict[str, Any]) -> list:
+                  table_z: float, views: Any, report: dict[str, Any],
+                  progress: Callable[[str, float], None] | None = None) -> list:
     """The second pass (:mod:`fitngp.fitting.residual`): the fit again on the matter the accepted
     parts leave in their clusters; the results of both, named again in order."""
     import time
@@ -222,7 +239,7 @@ def _fit_residual(field: Any, catalogue: Any, proposals: list[Proposal], results
         rep2: dict[str, Any] = {}
         strict = replace(cfg, min_fitness=max(cfg.min_fitness, cfg.residual_min_fitness))
         more = fit_objects(residual, catalogue, [c for _, c in found], strict, table_z=table_z, report=rep2,
-                           views=views)
+                           views=views, progress=progress)
         results = _add_results(results, more, catalogue, models, [p for p, _ in found], "from_residual")
         # kept apart: what a part leaves is mostly its blur, in a cluster the first pass found
         # explained (fit.min_coverage); listed as unexplained, M8 scans gave the rescans fog to look at
