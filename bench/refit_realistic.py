@@ -73,13 +73,9 @@ def main(argv: list[str] | None = None) -> int:
             if not (out / sub).exists():
                 os.symlink((run / sub).resolve(), out / sub)
         write_poses_json(out / "poses.json", results, {m.name: m for m in catalogue.models})
-        (out / "fit_report.json").write_text(json.dumps({"proposals": report.get("proposals"),
-                                                         "fallback": report.get("fallback"),
-                                                         "hypotheses": report.get("hypotheses"),
-                                                         "seconds": report.get("seconds"),
-                                                         "model_from_views": report.get("model_from_views"),
-                                                         "flip_from_views": report.get("flip_from_views"),
-                                                         "settled": report.get("settled")}))
+        keys = ("proposals", "fallback", "hypotheses", "seconds", "model_from_views", "flip_from_views", "settled",
+                "spin_views", "spin_deg", "split", "residual", "unexplained")
+        (out / "fit_report.json").write_text(json.dumps({k: report.get(k) for k in keys}, default=str))
         sc = score_realistic(out, load_catalogue(cfg.resolve(cfg.objects.catalogue), n_points=256))
         within = sum(1 for r in sc["per_object"]
                      if r["found"] and r["translation_mm"] <= 5 and r["rotation_deg"] <= 5)

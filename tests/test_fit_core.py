@@ -104,6 +104,54 @@ def test_nut_hole_normals_point_at_the_axis(nut):
     assert nut.diameter == pytest.approx(0.0159, abs=2e-4)
 
 
+def _spacer_mm() -> trimesh.Trimesh:
+    """An aluminium spacer: a tube 10 mm across, 20 mm long, with a 5.3 mm bore."""
+    return trimesh.creation.annulus(r_min=2.65, r_max=5.0, height=20.0, sections=64)
+
+
+def test_a_bore_no_camera_sees_is_sampled_thinly_and_a_convex_part_keeps_its_samples():
+    """The middle of a long bore is open to under 15 % of its hemisphere, the outside of the tube to
+    about half or more; the model's samples there are thinned (a third of the area, under a sixth of
+    the samples), while a box, open everywhere, keeps exactly the samples it had without the rule."""
+    from fitngp.fitting.models import sample_surface, surface_openness
+
+    tube = _spacer_mm()
+    P, N, _ = sample_surface(tube, 3000, seed=1)
+    o = surface_openness(tube, P, N)
+    r = np.hypot(P[:, 0], P[:, 1])
+    bore_mid = (r < 2.7) & (np.abs(P[:, 2]) < 5.0)
+    outer = r > 4.95
+    assert bore_mid.sum() > 100 and np.percentile(o[bore_mid], 95) < 0.15
+    assert o[outer].min() > 0.45
+    m = model_from_mesh(tube, "spacer", "revolution_flip", units_to_m=1e-3)
+    in_bore = np.hypot(m.points[:, 0], m.points[:, 1]) < 2.7e-3
+    assert len(m.points) == 1280 and in_bore.mean() < 1 / 6
+    assert 0.7 < m.meta["open_fraction"] < 0.85
+    full = model_from_mesh(tube, "spacer", "revolution_flip", units_to_m=1e-3, openness_tau=0.0)
+    assert (np.hypot(full.points[:, 0], full.points[:, 1]) < 2.7e-3).mean() > 0.3
+    box = trimesh.creation.box((20.0, 30.0, 10.0))
+    kept = model_from_mesh(box, "box", "none", units_to_m=1e-3)
+    plain = model_from_mesh(box, "box", "none", units_to_m=1e-3, openness_tau=0.0)
+    assert np.array_equal(kept.points, plain.points) and kept.meta["open_fraction"] == 1.0
+
+
+def test_a_lying_spacer_whose_field_fills_its_bore_scores_on_what_the_cameras_see():
+    """A field trained on a spacer lying on the table fills its bore (no camera looks along it): at
+    the true pose the spacer's fitness, read with the trained field's bands, is 0.1 higher with the
+    hidden bore thinned out than with it counted."""
+    from fitngp.fitting.ideal import IdealDensity
+
+    T = make_T(Rotation.from_euler("y", 90, degrees=True).as_matrix(), [0.45, 0.0, 0.005])
+    filled = trimesh.creation.cylinder(radius=5.0, height=20.0, sections=64).apply_scale(1e-3)
+    field = IdealDensity([filled], [T], table_z=0.0)
+    cfg = FitConfig(delta_in=0.001, delta_n=0.001)
+    seen = model_from_mesh(_spacer_mm(), "spacer", "revolution_flip", units_to_m=1e-3)
+    counted = model_from_mesh(_spacer_mm(), "spacer", "revolution_flip", units_to_m=1e-3, openness_tau=0.0)
+    f_seen = fitness_direct(field, seen, T[None], cfg)[0]
+    f_counted = fitness_direct(field, counted, T[None], cfg)[0]
+    assert f_seen > f_counted + 0.1 and f_seen > 0.6
+
+
 def test_wrong_symmetry_is_refused():
     box = trimesh.creation.box((20.0, 30.0, 10.0))
     model_from_mesh(box, "box", "dihedral:2", units_to_m=1e-3)

@@ -16,6 +16,17 @@ oriented by ray parity: a ray leaving a point along its outward normal crosses t
 even number of times; 5 rays per sample vote, so a missing face or a flipped triangle does not
 flip the answer. (Comparing with the centroid is wrong for a nut: its hole's normals point at
 the axis.)
+
+Hidden surface: a model's fitness samples are drawn where a camera can see. The bore of a tube
+lying on the table, or the blind end of a deep hole, is seen from no camera of the scan: the field
+cannot clear it, and a fitness that counts it scores the right part below a wrong one (on the
+realistic suite's r6 an aluminium spacer's bore, 32 % of its surface, read more matter 1 mm inside
+the bore than 1 mm inside the wall, and an M6 bolt won its place). Each candidate sample's
+*openness* is the fraction of the directions of its outward hemisphere along which a ray leaves
+the mesh without meeting it again (:func:`surface_openness`); a candidate is kept with probability
+``min(1, openness / openness_tau)`` (:data:`OPENNESS_TAU`). The kept samples are still i.i.d.
+(from the thinned density), so prefixes stay uniform subsets; a part whose every sample is open
+(a washer, a bolt, a bracket) keeps exactly the samples it had without the rule.
 """
 
 from __future__ import annotations
@@ -28,6 +39,11 @@ import numpy as np
 import trimesh
 
 from fitngp.fitting.symmetry import Symmetry, parse_symmetry
+
+OPENNESS_TAU = 0.5
+"""A surface sample is kept with probability min(1, openness / OPENNESS_TAU) (module doc): a nut's
+hole (openness 0.3-0.5 at its middle) keeps most of its samples, a lying spacer's bore (0.03-0.3)
+few; 0 turns the rule off."""
 
 UNITS_TO_M = {"m": 1.0, "cm": 0.01, "mm": 0.001, "um": 1e-6, "in": 0.0254}
 
@@ -132,6 +148,61 @@ def sample_surface(mesh: trimesh.Trimesh, n: int, seed: int = 0, check_normals: 
         flipped = int((~outward).sum())
         nrm = np.where(outward[:, None], nrm, -nrm)
     return pts.astype(np.float32), nrm.astype(np.float32), flipped
+
+
+def _hemisphere_directions(k: int) -> np.ndarray:
+    """(k, 3) near-uniform unit directions over the sphere (a Fibonacci lattice)."""
+    i = np.arange(k) + 0.5
+    z = 1.0 - 2.0 * i / k
+    r = np.sqrt(np.clip(1.0 - z * z, 0.0, None))
+    a = np.pi * (1.0 + 5.0 ** 0.5) * i
+    return np.stack([r * np.cos(a), r * np.sin(a), z], axis=1)
+
+
+def surface_openness(mesh: trimesh.Trimesh, points: np.ndarray, normals: np.ndarray,
+                     directions: int = 128) -> np.ndarray:
+    """(N,) for each surface point, the fraction of its outward hemisphere's directions along which
+    a ray leaves ``mesh`` without meeting it again: ~0.5-1 on convex faces, near 0 deep in a bore."""
+    P = np.asarray(points, float)
+    N = np.asarray(normals, float)
+    if len(P) == 0:
+        return np.zeros(0)
+    D = _hemisphere_directions(directions)
+    cos = N @ D.T
+    front = cos > 0.05   # grazing directions say nothing (a ray along the face hits its own edge)
+    pi, di = np.nonzero(front)
+    eps = 1e-4 * max(float(mesh.scale), 1e-6)
+    hit = mesh.ray.intersects_any(P[pi] + eps * N[pi], D[di])
+    escaped = np.zeros(front.shape)
+    escaped[pi, di] = ~hit
+    return escaped.sum(axis=1) / np.maximum(front.sum(axis=1), 1)
+
+
+def sample_open_surface(mesh: trimesh.Trimesh, n: int, seed: int = 0, tau: float = OPENNESS_TAU,
+                        max_rounds: int = 8) -> tuple[np.ndarray, np.ndarray, int, float]:
+    """``n`` samples of the surface a camera can see (module doc): (points, normals, flipped, the
+    fraction of area-weighted candidates kept). The first round's candidates are
+    :func:`sample_surface`'s, so a mesh with no hidden surface gets exactly those."""
+    if tau <= 0:
+        pts, nrm, flipped = sample_surface(mesh, n, seed=seed)
+        return pts, nrm, flipped, 1.0
+    rng = np.random.default_rng(seed + 104729)
+    kept_p, kept_n, flipped, drawn, kept = [], [], 0, 0, 0
+    for k in range(max_rounds):
+        pts, nrm, fl = sample_surface(mesh, n, seed=seed if k == 0 else seed + 7 * k + 1)
+        keep = rng.random(len(pts)) < np.clip(surface_openness(mesh, pts, nrm) / tau, 0.0, 1.0)
+        kept_p.append(pts[keep])
+        kept_n.append(nrm[keep])
+        flipped += fl
+        drawn += len(pts)
+        kept += int(keep.sum())
+        if kept >= n:
+            break
+    P, N = np.concatenate(kept_p)[:n], np.concatenate(kept_n)[:n]
+    if len(P) < n:   # all but hidden (a closed shell seen from inside?): take the rest as drawn
+        extra, extra_n, _ = sample_surface(mesh, n - len(P), seed=seed + 99991)
+        P, N = np.concatenate([P, extra]), np.concatenate([N, extra_n])
+    return P, N, flipped, kept / max(drawn, 1)
 
 
 def _symmetry_residual(points: np.ndarray, check: np.ndarray, G: np.ndarray) -> tuple[float, float]:
@@ -251,8 +322,12 @@ def _dihedral_x(mesh: trimesh.Trimesh, T: np.ndarray, symmetry: Symmetry, seed: 
 
 def model_from_mesh(mesh: trimesh.Trimesh, name: str, symmetry: Symmetry | str = "none", *,
                     units_to_m: float = 1.0, n_points: int = 1280, seed: int = 0, source: str = "",
-                    check_symmetry: bool = True, axis: np.ndarray | Sequence[float] | None = None) -> ObjectModel:
+                    check_symmetry: bool = True, axis: np.ndarray | Sequence[float] | None = None,
+                    openness_tau: float = OPENNESS_TAU) -> ObjectModel:
     """An :class:`ObjectModel` from a mesh in any units (``units_to_m`` converts to metres).
+
+    Its ``points`` are drawn from the surface a camera can see (``openness_tau``, module doc);
+    ``meta["open_fraction"]`` is the fraction of the area-weighted candidates kept.
 
     The mesh may be in any frame (``axis``: the symmetry axis in it, default its z): the model is
     moved into its canonical frame (:func:`canonical_frame`; ``ObjectModel.file_T_model``).
@@ -289,7 +364,7 @@ def model_from_mesh(mesh: trimesh.Trimesh, name: str, symmetry: Symmetry | str =
     file_T_model = canonical_frame(mesh, symmetry, axis, seed)
     if not np.array_equal(file_T_model, np.eye(4)):
         mesh.apply_transform(np.linalg.inv(file_T_model))
-    pts, nrm, flipped = sample_surface(mesh, n_points, seed=seed)
+    pts, nrm, flipped, open_fraction = sample_open_surface(mesh, n_points, seed=seed, tau=openness_tau)
     try:
         hull = mesh.convex_hull.vertices
     except Exception:  # qhull on a degenerate (flat) mesh
@@ -311,7 +386,7 @@ def model_from_mesh(mesh: trimesh.Trimesh, name: str, symmetry: Symmetry | str =
                              f"(a direction in the mesh file's frame)")
     return ObjectModel(name=name, symmetry=symmetry, mesh=mesh, points=pts, normals=nrm, diameter=diameter,
                        extents=np.asarray(mesh.extents, float), source=source, normals_flipped=flipped,
-                       file_T_model=file_T_model)
+                       file_T_model=file_T_model, meta={"open_fraction": open_fraction})
 
 
 def load_model(path: str | Path, name: str | None = None, symmetry: Symmetry | str = "none", units: str = "mm",
