@@ -150,7 +150,7 @@ def sample_surface(mesh: trimesh.Trimesh, n: int, seed: int = 0, check_normals: 
     return pts.astype(np.float32), nrm.astype(np.float32), flipped
 
 
-def _hemisphere_directions(k: int) -> np.ndarray:
+def _sphere_directions(k: int) -> np.ndarray:
     """(k, 3) near-uniform unit directions over the sphere (a Fibonacci lattice)."""
     i = np.arange(k) + 0.5
     z = 1.0 - 2.0 * i / k
@@ -167,7 +167,7 @@ def surface_openness(mesh: trimesh.Trimesh, points: np.ndarray, normals: np.ndar
     N = np.asarray(normals, float)
     if len(P) == 0:
         return np.zeros(0)
-    D = _hemisphere_directions(directions)
+    D = _sphere_directions(directions)
     cos = N @ D.T
     front = cos > 0.05   # grazing directions say nothing (a ray along the face hits its own edge)
     pi, di = np.nonzero(front)
@@ -193,7 +193,8 @@ def sample_open_surface(mesh: trimesh.Trimesh, n: int, seed: int = 0, tau: float
         keep = rng.random(len(pts)) < np.clip(surface_openness(mesh, pts, nrm) / tau, 0.0, 1.0)
         kept_p.append(pts[keep])
         kept_n.append(nrm[keep])
-        flipped += fl
+        if k == 0:   # the normals' repair, as the samples without the rule would report it
+            flipped = fl
         drawn += len(pts)
         kept += int(keep.sum())
         if kept >= n:
