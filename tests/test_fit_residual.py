@@ -68,16 +68,23 @@ def test_a_small_part_touching_a_fitted_one_is_found_in_what_it_leaves(scene):
     assert report["residual"]["unexplained"] and not report.get("unexplained")
 
 
+def _nut_beside_rod(*more: tuple[trimesh.Trimesh, np.ndarray]):
+    """(the M8 nut, its pose, the ideal density of the nut 0.6 mm from an unknown 60 mm rod standing
+    on the table, and of ``more`` (mesh, pose) pairs)."""
+    nut = next(m for m in load_catalogue(ROOT / "config" / "objects" / "m8.yaml").models if m.name == "m8_nut")
+    T_nut = make_T(np.eye(3), [0.45, 0.0, 0.0034])
+    rod = trimesh.creation.cylinder(radius=0.004, height=0.060)
+    T_rod = make_T(np.eye(3), [0.45 + 0.0072 + 0.0006 + 0.004, 0.0, 0.030])
+    meshes, poses = [nut.mesh, rod, *(m for m, _ in more)], [T_nut, T_rod, *(T for _, T in more)]
+    return nut, T_nut, IdealDensity(meshes, poses, table_z=0.0)
+
+
 def test_a_part_beside_matter_no_model_explains_is_found_from_the_clusters_seeds():
     """A nut 0.6 mm from an unknown rod standing on the table: one cluster, four times the nut's
     volume, where the first pass, its hypotheses started at the cluster's centre, accepts nothing;
     fitted again from the cluster's k-means seeds (fit.split_seeds), the nut is taken on its own
     fitness and clutter, and the cluster leaves the unexplained list."""
-    nut = next(m for m in load_catalogue(ROOT / "config" / "objects" / "m8.yaml").models if m.name == "m8_nut")
-    T_nut = make_T(np.eye(3), [0.45, 0.0, 0.0034])
-    block = trimesh.creation.cylinder(radius=0.004, height=0.060)
-    T_block = make_T(np.eye(3), [0.45 + 0.0072 + 0.0006 + 0.004, 0.0, 0.030])
-    ideal = IdealDensity([nut.mesh, block], [T_nut, T_block], table_z=0.0)
+    nut, T_nut, ideal = _nut_beside_rod()
     props, _ = propose_from_density(ideal, np.array([0.40, -0.05, 0.0]), np.array([0.50, 0.05, 0.03]), 0.0)
     assert len(props) == 1 and props[0].volume_mm3 > 3.0 * nut.volume_mm3
     cfg = replace(FitConfig(), split_min_mm3=1000.0)
@@ -99,13 +106,8 @@ def test_only_the_largest_unexplained_clusters_are_fitted_again():
     the rod stays unfound; the default cap takes both."""
     from fitngp.fitting.residual import split_proposals
 
-    nut = next(m for m in load_catalogue(ROOT / "config" / "objects" / "m8.yaml").models if m.name == "m8_nut")
-    T_nut = make_T(np.eye(3), [0.45, 0.0, 0.0034])
-    rod = trimesh.creation.cylinder(radius=0.004, height=0.060)
-    T_rod = make_T(np.eye(3), [0.45 + 0.0072 + 0.0006 + 0.004, 0.0, 0.030])
     block = trimesh.creation.box((0.030, 0.030, 0.010))
-    T_block = make_T(np.eye(3), [0.45, -0.035, 0.005])
-    ideal = IdealDensity([nut.mesh, rod, block], [T_nut, T_rod, T_block], table_z=0.0)
+    nut, _, ideal = _nut_beside_rod((block, make_T(np.eye(3), [0.45, -0.035, 0.005])))
     props, _ = propose_from_density(ideal, np.array([0.40, -0.06, 0.0]), np.array([0.50, 0.05, 0.07]), 0.0)
     assert len(props) == 2 and props[0].volume_mm3 > props[1].volume_mm3   # the block's is the larger
     cfg = replace(FitConfig(), split_min_mm3=1000.0)
@@ -119,11 +121,7 @@ def test_the_split_pass_reports_its_progress_and_a_stop_reaches_it():
     """The split pass can take minutes: it reports its own fraction as ``split`` after the first
     pass's ``fit`` reached 1, up to 1; a caller whose progress raises (the cell's stop check) ends the
     fit inside that pass."""
-    nut = next(m for m in load_catalogue(ROOT / "config" / "objects" / "m8.yaml").models if m.name == "m8_nut")
-    T_nut = make_T(np.eye(3), [0.45, 0.0, 0.0034])
-    rod = trimesh.creation.cylinder(radius=0.004, height=0.060)
-    T_rod = make_T(np.eye(3), [0.45 + 0.0072 + 0.0006 + 0.004, 0.0, 0.030])
-    ideal = IdealDensity([nut.mesh, rod], [T_nut, T_rod], table_z=0.0)
+    nut, _, ideal = _nut_beside_rod()
     props, _ = propose_from_density(ideal, np.array([0.40, -0.05, 0.0]), np.array([0.50, 0.05, 0.03]), 0.0)
     cfg = replace(FitConfig(), split_min_mm3=1000.0)
     calls: list[tuple[str, float]] = []
@@ -137,7 +135,7 @@ def test_the_split_pass_reports_its_progress_and_a_stop_reaches_it():
     assert set(phases[k:]) <= {"split", "residual"}
 
     class Stop(Exception):
-        pass
+        """What the cell's stop check raises inside a progress callback."""
 
     def stop_in_split(ph: str, f: float) -> None:
         if ph == "split":
