@@ -74,7 +74,7 @@ def test_an_interrupted_field_resumes_to_the_uninterrupted_one(finished, tmp_pat
     loop's state are in the checkpoint)."""
     ds = finished[0]
     cfg = tiny_config(max_steps=30, voxel_schedule=(0.004,), schedule_at=(0.0,), eval_every_steps=10,
-                      warmup_steps=8, refine_poses=True, pose_start=0.2)
+                      checkpoint_every_steps=20, warmup_steps=8, refine_poses=True, pose_start=0.2)
     clean, _ = train_field(ds, cfg, tmp_path / "clean")
     polls = [0]
 

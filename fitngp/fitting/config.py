@@ -67,9 +67,12 @@ class FieldConfig:
     lambda_entropy: float = option(0.001, "weight of the binary entropy of each ray's object opacity", ge=0)
     lambda_tv: float = option(1e-4, "weight of total variation of the density (sampled voxels)", ge=0)
     holdout_every: int = option(10, "every N-th frame is held out for PSNR (0 = none)", ge=0)
-    eval_every_steps: int = option(50, "steps between held-out evaluations (and checkpoints; 0: every "
+    eval_every_steps: int = option(50, "steps between held-out evaluations (0: every "
                                        "eval_every_s seconds, which makes the guardrail depend on the machine)", ge=0)
     eval_every_s: float = option(15.0, "seconds between held-out evaluations when eval_every_steps is 0", gt=0)
+    checkpoint_every_steps: int = option(200, "steps between the global field's periodic checkpoints, written at "
+                                              "the first held-out evaluation this far past the last (a stop and "
+                                              "the end always write one; 0: at every evaluation)", ge=0)
     voxel_grace_steps: int = option(60, "steps after a resolution change before the pose guardrail compares "
                                         "held-out PSNR again", ge=0)
     eval_downscale: int = option(4, "held-out views are rendered at this downscale of the full image", ge=1)

@@ -68,6 +68,8 @@ class RenderConfig:
     specular: float = option(0.6, "specular strength of metal parts", ge=0, le=5)
     distortion: tuple[float, float, float, float, float] = option(
         (0.0, 0.0, 0.0, 0.0, 0.0), "TRUE lens distortion k1 k2 p1 p2 k3 (OpenCV)")
+    threads: int = option(0, "raycast: threads for the table's and patches' per-ray work (0 = all cores; the "
+                             "image is the same for any count)", ge=0, le=256)
     engine: str = option("raycast", "raycast (fast, the tests') or pbr (Mitsuba path tracer: pip install "
                          "-e '.[pbr]')", choices=("raycast", "pbr"))
     pbr_spp: int = option(16, "pbr: samples per pixel", ge=1, le=4096)

@@ -25,6 +25,7 @@ instance mask (0 = table / nothing, i + 1 = ``scene.objects[i]``) and geometric 
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -41,6 +42,7 @@ WALL_RGB = np.array([0.18, 0.18, 0.2])
 METAL_SHININESS = 60.0
 MATTE_SHININESS = 20.0
 SHADOW_EPS = 2e-5        # m: shadow rays start this far off the surface
+_MIN_CHUNK = 20000       # rays: below this a thread's share costs more to hand over than to compute
 _GAMMA_LUT = (np.linspace(0.0, 1.0, 16384) ** (1 / 2.2) * 255.0).astype(np.float32)
 
 
@@ -189,6 +191,8 @@ class Renderer:
         self.table_h = 0.0  # table z relative to the origin
         self.shadow_boxes = self._shadow_boxes()
         self._ray_cache: dict = {}
+        self._threads = self.cfg.threads or os.cpu_count() or 1
+        self._executor = None
         self.materials = np.array([o.material in ("metal", "steel", "aluminium") for o in scene.objects], bool)
         self.colours = np.array([o.colour for o in scene.objects], float).reshape(-1, 3)
 
@@ -266,7 +270,29 @@ class Renderer:
     # ---------------------------------------------------------------------------------------
     def _planes(self, o: np.ndarray, d: np.ndarray, du: np.ndarray, dv: np.ndarray, scale: float):
         """Analytic hits of the table and patches: t (N,), which (N,) (-1 none, 0 table, k+1
-        patch k), albedo (N, 3), normal (N, 3) facing the camera."""
+        patch k), albedo (N, 3), normal (N, 3) facing the camera.
+
+        Every ray's result depends on that ray alone, so the rays are split over
+        ``RenderConfig.threads`` threads (numpy and OpenCV release the GIL in their loops): the
+        same image, in about half the time on two cores."""
+        n = len(d)
+        k = self._threads if n >= 2 * _MIN_CHUNK else 1
+        if k <= 1:
+            return self._planes_rays(o, d, du, dv, scale)
+        cuts = np.linspace(0, n, min(k, n // _MIN_CHUNK) + 1).astype(int)
+        parts = list(self._pool().map(lambda ab: self._planes_rays(o, d[ab[0]:ab[1]], du[ab[0]:ab[1]],
+                                                                     dv[ab[0]:ab[1]], scale),
+                                      zip(cuts[:-1], cuts[1:])))
+        return tuple(np.concatenate([p[i] for p in parts]) for i in range(4))
+
+    def _pool(self):
+        if self._executor is None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._executor = ThreadPoolExecutor(self._threads, thread_name_prefix="fitngp-render")
+        return self._executor
+
+    def _planes_rays(self, o: np.ndarray, d: np.ndarray, du: np.ndarray, dv: np.ndarray, scale: float):
         n = len(d)
         t = np.full(n, np.inf)
         which = np.full(n, -1, np.int64)

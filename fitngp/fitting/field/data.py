@@ -71,25 +71,35 @@ def box_rays(dataset: Dataset, frames: list[int], poses: np.ndarray, box_min: np
     enters the box and reaches the table plane (``box_min[2]``) inside its footprint shrunk by
     ``margin`` — so every ray ends inside the box and no background model is needed."""
     fr_l, dirs_l, rgb_l, pix_l, tex_l = [], [], [], [], []
-    cache: dict[Intrinsics, np.ndarray] = {}
+    cache: dict[Intrinsics, tuple[np.ndarray, np.ndarray]] = {}
     lo = np.asarray(box_min, float)
     hi = np.asarray(box_max, float)
+    foot = np.array([[lo[0] + margin, lo[1] + margin], [hi[0] - margin, lo[1] + margin],
+                     [hi[0] - margin, hi[1] - margin], [lo[0] + margin, hi[1] - margin]])
     for i in frames:
         f = dataset.frames[i]
         K = intrinsics_at(f.intrinsics, factor)
         if K not in cache:
-            cache[K] = camera_dirs(K)
-        dc = cache[K]
+            dc0 = camera_dirs(K)
+            cache[K] = (dc0, dc0[:, :2].astype(np.float64) / dc0[:, 2:].astype(np.float64))
+        dc, xy_n = cache[K]
         T = poses[i]
-        d = dc @ T[:3, :3].T
         o = T[:3, 3]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            tp = (lo[2] - o[2]) / d[:, 2]
-        hit = o[None, :2] + tp[:, None] * d[:, :2]
-        keep = (d[:, 2] < -1e-6) & np.all(hit >= lo[:2] + margin, 1) & np.all(hit <= hi[:2] - margin, 1)
+        R = T[:3, :3]
+        cand = _footprint_pixels(xy_n, R, o, foot, lo[2])
+        # the exact test on the candidates only, a column at a time (the (H·W, 3) float64
+        # product and the reductions over its short axis were most of a local field's set-up)
+        dcc = dc if cand is None else dc[cand]
+        dz = dcc @ R[2]
+        down = np.nonzero(dz < -1e-6)[0]
+        dd = dcc[down]
+        tp = (lo[2] - o[2]) / dz[down]
+        hx = o[0] + tp * (dd @ R[0])
+        hy = o[1] + tp * (dd @ R[1])
+        inside = (hx >= lo[0] + margin) & (hx <= hi[0] - margin) & (hy >= lo[1] + margin) & (hy <= hi[1] - margin)
+        idx = down[inside] if cand is None else cand[down[inside]]
         # the ray must come from above the box top or through its sides before the plane: a ray
         # whose plane hit is in the footprint necessarily crosses the box, so this suffices
-        idx = np.nonzero(keep)[0]
         if not idx.size:
             continue
         key = (i, factor)
@@ -109,7 +119,14 @@ def box_rays(dataset: Dataset, frames: list[int], poses: np.ndarray, box_min: np
         dirs_l.append(dc[idx])
         rgb_l.append(img.reshape(-1, 3)[idx])
         pix_l.append(idx)
-        tex_l.append(texture_magnitude(img).reshape(-1)[idx])
+        tex_key = ("texture", i, factor)
+        if images is not None and tex_key in images:
+            tex = images[tex_key]
+        else:
+            tex = texture_magnitude(img).reshape(-1)
+            if images is not None:
+                images[tex_key] = tex
+        tex_l.append(tex[idx])
     if not fr_l:
         raise DatasetError(f"{dataset.root}: no pixel of the training views sees the table inside the field's box "
                            f"{np.round(lo, 3).tolist()} – {np.round(hi, 3).tolist()}; check the box or the poses")
@@ -118,6 +135,26 @@ def box_rays(dataset: Dataset, frames: list[int], poses: np.ndarray, box_min: np
                     torch.from_numpy(np.concatenate(rgb_l)).to(device),
                     torch.from_numpy(np.concatenate(pix_l)).to(device),
                     torch.from_numpy(np.concatenate(tex_l)).to(device))
+
+
+def _footprint_pixels(xy_n: np.ndarray, R: np.ndarray, o: np.ndarray, foot: np.ndarray, z: float
+                      ) -> np.ndarray | None:
+    """The pixels (indices into ``xy_n``, the pixels' undistorted normalised coordinates) whose
+    normalised coordinates lie in the bounding box of the footprint ``foot`` (4, 2) on the plane
+    at height ``z`` as the camera (``R``, ``o``: camera to base) sees it: a superset of the pixels
+    whose ray ends in the footprint (the plane's image of a convex polygon wholly in front of the
+    camera is the convex hull of its corners' images). None when that does not hold (the camera
+    at or under the plane, a corner behind it): then every pixel is a candidate."""
+    if o[2] <= z:
+        return None
+    P = np.column_stack([foot, np.full(len(foot), z)]) - o
+    pc = P @ R  # camera-frame corners (R's columns are the camera axes in the base frame)
+    if np.any(pc[:, 2] <= 1e-9):
+        return None
+    uv = pc[:, :2] / pc[:, 2:]
+    pad = 1e-6  # in normalised units (~1e-3 px): the exact test that follows decides
+    a, b = uv.min(0) - pad, uv.max(0) + pad
+    return np.nonzero((xy_n[:, 0] >= a[0]) & (xy_n[:, 0] <= b[0]) & (xy_n[:, 1] >= a[1]) & (xy_n[:, 1] <= b[1]))[0]
 
 
 def texture_magnitude(img: np.ndarray) -> np.ndarray:

@@ -694,6 +694,7 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
         snapshot, snapshot_has_pose_steps = restored_loop["snapshot"], restored_loop["snapshot_has_pose_steps"]
         align_next = restored_loop["align_next"]
     samples_total = 0.0
+    last_checkpoint = tr.step
     streaming = intake is not None
 
     def take_in() -> None:
@@ -835,7 +836,9 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
                 keep_snapshots.append({"elapsed": elapsed(), "step": tr.step, "psnr": psnr,
                                        "samples": samples_total, "model": copy.deepcopy(model.grid_state()),
                                        "poses": _get_poses(poses)})
-            save()
+            if cfg.checkpoint_every_steps == 0 or tr.step - last_checkpoint >= cfg.checkpoint_every_steps:
+                save()  # each write costs ~0.25 s on 2 cores: every 50 steps it was 3 % of the job
+                last_checkpoint = tr.step
     global_time = time.perf_counter() - t_loop0
     global_steps = tr.step - steps0
     if intake is not None and streaming and stopped_by != "stopped":
