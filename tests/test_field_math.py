@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from scipy.spatial.transform import Rotation
 
-from fitngp.fitting.field.grid import DenseGrid
-from fitngp.fitting.field.model import FieldModel, RayBundle, _distortion
+from fitngp.fitting.field.grid import DenseGrid, Texture2D
+from fitngp.fitting.field.model import FieldModel, RayBundle, _cell_max, _dilate, _distortion
 from fitngp.fitting.field.poses import PoseCorrections, predict_corrections, rotvec_to_matrix
 
 
@@ -32,6 +33,31 @@ def test_grid_gradient_matches_finite_differences():
     idx, w = g._corners(q)
     expect = torch.zeros_like(grad[:, 0]).index_add(0, idx.reshape(-1), w.reshape(-1))
     assert torch.allclose(grad[:, 0], expect, atol=1e-6)
+
+
+def test_table_texture_is_bilinear_with_the_gradient_of_its_weights():
+    tex = Texture2D(torch.tensor([0.3, -0.15]), torch.tensor([0.6, 0.15]), 0.01, 2)
+    X, Y = tex.shape
+    gx = torch.linspace(0.3, 0.6, X)[:, None].expand(X, Y)
+    gy = torch.linspace(-0.15, 0.15, Y)[None, :].expand(X, Y)
+    tex.data.data.copy_(torch.stack([2 * gx - gy, gx + 3 * gy + 1], -1).reshape(-1, 2))
+    q = (torch.rand(500, 2) * 0.3 + torch.tensor([0.3, -0.15])).requires_grad_()
+    out = tex(q)
+    assert torch.allclose(out, torch.stack([2 * q[:, 0] - q[:, 1], q[:, 0] + 3 * q[:, 1] + 1], 1), atol=1e-5)
+    out[:, 0].sum().backward()
+    assert torch.allclose(q.grad, torch.tensor([2.0, -1.0]).expand(500, 2), atol=1e-3)
+    # each texel's gradient is the sum of the bilinear weights it got
+    assert abs(float(tex.data.grad[:, 0].sum()) - 500.0) < 1e-3 and float(tex.data.grad[:, 1].abs().sum()) == 0.0
+
+
+def test_occupancy_cell_max_and_dilation_are_the_max_pools():
+    g = torch.Generator().manual_seed(0)
+    for shape in [(31, 17, 9), (2, 2, 2), (5, 1, 3), (1, 1, 1), (40, 3, 1)]:
+        v = torch.rand(shape, generator=g) ** 8 * 100
+        if min(shape) >= 2:
+            assert torch.equal(_cell_max(v), F.max_pool3d(v[None, None], 2, 1)[0, 0])
+        occ = torch.rand(shape, generator=g) > 0.9
+        assert torch.equal(_dilate(occ), F.max_pool3d(occ.float()[None, None], 3, 1, 1)[0, 0] > 0)
 
 
 def test_rotvec_matches_scipy_and_is_smooth_at_zero():

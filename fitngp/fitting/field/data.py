@@ -69,7 +69,10 @@ def box_rays(dataset: Dataset, frames: list[int], poses: np.ndarray, box_min: np
              factor: int, device: torch.device, margin: float = 0.0, images: dict | None = None) -> RayTable:
     """All pixels of ``frames`` (at 1/``factor`` resolution) whose ray under ``poses[i]``
     enters the box and reaches the table plane (``box_min[2]``) inside its footprint shrunk by
-    ``margin`` — so every ray ends inside the box and no background model is needed."""
+    ``margin`` — so every ray ends inside the box and no background model is needed.
+
+    ``images``: a cache shared between calls, keyed ``(frame, factor)`` for the decoded images and
+    ``("texture", frame, factor)`` for their gradient magnitude."""
     fr_l, dirs_l, rgb_l, pix_l, tex_l = [], [], [], [], []
     cache: dict[Intrinsics, tuple[np.ndarray, np.ndarray]] = {}
     lo = np.asarray(box_min, float)

@@ -13,7 +13,6 @@ from __future__ import annotations
 import math
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 # corner offsets (dx, dy, dz) in the order the weights below are built
@@ -134,4 +133,7 @@ class Texture2D(nn.Module):
         idx = torch.stack([base, base + 1, base + Y, base + Y + 1], 1)
         fx, fy = f[:, 0:1], f[:, 1:2]
         w = torch.cat([(1 - fx) * (1 - fy), (1 - fx) * fy, fx * (1 - fy), fx * fy], 1)
-        return F.embedding_bag(idx, self.data, per_sample_weights=w, mode="sum")
+        # the gather of DenseGrid: embedding_bag's backward sorts the indices, 10.2 ms against
+        # 4.7 ms forward + backward for 4096 points on the 0.5 mm level (one CPU thread)
+        vals = self.data.index_select(0, idx.reshape(-1)).view(idx.shape[0], 4, self.channels)
+        return (vals * w[:, :, None]).sum(1)

@@ -146,12 +146,11 @@ class FieldModel(nn.Module):
         whatever their density (cells no training view has looked at yet, while a scan streams in).
         ``threshold``: one for every cell, or a tensor of the occupancy grid's shape.
         """
-        s = self.vertex_sigma()[None, None]
-        cell_max = F.max_pool3d(s, kernel_size=2, stride=1)
+        cell_max = _cell_max(self.vertex_sigma())
         occ = (1 - torch.exp(-cell_max * self.step)) > threshold
         if dilate:
-            occ = F.max_pool3d(occ.float(), kernel_size=3, stride=1, padding=1) > 0
-        self.occupancy = occ[0, 0] if keep is None else occ[0, 0] | keep
+            occ = _dilate(occ)
+        self.occupancy = occ if keep is None else occ | keep
         self._update_top()
         return float(self.occupancy.float().mean())
 
@@ -295,6 +294,27 @@ class FieldModel(nn.Module):
             oc = opacity.clamp(1e-4, 1 - 1e-4)
             out["entropy"] = -(oc * torch.log(oc) + (1 - oc) * torch.log(1 - oc))
         return out
+
+
+def _cell_max(v: torch.Tensor) -> torch.Tensor:
+    """(X, Y, Z) vertex values → (X−1, Y−1, Z−1) the largest of each cell's 8 vertices: a
+    2×2×2 max pool, one axis at a time (on one CPU thread ~10× faster than ``max_pool3d``)."""
+    v = torch.maximum(v[1:], v[:-1])
+    v = torch.maximum(v[:, 1:], v[:, :-1])
+    return torch.maximum(v[:, :, 1:], v[:, :, :-1])
+
+
+def _dilate(occ: torch.Tensor) -> torch.Tensor:
+    """A bool (X, Y, Z) grid grown by one cell along every axis and diagonal (a 3×3×3 max pool
+    with zero padding), one axis at a time."""
+    for a in range(3):
+        grown = occ.clone()
+        n = occ.shape[a]
+        if n > 1:
+            grown.narrow(a, 1, n - 1).logical_or_(occ.narrow(a, 0, n - 1))
+            grown.narrow(a, 0, n - 1).logical_or_(occ.narrow(a, 1, n - 1))
+        occ = grown
+    return occ
 
 
 def _distortion(rid, t, w, t_final, t_end, step, B, t0):

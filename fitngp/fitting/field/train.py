@@ -865,7 +865,8 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
         hold = _HoldOut(dataset, hold_frames, cfg.eval_downscale, dev)
         hold.align, hold.appearance = align, appearance
         truth_cams = _truth_cameras(dataset, _load_truth(dataset.root))
-        images = {(to_frame[i], f): v for (i, f), v in images.items() if to_frame[i] >= 0}
+        # keys (frame, factor) and ("texture", frame, factor) (data.box_rays): the frame is k[-2]
+        images = {(*k[:-2], to_frame[k[-2]], k[-1]): v for k, v in images.items() if to_frame[k[-2]] >= 0}
     model.update_occupancy(cfg.occupancy_threshold, dilate=False)
     final_psnr = hold.psnr(model, poses, train_frames, full=True)
     refined = poses.refined()
