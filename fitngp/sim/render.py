@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -192,7 +193,7 @@ class Renderer:
         self.shadow_boxes = self._shadow_boxes()
         self._ray_cache: dict = {}
         self._threads = self.cfg.threads or os.cpu_count() or 1
-        self._executor = None
+        self._executor: Any = None  # a ThreadPoolExecutor, made on the first large call
         self.materials = np.array([o.material in ("metal", "steel", "aluminium") for o in scene.objects], bool)
         self.colours = np.array([o.colour for o in scene.objects], float).reshape(-1, 3)
 
