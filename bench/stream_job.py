@@ -54,7 +54,7 @@ def measure(run: Path) -> dict:
     """Times and results of a finished run folder."""
     images = sorted((run / "scan" / "images").glob("*"), key=lambda p: p.stat().st_mtime)
     poses_p = run / "poses.json"
-    out: dict = {"run": str(run), "views": len(images)}
+    out: dict = {"run": f"{run.parent.name}/{run.name}", "views": len(images)}  # mode/run: the work folder is temporary
     if images:
         out["scan_span_s"] = round(images[-1].stat().st_mtime - images[0].stat().st_mtime, 1)
     if images and poses_p.is_file():

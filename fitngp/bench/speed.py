@@ -177,7 +177,8 @@ def time_stages(cfg: Any, scan_data: Path, work: Path, device: str,
         log(f"  {device}: {stage.value} {seconds[stage.value]:.1f} s")
     field = json.loads((run.field_dir / "report.json").read_text())
     fit = json.loads((run.root / "fit_report.json").read_text())
-    return {"device": device, "stages_s": seconds, "run": str(run.root),
+    # the run folder relative to speed.json's folder: the JSON names no machine's path
+    return {"device": device, "stages_s": seconds, "run": f"{work.name}/{run.root.name}",
             "field": {k: field.get(k) for k in ("device", "steps", "stopped_by", "elapsed_s", "rays_per_s",
                                                  "samples_per_s", "samples_per_ray", "held_out_psnr",
                                                  "occupied_fraction")},
