@@ -275,7 +275,7 @@ class Renderer:
 
         Every ray's result depends on that ray alone, so the rays are split over
         ``RenderConfig.threads`` threads (numpy and OpenCV release the GIL in their loops): the
-        same image, in about half the time on two cores."""
+        same image; a whole 640×480 view 0.418 → 0.362 s on two cores."""
         n = len(d)
         k = self._threads if n >= 2 * _MIN_CHUNK else 1
         if k <= 1:

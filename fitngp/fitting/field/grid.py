@@ -76,11 +76,7 @@ class DenseGrid(nn.Module):
     def forward(self, points: torch.Tensor) -> torch.Tensor:
         """(N, 3) metres → (N, C) trilinear interpolation."""
         idx, w = self._corners(points)
-        # gather 8 rows, weighted sum. Forward + backward, 40k points × 12 channels on this CPU:
-        # this 106 ms, bmm 122 ms, embedding_bag 102 ms in isolation but its backward sorts the
-        # indices (2× slower inside a training step), a custom autograd.Function 97 ms
-        vals = self.data.index_select(0, idx.reshape(-1)).view(idx.shape[0], 8, self.channels)
-        return (vals * w[:, :, None]).sum(1)
+        return _weighted_rows(self.data, idx, w)
 
     def vertex_values(self) -> torch.Tensor:
         """(X, Y, Z, C) view of the table."""
@@ -133,7 +129,17 @@ class Texture2D(nn.Module):
         idx = torch.stack([base, base + 1, base + Y, base + Y + 1], 1)
         fx, fy = f[:, 0:1], f[:, 1:2]
         w = torch.cat([(1 - fx) * (1 - fy), (1 - fx) * fy, fx * (1 - fy), fx * fy], 1)
-        # the gather of DenseGrid: embedding_bag's backward sorts the indices, 10.2 ms against
-        # 4.7 ms forward + backward for 4096 points on the 0.5 mm level (one CPU thread)
-        vals = self.data.index_select(0, idx.reshape(-1)).view(idx.shape[0], 4, self.channels)
-        return (vals * w[:, :, None]).sum(1)
+        # embedding_bag here took 10.2 ms forward + backward for 4096 points on the 0.5 mm level
+        # against 4.7 ms (one CPU thread): its backward sorts the indices
+        return _weighted_rows(self.data, idx, w)
+
+
+def _weighted_rows(data: torch.Tensor, idx: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """(N, C): for each point the rows ``idx`` (N, K) of the flat table ``data`` weighted by ``w``
+    (N, K) and summed; its backward is one ``index_add`` into a dense gradient.
+
+    Forward + backward, 40k points × 12 channels × 8 corners on this CPU: this 106 ms, bmm 122 ms,
+    embedding_bag 102 ms in isolation but its backward sorts the indices (2× slower inside a
+    training step), a custom autograd.Function 97 ms."""
+    vals = data.index_select(0, idx.reshape(-1)).view(idx.shape[0], idx.shape[1], data.shape[1])
+    return (vals * w[:, :, None]).sum(1)
