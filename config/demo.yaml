@@ -5,6 +5,8 @@ extends: sim.yaml
 camera:
   hand_eye_file: runs/calibration/hand_eye.yaml
 field:
-  # one torch thread: on these shared 2-core machines a second thread made the field's small
-  # elementwise ops slower (13.7 ms vs 29 ms measured, docs/field.md)
+  # one torch thread: beside a busy core, two made the field 1.7x slower (docs/field.md)
   threads: 1
+  # the second core through Python threads instead: each global step's batch in two parts at
+  # once (no slower beside a busy core), and the local fields two at a time (field.local_workers)
+  step_threads: 2

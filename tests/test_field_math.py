@@ -118,6 +118,45 @@ def test_empty_field_renders_the_table_at_the_plane_and_pruning_skips_samples():
     assert int(m.render(RayBundle(o, d))["n_samples"]) == 0
 
 
+
+def test_the_two_level_sampling_keeps_exactly_the_samples_of_every_candidate(monkeypatch):
+    """FieldModel.sample tests groups of samples against a coarse occupancy grown by one coarse
+    cell before it tests each sample: the same (ray, t) in the same order as testing them all,
+    for rays from above, grazing ones, ones from inside and outside the box, non-unit directions,
+    with jitter, on an occupancy of a few small clusters (a cell or two wide) and a mostly full one."""
+    import fitngp.fitting.field.model as fm
+
+    g = torch.Generator().manual_seed(3)
+    m = FieldModel([0.0, -0.05, 0.0], [0.1, 0.05, 0.04], 0.002)
+    occ = torch.zeros_like(m.occupancy)
+    for x, y, z in [(3, 4, 0), (20, 30, 2), (21, 30, 3), (49, 49, 19), (10, 12, 5), (30, 7, 1)]:
+        occ[x, y, z] = True                    # single cells, some on the grid's edge
+    occ[35:38, 20:24, 0:4] = True              # a small part
+    n = 3000
+    o = torch.cat([torch.rand(n, 3, generator=g) * torch.tensor([0.3, 0.3, 0.3]) + torch.tensor([-0.1, -0.15, 0.05]),
+                   torch.rand(n, 3, generator=g) * torch.tensor([0.1, 0.1, 0.04]) + torch.tensor([0.0, -0.05, 0.0])])
+    aim = torch.rand(2 * n, 3, generator=g) * torch.tensor([0.1, 0.1, 0.0]) + torch.tensor([0.0, -0.05, 0.0])
+    d = aim - o + 0.02 * torch.randn(2 * n, 3, generator=g)
+    d = d / d.norm(dim=1, keepdim=True) * torch.where(torch.rand(2 * n, 1, generator=g) < 0.3, 1.7, 1.0)
+    X, Y, Z = occ.shape
+    cx, cy, cz = torch.meshgrid(torch.arange(X), torch.arange(Y), torch.arange(Z), indexing="ij")
+    dist = ((cx - 25.0) ** 2 + (cy - 25.0) ** 2 + (cz - 4.0) ** 2).sqrt()
+    shell = (dist > 6.0) & (dist < 7.0)        # a hollow part: thin walls, empty inside
+    coarse = fm.COARSE_CELLS
+    for occupancy in (occ, shell):
+        m.occupancy = occupancy
+        m._update_top()
+        t0, t1, valid, _ = m.ray_limits(o, d)
+        got = {}
+        for cells in (coarse, 1):              # 1: no coarse level, every candidate tested
+            monkeypatch.setattr(fm, "COARSE_CELLS", cells)
+            got[cells] = m.sample(o, d, t0, t1, valid, True, torch.Generator().manual_seed(9), max_candidates=1 << 16)
+        assert m._coarse is not None and m._coarse[3] < 0.5     # the coarse level was used
+        (r2, t2), (r1, t1s) = got[coarse], got[1]
+        assert len(r1) > 100
+        assert torch.equal(r1, r2) and torch.equal(t1s, t2)
+
+
 def test_local_rays_focus_on_the_object():
     """A local field trains on every ray that crosses its object and a fraction of the rest."""
     from fitngp.fitting.field.data import RayTable

@@ -24,6 +24,11 @@ class FieldConfig:
     seed: int = option(0, "seed for determinism", ge=0)
     refine_poses: bool = option(True, "learn a per-frame SE(3) correction of the camera poses")
     threads: int = option(0, "torch CPU threads (0 = all cores)", ge=0)
+    step_threads: int = option(1, "each global step's batch is rendered in this many parts at once, one per "
+                                  "Python thread with field.threads torch threads each, the parts' gradients "
+                                  "added in a fixed order (deterministic; not the field of 1, whose random "
+                                  "stream differs). Unlike more torch threads, it stays fast beside a busy core "
+                                  "(docs/field.md)", ge=1, le=8)
     # --- the global field: bounded to the scan's workspace above the table plane
     table_z: float = option(0.0, "table plane height in the base frame, m (rays end on it)", ge=-2, le=2)
     half_extent_xy: float = option(0.15, "half size of the field's box in x and y around the scan centre, m",
@@ -123,6 +128,9 @@ class FieldConfig:
                                            "fraction of its box's other rays (table only; 1 = all)", gt=0, le=1)
     local_margin: float = option(0.006, "margin around each cluster for its local box, m", ge=0)
     max_local_fields: int = option(12, "at most this many local fields", ge=0)
+    local_workers: int = option(0, "local fields trained at once, each on its own thread (0 = auto: on a CPU the "
+                                   "cores over field.threads, one where threads is 0 = all cores, at most 4; on a "
+                                   "GPU one; 1 = one after another). The same fields either way", ge=0)
     local_lambda_distortion: float = option(
         0.3, "weight of the distortion loss in the local fields (the global field's is lambda_distortion): it "
              "pulls each ray's weight onto one surface, so a part's density rises from clear to solid within "

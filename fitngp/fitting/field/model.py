@@ -89,6 +89,9 @@ class FieldModel(nn.Module):
         self.mlp = nn.Sequential(nn.Linear(colour_features + 9, 32), nn.ReLU(inplace=True), nn.Linear(32, 3)).to(device)
         self.register_buffer("occupancy", torch.ones(self._cells(), dtype=torch.bool, device=device))
         self.occ_top = float(bmax[2])
+        # the coarse occupancy of sample(): (the occupancy it came from, its version, the grid, its
+        # occupied fraction)
+        self._coarse: tuple[torch.Tensor, int, torch.Tensor, float] | None = None
 
     # ------------------------------------------------------------------------------------------
     @property
@@ -227,21 +230,74 @@ class FieldModel(nn.Module):
         occ = self.occupancy.reshape(-1)
         cmax = torch.tensor([X - 1, Y - 1, Z - 1], device=o.device)
         vox = (self.box_max - self.box_min) / cmax.add(1).float()
-        chunk = max(1, max_candidates // n_max)
         k = torch.arange(n_max, device=o.device, dtype=torch.float32)
+        # two levels: the first sample of every G consecutive ones is tested against the coarse
+        # grid of COARSE_CELLS³ cells grown by one; where that fails no sample of the group can lie
+        # in an occupied cell (the group spans at most COARSE_CELLS − 1 cells, so every sample's
+        # coarse cell is the first's or its neighbour). The same samples in the same order as
+        # testing every candidate, for a fraction of the lookups (docs/field.md)
+        # (along each axis a sample moves at most step × the direction's largest component)
+        reach = step * max(float(d.detach().abs().max()), 1e-9)
+        G = int(math.floor((COARSE_CELLS - 1.01) * float(vox.min()) / reach)) + 1
+        coarse = self._coarse_occupancy() if G >= 2 and n_max > G else None
+        if coarse is not None and self._coarse is not None and self._coarse[3] > 0.5:
+            coarse = None   # mostly occupied (before the first pruning): the groups would save nothing
+        chunk = max(1, max_candidates // (n_max if coarse is None else -(-n_max // G)))
         for s in range(0, o.shape[0], chunk):
             sl = slice(s, s + chunk)
-            t = t0[sl, None] + (k[None, :] + off[sl]) * step
-            m = t < t1[sl, None]
-            m &= valid[sl, None]
-            p = o[sl, None, :] + t[..., None] * d[sl, None, :]
+            if coarse is None:
+                t = t0[sl, None] + (k[None, :] + off[sl]) * step
+                m = t < t1[sl, None]
+                m &= valid[sl, None]
+                p = o[sl, None, :] + t[..., None] * d[sl, None, :]
+                c = ((p - self.box_min) / vox).long()
+                c = torch.minimum(c.clamp(min=0), cmax)
+                m &= occ[(c[..., 0] * Y + c[..., 1]) * Z + c[..., 2]]
+                r, j = m.nonzero(as_tuple=True)
+                ids_out.append(r + s)
+                t_out.append(t[r, j])
+                continue
+            cx, cy, cz = coarse.shape
+            kg = k[::G]
+            tg = t0[sl, None] + (kg[None, :] + off[sl]) * step
+            mg = tg < t1[sl, None]
+            mg &= valid[sl, None]
+            pg = o[sl, None, :] + tg[..., None] * d[sl, None, :]
+            cg = torch.div(torch.minimum(((pg - self.box_min) / vox).long().clamp(min=0), cmax),
+                           COARSE_CELLS, rounding_mode="floor")
+            mg &= coarse.reshape(-1)[(cg[..., 0] * cy + cg[..., 1]) * cz + cg[..., 2]]
+            r, g = mg.nonzero(as_tuple=True)
+            kk = (g[:, None] * G + torch.arange(G, device=o.device)[None, :]).reshape(-1)
+            rr = r[:, None].expand(-1, G).reshape(-1)
+            inside = kk < n_max
+            kk, rr = kk[inside], rr[inside]
+            rs = rr + s
+            t = t0[rs] + (k[kk] + off[rs, 0]) * step
+            m = t < t1[rs]
+            p = o[rs] + t[:, None] * d[rs]
             c = ((p - self.box_min) / vox).long()
             c = torch.minimum(c.clamp(min=0), cmax)
-            m &= occ[(c[..., 0] * Y + c[..., 1]) * Z + c[..., 2]]
-            r, j = m.nonzero(as_tuple=True)
-            ids_out.append(r + s)
-            t_out.append(t[r, j])
+            m &= occ[(c[:, 0] * Y + c[:, 1]) * Z + c[:, 2]]
+            ids_out.append(rs[m])
+            t_out.append(t[m])
         return torch.cat(ids_out), torch.cat(t_out)
+
+    def _coarse_occupancy(self) -> torch.Tensor:
+        """The occupancy pooled over COARSE_CELLS³ cells and grown by one coarse cell (kept until
+        the occupancy changes)."""
+        occ = self.occupancy
+        cached = self._coarse
+        if cached is not None and cached[0] is occ and cached[1] == occ._version:
+            return cached[2]
+        F = COARSE_CELLS
+        X, Y, Z = occ.shape
+        padded = torch.zeros((-(-X // F) * F, -(-Y // F) * F, -(-Z // F) * F), dtype=torch.bool, device=occ.device)
+        padded[:X, :Y, :Z] = occ
+        a, b, c = (n // F for n in padded.shape)
+        pooled = padded.reshape(a, F, b, F, c, F).any(5).any(3).any(1)
+        coarse = _dilate(pooled)
+        self._coarse = (occ, occ._version, coarse, float(coarse.float().mean()))
+        return coarse
 
     def render(self, rays: RayBundle, jitter: bool = False, generator: torch.Generator | None = None,
                need_losses: bool = False, colour: bool = True) -> dict[str, torch.Tensor]:
@@ -294,6 +350,10 @@ class FieldModel(nn.Module):
             oc = opacity.clamp(1e-4, 1 - 1e-4)
             out["entropy"] = -(oc * torch.log(oc) + (1 - oc) * torch.log(1 - oc))
         return out
+
+
+COARSE_CELLS = 4
+"""Side of the coarse occupancy's cells, in occupancy cells (FieldModel.sample)."""
 
 
 def _cell_max(v: torch.Tensor) -> torch.Tensor:
