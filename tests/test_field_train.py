@@ -255,3 +255,18 @@ def test_the_early_pruning_clears_free_space_before_the_warm_up_ends_and_keeps_t
     assert after and all(occ < 0.5 for occ, _n, _k in after), after
     assert np.mean([n for _o, n, _k in after]) < 0.6 * np.mean(before)
     assert all(kept for _o, _n, kept in after)                  # the surfaces' cells stay occupied
+
+
+def test_the_fields_torch_threads_are_its_own(scene, tmp_path):
+    """field.threads holds while the field trains; the process gets its thread count back after it,
+    so the fit that follows in the same job uses its cores (it ran on the field's one thread)."""
+    ds = load_dataset(scene)
+    torch.set_num_threads(2)
+    try:
+        seen = []
+        train_field(ds, tiny_config(max_steps=20, threads=1), tmp_path,
+                    progress=lambda p: seen.append(torch.get_num_threads()))
+        assert seen and set(seen) == {1}
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(1)

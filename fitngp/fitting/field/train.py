@@ -653,6 +653,20 @@ def train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, prog
     then ignored, training starts on the intake's first ``stream_min_views`` views and takes
     each new one in as it lands (no resume: a streamed field starts afresh).
     """
+    threads = torch.get_num_threads()
+    try:
+        return _train_field(dataset, config, out_dir, progress, should_stop, region, resume, keep_snapshots,
+                            before_checkpoint, intake)
+    finally:
+        # field.threads is the field's: the fit after it in the same process gets the threads it had
+        # (the job's fit ran on one thread after a field of one: optimise 4.3 s against 2.5 s on two)
+        torch.set_num_threads(threads)
+
+
+def _train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, progress: ProgressFn | None,
+                 should_stop: Callable[[], bool] | None, region, resume: bool, keep_snapshots: list | None,
+                 before_checkpoint: Callable[[int], None] | None,
+                 intake: ViewIntake | None) -> tuple[Field, dict[str, Any]]:
     t_start = time.perf_counter()
     out_dir = Path(out_dir)
     if intake is not None:
