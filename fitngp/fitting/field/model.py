@@ -240,18 +240,18 @@ class FieldModel(nn.Module):
         reach = step * max(float(d.detach().abs().max()), 1e-9)
         G = int(math.floor((COARSE_CELLS - 1.01) * float(vox.min()) / reach)) + 1
         coarse = self._coarse_occupancy() if G >= 2 and n_max > G else None
-        if coarse is not None and self._coarse is not None and self._coarse[3] > 0.5:
-            coarse = None   # mostly occupied (before the first pruning): the groups would save nothing
         chunk = max(1, max_candidates // (n_max if coarse is None else -(-n_max // G)))
+
+        def cells(p: torch.Tensor) -> torch.Tensor:   # (..., 3) points → their occupancy cells (clamped)
+            return torch.minimum(((p - self.box_min) / vox).long().clamp(min=0), cmax)
+
         for s in range(0, o.shape[0], chunk):
             sl = slice(s, s + chunk)
             if coarse is None:
                 t = t0[sl, None] + (k[None, :] + off[sl]) * step
                 m = t < t1[sl, None]
                 m &= valid[sl, None]
-                p = o[sl, None, :] + t[..., None] * d[sl, None, :]
-                c = ((p - self.box_min) / vox).long()
-                c = torch.minimum(c.clamp(min=0), cmax)
+                c = cells(o[sl, None, :] + t[..., None] * d[sl, None, :])
                 m &= occ[(c[..., 0] * Y + c[..., 1]) * Z + c[..., 2]]
                 r, j = m.nonzero(as_tuple=True)
                 ids_out.append(r + s)
@@ -262,9 +262,7 @@ class FieldModel(nn.Module):
             tg = t0[sl, None] + (kg[None, :] + off[sl]) * step
             mg = tg < t1[sl, None]
             mg &= valid[sl, None]
-            pg = o[sl, None, :] + tg[..., None] * d[sl, None, :]
-            cg = torch.div(torch.minimum(((pg - self.box_min) / vox).long().clamp(min=0), cmax),
-                           COARSE_CELLS, rounding_mode="floor")
+            cg = torch.div(cells(o[sl, None, :] + tg[..., None] * d[sl, None, :]), COARSE_CELLS, rounding_mode="floor")
             mg &= coarse.reshape(-1)[(cg[..., 0] * cy + cg[..., 1]) * cz + cg[..., 2]]
             r, g = mg.nonzero(as_tuple=True)
             kk = (g[:, None] * G + torch.arange(G, device=o.device)[None, :]).reshape(-1)
@@ -274,21 +272,24 @@ class FieldModel(nn.Module):
             rs = rr + s
             t = t0[rs] + (k[kk] + off[rs, 0]) * step
             m = t < t1[rs]
-            p = o[rs] + t[:, None] * d[rs]
-            c = ((p - self.box_min) / vox).long()
-            c = torch.minimum(c.clamp(min=0), cmax)
+            c = cells(o[rs] + t[:, None] * d[rs])
             m &= occ[(c[:, 0] * Y + c[:, 1]) * Z + c[:, 2]]
             ids_out.append(rs[m])
             t_out.append(t[m])
         return torch.cat(ids_out), torch.cat(t_out)
 
-    def _coarse_occupancy(self) -> torch.Tensor:
+    def _coarse_occupancy(self) -> torch.Tensor | None:
         """The occupancy pooled over COARSE_CELLS³ cells and grown by one coarse cell (kept until
-        the occupancy changes)."""
+        the occupancy changes); None where more than half of it is occupied (before the first
+        pruning), where testing groups would save nothing."""
         occ = self.occupancy
         cached = self._coarse
-        if cached is not None and cached[0] is occ and cached[1] == occ._version:
-            return cached[2]
+        if cached is None or cached[0] is not occ or cached[1] != occ._version:
+            cached = self._coarse = self._pool_occupancy(occ)
+        return cached[2] if cached[3] <= 0.5 else None
+
+    @staticmethod
+    def _pool_occupancy(occ: torch.Tensor) -> tuple[torch.Tensor, int, torch.Tensor, float]:
         F = COARSE_CELLS
         X, Y, Z = occ.shape
         padded = torch.zeros((-(-X // F) * F, -(-Y // F) * F, -(-Z // F) * F), dtype=torch.bool, device=occ.device)
@@ -296,8 +297,7 @@ class FieldModel(nn.Module):
         a, b, c = (n // F for n in padded.shape)
         pooled = padded.reshape(a, F, b, F, c, F).any(5).any(3).any(1)
         coarse = _dilate(pooled)
-        self._coarse = (occ, occ._version, coarse, float(coarse.float().mean()))
-        return coarse
+        return occ, occ._version, coarse, float(coarse.float().mean())
 
     def render(self, rays: RayBundle, jitter: bool = False, generator: torch.Generator | None = None,
                need_losses: bool = False, colour: bool = True) -> dict[str, torch.Tensor]:

@@ -293,16 +293,16 @@ class _Trainer:
         frozen = self.pose_only(frac)
         pose_on = frozen or (self.refine and c.pose_start <= frac < c.pose_stop and self.step >= c.warmup_steps)
         k = len(self._part_gens) + 1
+        self.opt.zero_grad(set_to_none=True)
+        if not pose_on:   # with it on, its gradients add up over pose_accumulate steps (below)
+            self.pose_opt.zero_grad(set_to_none=True)
+        if self.app_opt is not None:
+            self.app_opt.zero_grad(set_to_none=True)
         with torch.set_grad_enabled(True):
             if k == 1 or B < 2 * k:
                 loss, mse_t, n = self._loss(idx, self.gen, pose_on)
                 if c.lambda_tv > 0:
                     loss = loss + c.lambda_tv * _tv_loss(m, 16384, self.gen)
-                self.opt.zero_grad(set_to_none=True)
-                if not pose_on:
-                    self.pose_opt.zero_grad(set_to_none=True)
-                if self.app_opt is not None:
-                    self.app_opt.zero_grad(set_to_none=True)
                 loss.backward()
                 mse = float(mse_t.detach())
             else:
@@ -319,11 +319,6 @@ class _Trainer:
                     tv = torch.autograd.grad(c.lambda_tv * _tv_loss(m, 16384, self.gen), params, allow_unused=True)
                     first[0][:] = [b if a is None else (a if b is None else a + b) for a, b in zip(first[0], tv)]
                 results = [first] + [f.result() for f in futures]
-                self.opt.zero_grad(set_to_none=True)
-                if not pose_on:
-                    self.pose_opt.zero_grad(set_to_none=True)
-                if self.app_opt is not None:
-                    self.app_opt.zero_grad(set_to_none=True)
                 for i, q in enumerate(params):
                     g: torch.Tensor | None = None
                     for grads, _, _ in results:
@@ -1022,7 +1017,6 @@ def _train_field(dataset: Dataset, config: FieldConfig, out_dir: str | Path, pro
         before_checkpoint(tr.step)
     save_final(field, dataset, out_dir, poses, train_frames, report, state, tr.step, elapsed())
     return field, report
-
 
 
 def local_workers(cfg: FieldConfig, device: torch.device, n: int) -> int:
