@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -28,52 +27,44 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from fitngp.dataset import cam_to_gl  # noqa: E402
+sys.path.insert(0, str(ROOT / "bench"))
+
+from pose_refine import perturbed_dataset, refined_poses  # noqa: E402
 
 
 def true_pose_dataset(src: Path, dst: Path) -> None:
-    """``dst``: ``src``'s images and truth, its believed poses replaced by the TRUE ones."""
-    truth = json.loads((src / "truth.json").read_text())
-    true_by_view = {int(c["view_index"]): np.asarray(c["base_T_cam"], float) for c in truth["cameras"]}
-    doc = json.loads((src / "transforms.json").read_text())
-    if dst.exists():
-        shutil.rmtree(dst)
-    dst.mkdir(parents=True)
-    for p in src.iterdir():
-        if p.name != "transforms.json":
-            (dst / p.name).symlink_to(p.resolve())
-    for i, fr in enumerate(doc["frames"]):
-        v = int(fr.get("fitngp", {}).get("view_index", fr.get("view_index", i)))
-        fr["transform_matrix"] = cam_to_gl(true_by_view[v]).tolist()
-    (dst / "transforms.json").write_text(json.dumps(doc))
+    """``dst``: ``src``'s images and truth, its believed poses replaced by the TRUE ones (the
+    pose bench's copy with no error)."""
+    perturbed_dataset(src, dst, trans_mm=0.0, rot_deg=0.0, common=0.0, seed=0)
 
 
-def _errors_without_the_common_motion(scan: Path, out: Path, per: list[dict]) -> tuple[list, list]:
+def _errors_without_the_common_motion(scan: Path, out: Path, per: list[dict], models: dict) -> tuple[list, list]:
     """The found objects' errors (mm, deg) once the one rigid motion that best maps the refined
     cameras onto the TRUE ones is applied to the fitted poses too: no image sees that motion (it
-    moves every camera and the scene alike), so it is the cell's absolute error, not the job's."""
-    from fitngp.dataset import gl_to_cam
+    moves every camera and the scene alike), so it is the cell's absolute error, not the job's.
+    ``models``: name → ObjectModel; poses.json and the truth are in each mesh file's frame, the
+    errors are taken in the model's canonical one, as the fit's own scores are."""
     from fitngp.fitting.results import load_truth
     from fitngp.geometry import common_motion
 
     truth, doc = load_truth(scan / "truth.json")
     true_by_view = {int(c["view_index"]): np.asarray(c["base_T_cam"], float) for c in doc["cameras"]}
-    refined = json.loads((out / "field" / "transforms_refined.json").read_text())["frames"]
-    P = np.array([gl_to_cam(np.asarray(fr["transform_matrix"], float)) for fr in refined])
-    views = [int(fr.get("fitngp", {}).get("view_index", fr.get("view_index", i))) for i, fr in enumerate(refined)]
-    G = common_motion(P, np.array([true_by_view[v] for v in views]))
+    frames = json.loads((scan / "transforms.json").read_text())["frames"]   # the refined file's order
+    views = [int(fr.get("fitngp", {}).get("view_index", fr.get("view_index", i))) for i, fr in enumerate(frames)]
+    G = common_motion(refined_poses(out / "field"), np.array([true_by_view[v] for v in views]))
     objects = json.loads((out / "poses.json").read_text())["objects"]
     est = {o["name"]: np.asarray(o["base_T_obj"], float) for o in objects}
-    tru = {o.name: o for o in truth}
+    tru = {o.name: o.base_T_obj for o in truth}
     mm, deg = [], []
     for p in per:
-        T, o = G @ est[p["found"]], tru[p["truth"]]
-        mm.append(1000 * float(np.linalg.norm(T[:3, 3] - o.base_T_obj[:3, 3])))
-        deg.append(float(o.symmetry.rotation_error_deg(T[:3, :3], o.base_T_obj[:3, :3])))
+        m = models[p["model"]]
+        T, Tt = m.from_file_frame(G @ est[p["found"]]), m.from_file_frame(tru[p["truth"]])
+        mm.append(1000 * float(np.linalg.norm(T[:3, 3] - Tt[:3, 3])))
+        deg.append(float(m.symmetry.rotation_error_deg(T[:3, :3], Tt[:3, :3])))
     return mm, deg
 
 
-def run_fit(scan: Path, config: Path, out: Path, reuse: bool = False) -> dict:
+def run_fit(scan: Path, config: Path, out: Path, models: dict, reuse: bool = False) -> dict:
     """``fitngp fit`` of ``scan`` into ``out`` (``reuse``: a finished one there is scored again)."""
     if not (reuse and (out / "fit_report.json").is_file()):
         cmd = [sys.executable, "-m", "fitngp.cli", "fit", str(scan), "--config", str(config), "--out", str(out),
@@ -83,7 +74,7 @@ def run_fit(scan: Path, config: Path, out: Path, reuse: bool = False) -> dict:
     field = json.loads((out / "field" / "report.json").read_text())
     t = rep["truth"]
     per = [p for p in t["per_object"] if p.get("found")]
-    rel_mm, rel_deg = _errors_without_the_common_motion(scan, out, per)
+    rel_mm, rel_deg = _errors_without_the_common_motion(scan, out, per, models)
     return {"objects": t["objects"], "found": t["found"], "phantoms": t["phantoms"],
             "within_5mm_5deg": sum(1 for p in per if p["translation_mm"] <= 5 and p["rotation_deg"] <= 5),
             "median_mm": t["median_translation_mm"], "median_deg": t["median_rotation_deg"],
@@ -115,8 +106,13 @@ def main(argv: list[str] | None = None) -> int:
     scan = scan.resolve()
     if not (a.reuse and (work / "scan_true_poses" / "transforms.json").is_file()):
         true_pose_dataset(scan, work / "scan_true_poses")
-    jobs = {"believed poses": run_fit(scan, a.config, work / "believed", a.reuse),
-            "TRUE poses": run_fit(work / "scan_true_poses", a.config, work / "true", a.reuse)}
+    from fitngp.config import load_config
+    from fitngp.fitting.catalogue import load_catalogue
+
+    cfg = load_config(a.config)
+    models = {m.name: m for m in load_catalogue(cfg.resolve(cfg.objects.catalogue), n_points=256).models}
+    jobs = {"believed poses": run_fit(scan, a.config, work / "believed", models, a.reuse),
+            "TRUE poses": run_fit(work / "scan_true_poses", a.config, work / "true", models, a.reuse)}
     b, t = jobs["believed poses"], jobs["TRUE poses"]
     print("| camera poses | found | within 5 mm / 5° | median mm / ° | the common motion removed: median mm / ° "
           "| pair median mm / ° | field steps |")
