@@ -75,6 +75,25 @@ def test_spin_is_read_from_the_views(scene, models, views, name, spin_deg):
     assert np.allclose(T[:3, 3], T0[:3, 3]) and np.allclose(T[:3, 2], T0[:3, 2], atol=1e-9)
 
 
+def test_the_spin_read_does_not_depend_on_where_the_search_starts(scene, models, views):
+    """A socket screw with its position 0.5 mm off, its spin started 12-25° off either way: each
+    search ends within 3° (with a shift per view, searched afresh at each spin, these starts ended
+    1.2-4.2° off: the score's ripple had two minima 6° apart), and the translation the views share
+    is the position's error, to a quarter of a millimetre."""
+    obj = next(o for o in scene.objects if o.name == "m8x25_socket_screw_1")
+    m = models[obj.model]
+    offset = np.array([0.0004, -0.0003, 0.0003])
+    for spin_deg in (20.0, -20.0, 12.0, -25.0):
+        T0 = _start(obj, spin_deg, offset)
+        T, turn, info = refine_spin_views(views, m, T0, FitConfig(), _others(scene, models, "m8x25_socket_screw_1"))
+        assert turn is not None, info
+        err = m.symmetry.rotation_error_deg(T[:3, :3], obj.base_T_obj[:3, :3])
+        assert err < 3.0, (spin_deg, err, info)
+        moved = np.asarray(info["translation_mm"]) * 1e-3
+        assert np.linalg.norm(moved + offset) < 0.00025, (spin_deg, moved, info)
+        assert np.allclose(T[:3, 3], T0[:3, 3])   # the views read the spin; the position stays the fit's
+
+
 def test_views_without_the_spin_leave_the_pose_alone(scene, models, views):
     obj = next(o for o in scene.objects if o.name == "m8x25_socket_screw_1")
     m = models[obj.model]

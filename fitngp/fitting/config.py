@@ -235,8 +235,9 @@ class FitConfig:
                                     "spin-sensitive surface, where the fit has them (fitting/spin_views.py)")
     spin_views_supersample: int = option(3, "rays per pixel side when the model's facets are ray cast into a "
                                             "view (2 loses a socket screw's 6 mm socket, docs/fit.md)", ge=1, le=6)
-    spin_views_shift_px: float = option(2.0, "each view's facet image may shift this many pixels (the fit's and "
-                                             "the camera's translation error)", ge=0, le=6)
+    spin_views_shift_px: float = option(2.0, "the translation the views share moves the part at most this many "
+                                             "pixels in any view (the fit's translation error, 0.3-0.9 mm)",
+                                        ge=0, le=6)
     spin_views_min_visible: float = option(0.15, "a view is used where it sees this fraction of the "
                                                  "spin-sensitive surface", gt=0, le=1)
     spin_views_max: int = option(24, "at most this many views (those that see the most; 16 lost accuracy on the "

@@ -19,12 +19,18 @@ pixels around its spin-sensitive surface, in every view that sees that surface:
   unknown colour per label and view (least squares): this is the region-based idea of
   PWP3D-style trackers, without any lighting model: a socket wall may be lit or dark, it only
   has to be one colour;
-- the residual, divided by the crop's variance, is minimised over a 2-D shift of the label image
-  per view (±``spin_views_shift_px`` in steps of a supersample): the fit's translation error
-  (0.5–0.9 mm) and the camera's (0.27 mm) move the projection by 1–2 px, which would otherwise
-  swamp a spin's 0.3 px;
-- the spin is the minimum of the mean score over the views: a 5° grid over one symmetry period
-  (the whole ±30° of a hex part), then 1° steps around the best, then a parabola.
+- the residual, divided by the crop's variance, averaged over the views, is the score. The fit's
+  translation error (0.3–0.9 mm) moves the projection by 1–2 px, which would otherwise swamp a
+  spin's 0.3 px, so the score is taken with the part moved by one 3-D translation that all the
+  views share: each view's label image is shifted by that translation's projection, continuously
+  (a shifted pixel's label areas, counted from its supersamples, are bilinear in the shift:
+  exact for the ray-cast labels), the translation solved by Nelder–Mead and held fixed while the
+  spins are compared, so the score varies smoothly with the spin (a shift per view, searched
+  afresh at each spin, made it ripple by ~1% at a degree's scale: two minima 6° apart near a
+  socket screw's true spin, and the search's start picked one);
+- the spin is the minimum of the score: a 5° grid over one symmetry period (the whole ±30° of a
+  hex part) at the translation solved at the fitted spin, the translation solved again at the
+  grid's best, every 1° step within a grid step of it, then a parabola.
 
 The spin is observable where at least ``spin_views_min`` views see a fifth of the sensitive
 surface and the score varies over the period by ``spin_views_min_contrast`` of its minimum
@@ -118,6 +124,7 @@ class _View:
     origins_m: np.ndarray            # supersampled rays of the padded crop, base frame
     dirs_m: np.ndarray
     other_t: np.ndarray              # distance to another fitted object along each ray (inf: none)
+    J: np.ndarray                    # (2, 3): the part's image motion [du, dv] (px) per metre it moves
     rgb: np.ndarray                  # (H*W, 3) crop colours
     yy: float                        # sum of squared deviations of the crop
     rr: float                        # sum of squares of the crop
@@ -145,7 +152,7 @@ class _Scorer:
         else:
             P, N = spin_points(model, cfg) if points is None else points
             self.views = self._select(views, P, N, others, crop_world)
-        self.shift: dict[int, tuple[int, int]] = {}
+        self.delta: np.ndarray | None = None       # the shared translation (m), solved on first use
         self._labels: dict[tuple[int, bytes], np.ndarray] = {}
 
     def _select(self, views: PosedViews, P: np.ndarray, N: np.ndarray, others,
@@ -213,7 +220,10 @@ class _Scorer:
                 locs, ray_idx, _ = other_mesh.ray.intersects_location(o, d, multiple_hits=False)
                 if len(ray_idx):
                     other_t[ray_idx] = np.linalg.norm(locs - o[ray_idx], axis=1)
-            out.append(_View(i, (u0, v0, u1, v1), o, d, other_t, rgb, yy, float((rgb ** 2).sum())))
+            p0 = np.stack([T[:3, 3]] + [T[:3, 3] + 1e-4 * e for e in np.eye(3)])
+            uv0 = _project(K, p0 @ cam_T_base[:3, :3].T + cam_T_base[:3, 3])
+            J = ((uv0[1:] - uv0[0]) / 1e-4).T
+            out.append(_View(i, (u0, v0, u1, v1), o, d, other_t, J, rgb, yy, float((rgb ** 2).sum())))
         return out
 
     def _label_image(self, view: _View, T: np.ndarray) -> np.ndarray:
@@ -244,62 +254,93 @@ class _Scorer:
         self._labels[key] = out
         return out
 
-    def _view_score(self, view: _View, lab: np.ndarray) -> float:
-        """min over shifts of the normalised residual of the piecewise-constant colour model.
-
-        The first call for a view searches every shift; later calls only ±2 supersamples around
-        the best one found (the shift is the translation error: it barely depends on the spin).
-        """
-        S = self.S
-        u0, v0, u1, v1 = view.box
-        H, W = v1 - v0, u1 - u0
-        # the labels present, in order, and each supersample's index among them (np.unique's
-        # answer, by counting: the labels are small integers)
+    def _present(self, lab: np.ndarray) -> tuple[np.ndarray, int]:
+        """The label image renumbered to the labels present in it (found by counting: the labels
+        are small integers), and how many there are."""
         present = np.flatnonzero(np.bincount(lab.ravel(), minlength=self.n_labels))
         remap = np.zeros(self.n_labels, np.int64)
         remap[present] = np.arange(len(present))
-        inv = remap[lab]
-        # float32 throughout the products (exact for these areas; half the time of float64),
-        # the small normal equations solved in float64
-        onehot = np.eye(len(present), dtype=np.float32)[inv.reshape(lab.shape)]      # (Hs, Ws, Lp)
-        # area of each label in every S×S block, for every top-left supersample (integral image)
-        c = np.pad(onehot.cumsum(0).cumsum(1), ((1, 0), (1, 0), (0, 0)))
-        block = (c[S:, S:] - c[:-S, S:] - c[S:, :-S] + c[:-S, :-S]) / (S * S)
-        n_shift = 2 * self.pad * S + 1
-        eye = 1e-9 * np.eye(len(present))
-        rgb32 = view.rgb.astype(np.float32)
+        return remap[lab], len(present)
 
-        def residuals(shifts: list[tuple[int, int]]) -> np.ndarray:
-            A = np.stack([block[dy: dy + H * S: S, dx: dx + W * S: S].reshape(H * W, -1) for dy, dx in shifts])
-            At = A.transpose(0, 2, 1)
-            b = (At @ rgb32).astype(np.float64)
-            mu = np.linalg.solve((At @ A).astype(np.float64) + eye, b)
-            return view.rr - np.einsum("klc,klc->k", b, mu)
+    def _where(self, view: _View, block: tuple[np.ndarray, int], delta: np.ndarray
+               ) -> tuple[int, int, float, float]:
+        """The supersample cell (y0, x0) and fractions (fy, fx) at which the crop's first pixel
+        reads ``block`` (the renumbered label image, its label count) with the labels moved by
+        the projection of ``delta`` (m), clipped to ±``spin_views_shift_px``: the crop's pixel j
+        reads the supersamples from S·(pad − shift) + j·S."""
+        S, pad = self.S, self.pad
+        u0, v0, u1, v1 = view.box
+        du, dv = np.clip(view.J @ delta, -pad, pad)
+        y, x = S * (pad - dv), S * (pad - du)
+        y0 = int(min(np.floor(y), block[0].shape[0] - (v1 - v0) * S - 1))
+        x0 = int(min(np.floor(x), block[0].shape[1] - (u1 - u0) * S - 1))
+        return y0, x0, y - y0, x - x0
 
-        def around(cy: int, cx: int, r: int) -> list[tuple[int, int]]:
-            return [(dy, dx) for dy in range(max(0, cy - r), min(n_shift, cy + r + 1))
-                    for dx in range(max(0, cx - r), min(n_shift, cx + r + 1))]
+    def _corners(self, view: _View, block: tuple[np.ndarray, int], y0: int, x0: int) -> np.ndarray:
+        """(H·W, 4·L) float32: the label areas of the crop's pixels read from the supersample cells
+        (y0, x0), (y0, x0 + 1), (y0 + 1, x0) and (y0 + 1, x0 + 1), side by side (the bilinear
+        weights combine them). Each pixel's areas are counted from its S×S supersamples."""
+        inv, L = block
+        S = self.S
+        u0, v0, u1, v1 = view.box
+        H, W = v1 - v0, u1 - u0
+        pix = np.repeat(np.arange(H * W) * L, S * S)
+        out = []
+        for a, b in ((y0, x0), (y0, x0 + 1), (y0 + 1, x0), (y0 + 1, x0 + 1)):
+            sub = inv[a: a + H * S, b: b + W * S].reshape(H, S, W, S).transpose(0, 2, 1, 3).reshape(-1)
+            out.append(np.bincount(pix + sub, minlength=H * W * L).reshape(H * W, L))
+        return (np.concatenate(out, axis=1) / (S * S)).astype(np.float32)
 
-        if view.index in self.shift:
-            shifts = around(*self.shift[view.index], 2)
+    @staticmethod
+    def _weights(fy: float, fx: float) -> np.ndarray:
+        return np.array([(1 - fy) * (1 - fx), (1 - fy) * fx, fy * (1 - fx), fy * fx])
+
+    def _residual(self, view: _View, block: tuple[np.ndarray, int], delta: np.ndarray,
+                  cache: dict | None = None) -> float:
+        """The normalised residual of the piecewise-constant colour model in ``view``, its labels
+        moved by the projection of ``delta`` (m). ``cache``: the normal equations of the four
+        corner reads per supersample cell, kept for the translation's solve (which evaluates a
+        few cells a hundred times)."""
+        y0, x0, fy, fx = self._where(view, block, delta)
+        w = self._weights(fy, fx)
+        L = block[1]
+        if cache is None:
+            A = (self._corners(view, block, y0, x0).reshape(-1, 4, L) * w[None, :, None].astype(np.float32)).sum(1)
+            AtA = (A.T @ A).astype(np.float64)
+            b = (A.T @ view.rgb.astype(np.float32)).astype(np.float64)
         else:
-            # the first search: whole pixels, then the supersamples around the best (the
-            # residual is smooth in the shift: 50 least-squares solves instead of 169)
-            whole = [(dy, dx) for dy in range(0, n_shift, S) for dx in range(0, n_shift, S)]
-            best = whole[int(np.argmin(residuals(whole)))]
-            shifts = around(*best, S - 1)
-        res = residuals(shifts)
-        k = int(np.argmin(res))
-        if view.index not in self.shift:
-            self.shift[view.index] = shifts[k]
-        return float(res[k]) / view.yy
+            if (y0, x0) not in cache:
+                X = self._corners(view, block, y0, x0)
+                cache[(y0, x0)] = ((X.T @ X).astype(np.float64).reshape(4, L, 4, L),
+                                   (X.T @ view.rgb.astype(np.float32)).astype(np.float64).reshape(4, L, 3))
+            G, g = cache[(y0, x0)]
+            AtA = np.einsum("k,kamb,m->ab", w, G, w)
+            b = np.einsum("k,kac->ac", w, g)
+        mu = np.linalg.solve(AtA + 1e-9 * np.eye(L), b)
+        return (view.rr - float(np.einsum("lc,lc->", b, mu))) / view.yy
 
     def score(self, theta: float, views: int | None = None) -> float:
         """Mean score at a spin ``theta`` (rad) over the first ``views`` views (those that see the
-        most; all by default)."""
+        most; all by default), at the shared translation ``self.delta``; where that is None, it is
+        solved here first (Nelder–Mead from zero, to 10 µm) and kept."""
+        from scipy.optimize import minimize
+
         T = self.T.copy()
         T[:3, :3] = T[:3, :3] @ _rot_z(theta)
-        return float(np.mean([self._view_score(v, self._label_image(v, T)) for v in self.views[:views]]))
+        used = self.views[:views]
+        blocks = [self._present(self._label_image(v, T)) for v in used]
+        if self.delta is None:
+            caches: list[dict] = [{} for _ in used]
+
+            def mean_residual(delta_mm: np.ndarray) -> float:
+                d = np.asarray(delta_mm, float) * 1e-3
+                return float(np.mean([self._residual(v, b, d, c) for v, b, c in zip(used, blocks, caches)]))
+
+            simplex = np.vstack([np.zeros(3), 0.3 * np.eye(3)])     # mm: about half a pixel
+            r = minimize(mean_residual, np.zeros(3), method="Nelder-Mead",
+                         options={"xatol": 0.01, "fatol": 1e-6, "initial_simplex": simplex})
+            self.delta = np.asarray(r.x, float) * 1e-3
+        return float(np.mean([self._residual(v, b, self.delta) for v, b in zip(used, blocks)]))
 
 
 def refine_spin_views(views: PosedViews, model: ObjectModel, base_T_obj: np.ndarray, cfg: FitConfig,
@@ -326,7 +367,7 @@ def refine_spin_views(views: PosedViews, model: ObjectModel, base_T_obj: np.ndar
         T, turn, info = _search(sc, T0, cfg, min(half, window_deg), half)
         if not info.get("at_edge"):
             return T, turn, {**info, "window_deg": window_deg}
-        sc.shift.clear()
+        sc.delta = None
     return _search(sc, T0, cfg, half, half)
 
 
@@ -340,22 +381,19 @@ def _search(sc: _Scorer, T0: np.ndarray, cfg: FitConfig, half: float, period_hal
     # the coarse grid on the views that see the most (it only has to find the basin), then the
     # fine steps on all of them
     nc = max(cfg.spin_views_min, cfg.spin_views_coarse)
-    scores = {0.0: sc.score(0.0, nc)}   # first at the fitted spin: it fixes each view's shift
+    scores = {0.0: sc.score(0.0, nc)}   # first at the fitted spin: it solves the translation
     scores.update({float(a): sc.score(np.radians(a), nc) for a in grid if float(a) not in scores})
     best = min(scores, key=lambda a: scores[a])
     coarse = dict(scores)
-    # each view's shift again, at the coarse optimum (a start 15° off biases the first one)
-    sc.shift.clear()
+    # the translation again, on all the views, at the coarse optimum (a start 15° off biases the
+    # first one); then every 1° step within a coarse step of it (a walk downhill stopped at a
+    # bump of the score's ripple, 3.7° short of the minimum on a streamed field)
+    sc.delta = None
     scores = {best: sc.score(np.radians(best))}
-    # 1° steps from the coarse optimum, downhill, until a step is worse (the optimum lies within
-    # half a coarse step of it: 3-5 scores where a full sweep of ±(step − 1)° took 9)
-    for d in (-1.0, 1.0):
-        a = best
-        while abs(a + d - best) <= step - 1.0 + 1e-9:
-            a = float(round(a + d, 6))
+    for a in np.arange(best - step + 1.0, best + step - 1.0 + 1e-9, 1.0):
+        a = float(round(a, 6))
+        if a not in scores:
             scores[a] = sc.score(np.radians(a))
-            if scores[a] >= scores[float(round(a - d, 6))]:
-                break
     best = min(scores, key=lambda a: scores[a])
     lo_s, hi_s = scores.get(round(best - 1.0, 6)), scores.get(round(best + 1.0, 6))
     turn = best
@@ -366,6 +404,8 @@ def _search(sc: _Scorer, T0: np.ndarray, cfg: FitConfig, half: float, period_hal
     contrast = (max(coarse.values()) - min(coarse.values())) / max(min(coarse.values()), 1e-9)
     info["contrast"] = round(float(contrast), 4)
     info["score"] = round(float(scores[best]), 5)
+    if sc.delta is not None:
+        info["translation_mm"] = [round(float(v) * 1e3, 3) for v in sc.delta]
     at_edge = half < period_half - 1e-6 and abs(best) >= half - 1e-6
     info["at_edge"] = bool(at_edge)
     if contrast < cfg.spin_views_min_contrast or at_edge:   # flat, or the optimum lies beyond the search
