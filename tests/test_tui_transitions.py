@@ -15,6 +15,7 @@ from test_tui_fakecell import fake_cell
 from fitngp.cell.machine import Stage, State
 from fitngp.tui.app import make_app
 from fitngp.tui.dialogs import Confirm, StoppingSafely
+from fitngp.tui.results import ResultsScreen
 from fitngp.tui.widgets import FaultBanner
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
@@ -159,6 +160,9 @@ def test_after_done_the_stage_rows_say_done_without_leftover_text(tmp_path):
             await wait_for(pilot, lambda: cell.state is State.READY, what="ready")
             await pilot.press("s")
             await wait_for(pilot, lambda: cell.state is State.DONE, what="done")
+            # the job reaches DONE a moment before the app pushes its results screen: "b" pressed
+            # in between reaches the operator screen, which has nothing to go back from
+            await wait_for(pilot, lambda: isinstance(app.screen, ResultsScreen), what="the results screen")
             await pilot.press("b")
             await wait_for(pilot, lambda: app.screen is app.operator, what="the operator screen")
             details = {}
