@@ -125,7 +125,7 @@ class _View:
     dirs_m: np.ndarray
     other_t: np.ndarray              # distance to another fitted object along each ray (inf: none)
     J: np.ndarray                    # (2, 3): the part's image motion [du, dv] (px) per metre it moves
-    rgb: np.ndarray                  # (H*W, 3) crop colours
+    rgb: np.ndarray                  # (H*W, 3) crop colours, float32 (the residual's products)
     yy: float                        # sum of squared deviations of the crop
     rr: float                        # sum of squares of the crop
 
@@ -223,7 +223,8 @@ class _Scorer:
             p0 = np.stack([T[:3, 3]] + [T[:3, 3] + 1e-4 * e for e in np.eye(3)])
             uv0 = _project(K, p0 @ cam_T_base[:3, :3].T + cam_T_base[:3, 3])
             J = ((uv0[1:] - uv0[0]) / 1e-4).T
-            out.append(_View(i, (u0, v0, u1, v1), o, d, other_t, J, rgb, yy, float((rgb ** 2).sum())))
+            out.append(_View(i, (u0, v0, u1, v1), o, d, other_t, J, rgb.astype(np.float32), yy,
+                             float((rgb ** 2).sum())))
         return out
 
     def _label_image(self, view: _View, T: np.ndarray) -> np.ndarray:
@@ -262,25 +263,22 @@ class _Scorer:
         remap[present] = np.arange(len(present))
         return remap[lab], len(present)
 
-    def _where(self, view: _View, block: tuple[np.ndarray, int], delta: np.ndarray
-               ) -> tuple[int, int, float, float]:
+    def _where(self, view: _View, delta: np.ndarray) -> tuple[int, int, float, float]:
         """The supersample cell (y0, x0) and fractions (fy, fx) at which the crop's first pixel
-        reads ``block`` (the renumbered label image, its label count) with the labels moved by
-        the projection of ``delta`` (m), clipped to ±``spin_views_shift_px``: the crop's pixel j
-        reads the supersamples from S·(pad − shift) + j·S."""
+        reads its label image with the labels moved by the projection of ``delta`` (m), clipped
+        to ±``spin_views_shift_px``: the crop's pixel j reads the supersamples from
+        S·(pad − shift) + j·S (the image has 2·pad·S supersamples more than the crop each way)."""
         S, pad = self.S, self.pad
-        u0, v0, u1, v1 = view.box
         du, dv = np.clip(view.J @ delta, -pad, pad)
         y, x = S * (pad - dv), S * (pad - du)
-        y0 = int(min(np.floor(y), block[0].shape[0] - (v1 - v0) * S - 1))
-        x0 = int(min(np.floor(x), block[0].shape[1] - (u1 - u0) * S - 1))
+        y0, x0 = int(min(np.floor(y), 2 * pad * S - 1)), int(min(np.floor(x), 2 * pad * S - 1))
         return y0, x0, y - y0, x - x0
 
-    def _corners(self, view: _View, block: tuple[np.ndarray, int], y0: int, x0: int) -> np.ndarray:
+    def _corners(self, view: _View, labels: tuple[np.ndarray, int], y0: int, x0: int) -> np.ndarray:
         """(H·W, 4·L) float32: the label areas of the crop's pixels read from the supersample cells
         (y0, x0), (y0, x0 + 1), (y0 + 1, x0) and (y0 + 1, x0 + 1), side by side (the bilinear
         weights combine them). Each pixel's areas are counted from its S×S supersamples."""
-        inv, L = block
+        inv, L = labels
         S = self.S
         u0, v0, u1, v1 = view.box
         H, W = v1 - v0, u1 - u0
@@ -295,24 +293,25 @@ class _Scorer:
     def _weights(fy: float, fx: float) -> np.ndarray:
         return np.array([(1 - fy) * (1 - fx), (1 - fy) * fx, fy * (1 - fx), fy * fx])
 
-    def _residual(self, view: _View, block: tuple[np.ndarray, int], delta: np.ndarray,
+    def _residual(self, view: _View, labels: tuple[np.ndarray, int], delta: np.ndarray,
                   cache: dict | None = None) -> float:
-        """The normalised residual of the piecewise-constant colour model in ``view``, its labels
-        moved by the projection of ``delta`` (m). ``cache``: the normal equations of the four
-        corner reads per supersample cell, kept for the translation's solve (which evaluates a
-        few cells a hundred times)."""
-        y0, x0, fy, fx = self._where(view, block, delta)
+        """The normalised residual of the piecewise-constant colour model in ``view`` (``labels``:
+        its label image renumbered, and the label count, from :meth:`_present`), the labels moved
+        by the projection of ``delta`` (m). ``cache``: the normal equations of the four corner
+        reads per supersample cell, kept for the translation's solve (which evaluates a few cells
+        a hundred times)."""
+        y0, x0, fy, fx = self._where(view, delta)
         w = self._weights(fy, fx)
-        L = block[1]
+        L = labels[1]
         if cache is None:
-            A = (self._corners(view, block, y0, x0).reshape(-1, 4, L) * w[None, :, None].astype(np.float32)).sum(1)
+            A = (self._corners(view, labels, y0, x0).reshape(-1, 4, L) * w[None, :, None].astype(np.float32)).sum(1)
             AtA = (A.T @ A).astype(np.float64)
-            b = (A.T @ view.rgb.astype(np.float32)).astype(np.float64)
+            b = (A.T @ view.rgb).astype(np.float64)
         else:
             if (y0, x0) not in cache:
-                X = self._corners(view, block, y0, x0)
+                X = self._corners(view, labels, y0, x0)
                 cache[(y0, x0)] = ((X.T @ X).astype(np.float64).reshape(4, L, 4, L),
-                                   (X.T @ view.rgb.astype(np.float32)).astype(np.float64).reshape(4, L, 3))
+                                   (X.T @ view.rgb).astype(np.float64).reshape(4, L, 3))
             G, g = cache[(y0, x0)]
             AtA = np.einsum("k,kamb,m->ab", w, G, w)
             b = np.einsum("k,kac->ac", w, g)
@@ -328,19 +327,19 @@ class _Scorer:
         T = self.T.copy()
         T[:3, :3] = T[:3, :3] @ _rot_z(theta)
         used = self.views[:views]
-        blocks = [self._present(self._label_image(v, T)) for v in used]
+        labels = [self._present(self._label_image(v, T)) for v in used]
         if self.delta is None:
             caches: list[dict] = [{} for _ in used]
 
             def mean_residual(delta_mm: np.ndarray) -> float:
                 d = np.asarray(delta_mm, float) * 1e-3
-                return float(np.mean([self._residual(v, b, d, c) for v, b, c in zip(used, blocks, caches)]))
+                return float(np.mean([self._residual(v, lab, d, c) for v, lab, c in zip(used, labels, caches)]))
 
             simplex = np.vstack([np.zeros(3), 0.3 * np.eye(3)])     # mm: about half a pixel
             r = minimize(mean_residual, np.zeros(3), method="Nelder-Mead",
                          options={"xatol": 0.01, "fatol": 1e-6, "initial_simplex": simplex})
             self.delta = np.asarray(r.x, float) * 1e-3
-        return float(np.mean([self._residual(v, b, self.delta) for v, b in zip(used, blocks)]))
+        return float(np.mean([self._residual(v, lab, self.delta) for v, lab in zip(used, labels)]))
 
 
 def refine_spin_views(views: PosedViews, model: ObjectModel, base_T_obj: np.ndarray, cfg: FitConfig,
