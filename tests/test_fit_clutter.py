@@ -235,3 +235,49 @@ def test_a_plate_counts_the_matter_beside_it_not_the_blur_over_its_faces():
     in_block = clutter(sunk, [plate], np.array([0]), T[None], cfg, floor)[0]
     assert blurred < 0.02 < cfg.max_clutter < whole
     assert in_block > 3 * cfg.max_clutter
+
+
+def test_a_plate_explains_the_fog_over_its_outline_but_a_block_does_not():
+    """For fit.min_coverage a plate's matter is also what lies over its outline: the field fogs a
+    bright face up to 15 mm (the realistic suite's 8 mm aluminium base plate explained 53-64 % of
+    its cluster without it). A block of the plate's outline under the same fog is withdrawn, as is
+    the plate where the rule is off (fit.clutter_plate_ratio 0)."""
+    from fitngp.fitting.clutter import cluster_coverage
+
+    cfg = FitConfig()
+    plate = model_from_mesh(trimesh.creation.box((100.0, 60.0, 8.0)), "plate", "none", units_to_m=1e-3)
+    block = model_from_mesh(trimesh.creation.box((100.0, 60.0, 25.0)), "block", "none", units_to_m=1e-3)
+    fog = trimesh.creation.box((0.090, 0.050, 0.010))                 # 2-12 mm over the plate's top face
+    T = make_T(np.eye(3), np.array([0.4, 0.0, 0.004]))
+    T_fog = make_T(np.eye(3), np.array([0.4, 0.0, 0.015]))
+    field = IdealDensity([plate.mesh, fog], [T, T_fog], table_z=0.0)
+    box = np.array([0.104, 0.064, 0.024])
+    centre = np.array([0.4, 0.0, 0.012])
+    floor = cfg.table_clearance_m
+    on = cluster_coverage(field, centre, box, [(plate, T)], cfg, floor)
+    off = cluster_coverage(field, centre, box, [(plate, T)], replace(cfg, clutter_plate_ratio=0.0), floor)
+    assert off < cfg.min_coverage < 0.95 < on
+    # a thick part is no plate: the same fog over a block (its top under the fog) stays unexplained
+    T_block = make_T(np.eye(3), [0.4, 0.0, 0.0125])
+    T_fog[2, 3] = 0.0325
+    blocky = IdealDensity([block.mesh, fog], [T_block, T_fog], table_z=0.0)
+    box2, centre2 = np.array([0.104, 0.064, 0.042]), np.array([0.4, 0.0, 0.021])
+    both = cluster_coverage(blocky, centre2, box2, [(block, T_block)], cfg, floor)
+    assert both < 0.85     # the block's 150 cm³ of 195: the fog's 45 cm³ counts against it
+
+
+def test_a_large_flat_part_is_a_plate_for_the_clutter_but_a_washer_is_not():
+    """fit.clutter_plate_ratio: an 8 mm plate, 80 × 150 mm, counts no clutter over its outline (the
+    field thickens a bright face and fills its holes); a 20 × 2 mm washer keeps its whole shell."""
+    cfg = FitConfig()
+    plate = model_from_mesh(trimesh.creation.box((150.0, 80.0, 8.0)), "plate", "none", units_to_m=1e-3)
+    washer = model_from_mesh(trimesh.creation.annulus(3.2, 10.0, 2.0), "washer", "revolution_flip",
+                             units_to_m=1e-3)
+    rule = (cfg.clutter_plate_ratio, cfg.clutter_plate_min_m)
+    P = clutter_points(plate, cfg.clutter_margin_m, cfg.clutter_gap_m, thin=cfg.clutter_thin_m, plate=rule)
+    assert len(P) > 100 and np.all((np.abs(P[:, 0]) > 0.075) | (np.abs(P[:, 1]) > 0.040))
+    whole = clutter_points(plate, cfg.clutter_margin_m, cfg.clutter_gap_m, thin=cfg.clutter_thin_m)
+    assert np.mean((np.abs(whole[:, 0]) < 0.075) & (np.abs(whole[:, 1]) < 0.040)) > 0.5
+    W = clutter_points(washer, cfg.clutter_margin_m, cfg.clutter_gap_m, thin=cfg.clutter_thin_m, plate=rule)
+    assert np.array_equal(W, clutter_points(washer, cfg.clutter_margin_m, cfg.clutter_gap_m,
+                                            thin=cfg.clutter_thin_m))

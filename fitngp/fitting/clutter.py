@@ -39,12 +39,45 @@ from fitngp.fitting.fitness import beta_length, occupancy
 from fitngp.fitting.models import ObjectModel
 
 
+def plate_box(model: ObjectModel, thin: float, plate: tuple[float, float] = (0.0, 0.0)
+              ) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(to_box, size)`` where the model is a plate, else None: its oriented box (model frame →
+    box frame, whose axis 0 is the thin one) and the box's sides, m (cached on the model).
+
+    A plate is a model whose smallest oriented box side is under ``thin``, or (``plate`` = (ratio,
+    min side)) under ratio × its middle side where that is at least min side: a 1 mm shim, an
+    8 mm base plate 80 × 150 mm. The field thickens a plate's faces (a bright one more) and fills
+    its holes, so what lies over its outline is the plate's blur, not another part."""
+    key = ("plate_box", round(thin, 6), tuple(round(float(v), 6) for v in plate))
+    if key not in model.meta:
+        model.meta[key] = None
+        if thin > 0 or plate[0] > 0:
+            from trimesh.bounds import oriented_bounds
+
+            to_box, size = oriented_bounds(model.solid)   # the plate's own box, however its frame is turned
+            order = np.argsort(size)
+            a, b = float(size[order[0]]), float(size[order[1]])
+            if a < thin or (plate[0] > 0 and b >= plate[1] and a < plate[0] * b):
+                swap = np.eye(4)
+                swap[:3, :3] = np.eye(3)[order]
+                model.meta[key] = (swap @ to_box, np.asarray(size, float)[order])
+    return model.meta[key]
+
+
+def over_outline(points: np.ndarray, box: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """(N,) whether model-frame ``points`` lie over or under a plate's outline (:func:`plate_box`)."""
+    to_box, size = box
+    Q = np.asarray(points, float) @ to_box[:3, :3].T + to_box[:3, 3]
+    return np.all(np.abs(Q[:, 1:]) <= size[1:] / 2, axis=1)
+
+
 def clutter_points(model: ObjectModel, margin: float, gap: float, n: int = 768, seed: int = 0,
-                   thin: float = 0.0) -> np.ndarray:
+                   thin: float = 0.0, plate: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
     """(≤ n, 3) points of the model's box grown by ``margin`` and more than ``gap`` outside the
-    model, model frame, m (cached on the model). A model whose smallest oriented box has a side
-    under ``thin`` (a plate) keeps only the points beside its outline, none over or under it."""
-    key = ("clutter_points", round(margin, 6), round(gap, 6), n, seed, round(thin, 6))
+    model, model frame, m (cached on the model). A plate (:func:`plate_box` with ``thin`` and
+    ``plate``) keeps only the points beside its outline, none over or under it, nor in its holes."""
+    key = ("clutter_points", round(margin, 6), round(gap, 6), n, seed, round(thin, 6),
+           tuple(round(float(v), 6) for v in plate))
     if key in model.meta:
         return model.meta[key]
     mesh = model.solid
@@ -55,16 +88,9 @@ def clutter_points(model: ObjectModel, margin: float, gap: float, n: int = 768, 
     far = dist > gap
     out = np.zeros(len(P), bool)
     out[far] = ~mesh.contains(P[far])
-    if thin > 0:
-        from trimesh.bounds import oriented_bounds
-
-        to_box, size = oriented_bounds(mesh)   # the plate's own box, however its frame is turned
-        if float(np.min(size)) < thin:
-            # a plate: what lies over its faces is the field's blur of them, not another part
-            ax = int(np.argmin(size))
-            o = [i for i in range(3) if i != ax]
-            Q = P @ to_box[:3, :3].T + to_box[:3, 3]
-            out &= ~np.all(np.abs(Q[:, o]) <= np.asarray(size)[o] / 2, axis=1)
+    box = plate_box(model, thin, plate)
+    if box is not None:
+        out &= ~over_outline(P, box)
     pts = P[out][:n].astype(np.float32)
     model.meta[key] = pts
     return pts
@@ -126,6 +152,10 @@ def cluster_coverage(density_field, centre: np.ndarray, extent: np.ndarray,
             continue
         left = ~covered
         covered[left] = explained_by(P[left], m, T, cfg.clutter_gap_m)
+        box = plate_box(m, cfg.clutter_thin_m, (cfg.clutter_plate_ratio, cfg.clutter_plate_min_m))
+        if box is not None:   # a plate explains its blur: the matter over its outline, at any height
+            left = ~covered
+            covered[left] = over_outline((P[left] - T[:3, 3]) @ T[:3, :3], box)
     return float(covered.mean())
 
 
@@ -133,7 +163,8 @@ def clutter_beside(density_field, model: ObjectModel, T: np.ndarray, neighbours:
                    cfg: FitConfig, floor_z: float | None) -> float:
     """The clutter of ``model`` at ``T`` without the matter that ``neighbours`` ((model, pose) of
     accepted parts beside it) explain: the mean occupancy over the other clutter points (0 if none)."""
-    P = clutter_points(model, cfg.clutter_margin_m, cfg.clutter_gap_m, thin=cfg.clutter_thin_m).astype(float)
+    P = clutter_points(model, cfg.clutter_margin_m, cfg.clutter_gap_m, thin=cfg.clutter_thin_m,
+                       plate=(cfg.clutter_plate_ratio, cfg.clutter_plate_min_m)).astype(float)
     P = P @ T[:3, :3].T + T[:3, 3]
     keep = P[:, 2] > floor_z if floor_z is not None else np.ones(len(P), bool)
     for m, Tn in neighbours:
@@ -155,7 +186,8 @@ def clutter(density_field, models: list[ObjectModel], model_index: np.ndarray, p
         return np.zeros(0)
     bl = beta_length(cfg)
     out = np.zeros(H)
-    pts = [clutter_points(m, cfg.clutter_margin_m, cfg.clutter_gap_m, thin=cfg.clutter_thin_m) for m in models]
+    pts = [clutter_points(m, cfg.clutter_margin_m, cfg.clutter_gap_m, thin=cfg.clutter_thin_m,
+                       plate=(cfg.clutter_plate_ratio, cfg.clutter_plate_min_m)) for m in models]
     dev = density_field.device
     per = max(1, chunk // max(len(p) for p in pts))
     for s in range(0, H, per):

@@ -176,6 +176,14 @@ class FitConfig:
     hypotheses: int = option(216, "rotation hypotheses per proposal and model", ge=1)
     symmetric_hypotheses: bool = option(True, "thin each model's hypotheses by its symmetry to the same covering "
                                               "radius (216 -> 36 for a hex bolt, 16 for a nut; False: all of them)")
+    resting_min_diameter_m: float = option(
+        0.04, "a model at least this large also starts in its resting poses on the table, turned about the "
+              "vertical in steps of resting_yaw_sweep_m at its rim (hypotheses.resting_hypotheses): the even "
+              "set's 37° spacing is too coarse for a large part (0: every model; a large number: off)", ge=0)
+    resting_yaw_sweep_m: float = option(0.005, "the resting hypotheses' turn step moves the model's rim this far, m",
+                                        gt=0)
+    resting_min_probability: float = option(0.02, "resting poses less likely than this (quasi-static, "
+                                                  "trimesh.poses.compute_stable_poses) are not tried", ge=0, le=1)
     iterations: int = option(200, "Adam iterations", ge=1)
     lr_rotation: float = option(2.5e-2, "Adam learning rate on the rotation tangent", gt=0)
     lr_translation: float = option(1e-3, "Adam learning rate on the translation, m", gt=0)
@@ -235,6 +243,10 @@ class FitConfig:
                                     "spin-sensitive surface, where the fit has them (fitting/spin_views.py)")
     spin_views_supersample: int = option(3, "rays per pixel side when the model's facets are ray cast into a "
                                             "view (2 loses a socket screw's 6 mm socket, docs/fit.md)", ge=1, le=6)
+    spin_views_ramp: bool = option(False, "each label's colour in a view is a plane over the crop (a ramp: metal's "
+                                          "shading across a face) instead of one colour")
+    spin_views_ramp_ridge: float = option(0.1, "the ramp's slopes are damped by this × their label's own weight",
+                                          ge=0)
     spin_views_shift_px: float = option(2.0, "the translation the views share moves the part at most this many "
                                              "pixels in any view (the fit's translation error, 0.3-0.9 mm)",
                                         ge=0, le=6)
@@ -333,6 +345,15 @@ class FitConfig:
                                           "thickens a thin plate's top face by 2-3 mm (a 1 mm steel shim on the "
                                           "realistic suite reads 3.5 mm thick), which is not another part (0 = off)",
                                    ge=0)
+    clutter_plate_ratio: float = option(0.15, "a model whose oriented box's smallest side is under this × its "
+                                              "middle side, where that is at least clutter_plate_min_m, is a plate "
+                                              "as a thin one is: no clutter over its outline or in its holes, and "
+                                              "the matter over its outline counts as its own for min_coverage (the "
+                                              "realistic suite's 8 mm aluminium base plate read 0.22 there, 0.04 "
+                                              "beside it); 0: off", ge=0, lt=1)
+    clutter_plate_min_m: float = option(0.04, "the smallest middle side of a plate by clutter_plate_ratio, m (a "
+                                              "20 mm washer is not one: sunk into a part's face, its shell is what "
+                                              "gives it away)", ge=0)
     fallback_min_fitness: float = option(0.0, "a cluster left unexplained (nothing above min_fitness, or its fit "
                                               "withdrawn by max_volume_ratio) gets the fittest model whose volume "
                                               "matches the cluster's within max_volume_ratio, where its fitness "

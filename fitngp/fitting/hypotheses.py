@@ -90,3 +90,45 @@ def symmetric_hypotheses(n: int, symmetry, probes: int = 4000) -> np.ndarray:
             break
     _SYMMETRIC[key] = chosen
     return chosen
+
+
+def resting_hypotheses(model, yaw_sweep_m: float, min_probability: float) -> tuple[np.ndarray, np.ndarray]:
+    """Rotations of ``model`` resting on a horizontal table, and where its origin then sits.
+
+    A part on a table lies in one of a few resting poses (the faces of its convex hull that its
+    centre of mass stands over: ``trimesh.poses.compute_stable_poses``, quasi-static, kept where
+    their probability is at least ``min_probability``), turned by any angle about the vertical.
+    For a large part the even set over SO(3) is too coarse (37° between neighbours moves a 150 mm
+    plate's rim by 55 mm, beyond where the optimiser is drawn in); these hypotheses cover the
+    resting poses exactly and the turn in steps that move the rim by ``yaw_sweep_m``.
+
+    Returns ``(R, o)``: (H, 3, 3) rotations (model → base) and (H, 3) the origin's offset, m, from
+    the point on the table under the part's middle (z: its height above the table). Cached in
+    ``model.meta``.
+    """
+    import trimesh
+
+    key = ("resting", float(yaw_sweep_m), float(min_probability))
+    if key in model.meta:
+        return model.meta[key]
+    T, prob = trimesh.poses.compute_stable_poses(model.mesh, n_samples=1, threshold=0.0)
+    # a solid of revolution lying on its side stands on one of many hull facets around its axis,
+    # each unlikely alone: all of them (they are one pose up to its symmetry, kept once below)
+    least = 0.0 if model.symmetry.continuous else min_probability
+    T = [t for t, p in zip(T, prob) if p >= least] or [T[int(np.argmax(prob))]]
+    step = min(np.pi / 4, yaw_sweep_m / max(model.radius, 1e-6))
+    yaws = np.arange(0.0, 2.0 * np.pi - 1e-9, 2.0 * np.pi / max(8, int(np.ceil(2.0 * np.pi / step))))
+    Rz = Rotation.from_euler("z", yaws[:, None]).as_matrix()
+    R = np.einsum("yij,sjk->syik", Rz, np.stack([t[:3, :3] for t in T])).reshape(-1, 3, 3)
+    # one of each pose up to the model's symmetry (a revolution solid's turns are one pose)
+    D = symmetric_distance_deg(model.symmetry, R, R)
+    keep: list[int] = []
+    for i in range(len(R)):
+        if not keep or D[i, keep].min() >= 0.5 * np.degrees(step):
+            keep.append(i)
+    R = R[keep]
+    v = np.einsum("hij,nj->hni", R, np.asarray(model.mesh.vertices, float))
+    lo, hi = v.min(1), v.max(1)
+    o = np.stack([-(lo[:, 0] + hi[:, 0]) / 2, -(lo[:, 1] + hi[:, 1]) / 2, -lo[:, 2]], axis=1)
+    model.meta[key] = (R, o)
+    return R, o

@@ -355,7 +355,7 @@ def fit_objects(density_field, catalogue, proposals: list, config: FitConfig | N
     """
     from fitngp.fitting.bake import bake_occupancy_boxes, proposal_boxes
     from fitngp.fitting.fitness import beta_length
-    from fitngp.fitting.hypotheses import rotation_hypotheses, symmetric_hypotheses
+    from fitngp.fitting.hypotheses import resting_hypotheses, rotation_hypotheses, symmetric_hypotheses
     from fitngp.fitting.results import Candidate
 
     cfg = _bands_for(density_field, config or FitConfig())
@@ -392,6 +392,10 @@ def fit_objects(density_field, catalogue, proposals: list, config: FitConfig | N
     R_of = [torch.as_tensor(symmetric_hypotheses(cfg.hypotheses, m.symmetry) if cfg.symmetric_hypotheses
                             else rotation_hypotheses(cfg.hypotheses), dtype=torch.float32, device=dev)
             for m in models]
+    def rest_of(k: int) -> tuple[np.ndarray, np.ndarray]:
+        # a large model's resting poses on the table, turned about the vertical (a group of its own)
+        return resting_hypotheses(models[k], cfg.resting_yaw_sweep_m, cfg.resting_min_probability)
+
     Rs, ts, ms, gs, grs, ss = [], [], [], [], [], []
     group = 0
     site0 = 0
@@ -408,6 +412,18 @@ def fit_objects(density_field, catalogue, proposals: list, config: FitConfig | N
                 grs.append(torch.full((H,), group, dtype=torch.int64, device=dev))
                 ss.append(torch.full((H,), site0 + j, dtype=torch.int64, device=dev))
                 group += 1
+                if table_z is not None and (models[k].diameter >= cfg.resting_min_diameter_m
+                                            or models[k].symmetry.continuous):
+                    Rr, o = rest_of(k)
+                    Hr = len(Rr)
+                    Rs.append(torch.as_tensor(Rr, dtype=torch.float32, device=dev))
+                    ts.append(torch.as_tensor(np.array([starts[j][0], starts[j][1], table_z]) + o,
+                                              dtype=torch.float32, device=dev))
+                    ms.append(torch.full((Hr,), k, dtype=torch.int64, device=dev))
+                    gs.append(torch.full((Hr,), p, dtype=torch.int64, device=dev))
+                    grs.append(torch.full((Hr,), group, dtype=torch.int64, device=dev))
+                    ss.append(torch.full((Hr,), site0 + j, dtype=torch.int64, device=dev))
+                    group += 1
         site0 += len(starts)
     too_small = [p for p, prop in enumerate(proposals) if not plausible_models(models, prop)]
     report["unexplained"] = [{"proposal": p, "centre_m": [float(v) for v in centres[p]],
@@ -455,8 +471,7 @@ def fit_objects(density_field, catalogue, proposals: list, config: FitConfig | N
         mine = [r for r in results if r.proposal == p]
         if vol <= 0 or not mine:
             continue
-        explained = sum(models[r.model_index].volume_mm3 + cfg.volume_blur_m * 1e3 * models[r.model_index].area_mm2
-                        for r in mine)
+        explained = sum(_grown_mm3(models[r.model_index], cfg) for r in mine)
         if vol > cfg.max_volume_ratio * explained + 30.0:
             withdrawn.append({"proposal": p, "centre_m": [float(v) for v in centres[p]],
                               "best_model": mine[0].model, "best_fitness": round(mine[0].fitness, 4),
@@ -536,6 +551,11 @@ def fit_objects(density_field, catalogue, proposals: list, config: FitConfig | N
     if progress:
         progress("fit", 1.0)
     return results
+
+
+def _grown_mm3(model, cfg: FitConfig) -> float:
+    """A model's volume grown by its surface area times ``cfg.volume_blur_m`` (the field's blur), mm³."""
+    return model.volume_mm3 + cfg.volume_blur_m * 1e3 * model.area_mm2
 
 
 def _withdraw_uncovered(density_field, results: list, proposals: list, centres: np.ndarray, extents: np.ndarray,

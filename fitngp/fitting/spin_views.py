@@ -141,6 +141,7 @@ class _Scorer:
         hold; ``same_views_as``: score on another scorer's views and crops (another model there)."""
         self.model, self.T, self.cfg = model, np.asarray(T, float), cfg
         self.S = int(cfg.spin_views_supersample)
+        self.ramp, self.ramp_ridge = bool(cfg.spin_views_ramp), float(cfg.spin_views_ramp_ridge)
         self.pad = int(np.ceil(cfg.spin_views_shift_px))
         self.labels = _face_labels(model)
         self.n_labels = int(self.labels.max()) + 3           # facets, other object, background
@@ -287,7 +288,13 @@ class _Scorer:
         for a, b in ((y0, x0), (y0, x0 + 1), (y0 + 1, x0), (y0 + 1, x0 + 1)):
             sub = inv[a: a + H * S, b: b + W * S].reshape(H, S, W, S).transpose(0, 2, 1, 3).reshape(-1)
             out.append(np.bincount(pix + sub, minlength=H * W * L).reshape(H * W, L))
-        return (np.concatenate(out, axis=1) / (S * S)).astype(np.float32)
+        X = (np.stack(out, axis=1) / (S * S)).astype(np.float32)          # (H·W, 4, L)
+        if self.ramp:
+            # each label's colour a plane over the crop: 1, x, y (the crop's pixel coordinates in ±1)
+            yy, xx = np.meshgrid(np.linspace(-1.0, 1.0, H), np.linspace(-1.0, 1.0, W), indexing="ij")
+            B = np.stack([np.ones(H * W), xx.ravel(), yy.ravel()], axis=1).astype(np.float32)
+            X = (X[..., None] * B[:, None, None, :]).reshape(H * W, 4, 3 * L)
+        return X.reshape(H * W, -1)
 
     @staticmethod
     def _weights(fy: float, fx: float) -> np.ndarray:
@@ -302,7 +309,7 @@ class _Scorer:
         a hundred times)."""
         y0, x0, fy, fx = self._where(view, delta)
         w = self._weights(fy, fx)
-        L = labels[1]
+        L = labels[1] * (3 if self.ramp else 1)
         if cache is None:
             A = (self._corners(view, labels, y0, x0).reshape(-1, 4, L) * w[None, :, None].astype(np.float32)).sum(1)
             AtA = (A.T @ A).astype(np.float64)
@@ -315,7 +322,11 @@ class _Scorer:
             G, g = cache[(y0, x0)]
             AtA = np.einsum("k,kamb,m->ab", w, G, w)
             b = np.einsum("k,kac->ac", w, g)
-        mu = np.linalg.solve(AtA + 1e-9 * np.eye(L), b)
+        ridge = 1e-9 * np.eye(L)
+        if self.ramp:   # a slope costs: a small label's plane would fit anything
+            d = np.repeat(np.diag(AtA)[0::3], 3)
+            ridge += np.diag(np.where(np.arange(L) % 3 == 0, 0.0, self.ramp_ridge * d))
+        mu = np.linalg.solve(AtA + ridge, b)
         return (view.rr - float(np.einsum("lc,lc->", b, mu))) / view.yy
 
     def score(self, theta: float, views: int | None = None) -> float:
