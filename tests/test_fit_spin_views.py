@@ -75,6 +75,26 @@ def test_spin_is_read_from_the_views(scene, models, views, name, spin_deg):
     assert np.allclose(T[:3, 3], T0[:3, 3]) and np.allclose(T[:3, 2], T0[:3, 2], atol=1e-9)
 
 
+@pytest.mark.parametrize("name,spin_deg", [("m8x25_socket_screw_1", 12.0), ("m8x30_hex_bolt_1", -8.0)])
+def test_a_colour_ramp_per_label_reads_the_spin_too(scene, models, views, name, spin_deg):
+    """fit.spin_views_ramp: each label's colour a plane over the crop (its slopes damped) reads the
+    same spins as one colour per label, and its fit of the crop is at least as close."""
+    from dataclasses import replace
+
+    from fitngp.fitting.spin_views import _Scorer
+
+    obj = next(o for o in scene.objects if o.name == name)
+    m = models[obj.model]
+    T0 = _start(obj, spin_deg, [0.0004, -0.0003, 0.0003])
+    cfg = replace(FitConfig(), spin_views_ramp=True)
+    T, turn, info = refine_spin_views(views, m, T0, cfg, _others(scene, models, name))
+    assert turn is not None, info
+    assert m.symmetry.rotation_error_deg(T[:3, :3], obj.base_T_obj[:3, :3]) < 2.0
+    plain = _Scorer(views, m, obj.base_T_obj, FitConfig(), _others(scene, models, name))
+    ramp = _Scorer(views, m, obj.base_T_obj, cfg, _others(scene, models, name))
+    assert ramp.score(0.0) <= plain.score(0.0) + 1e-9
+
+
 def test_the_spin_read_does_not_depend_on_where_the_search_starts(scene, models, views):
     """A socket screw with its position 0.5 mm off, its spin started 12-25° off either way: each
     search ends within 3° (with a shift per view, searched afresh at each spin, these starts ended
