@@ -39,6 +39,11 @@ from fitngp.fitting.fitness import beta_length, occupancy
 from fitngp.fitting.models import ObjectModel
 
 
+def plate_rule(cfg: FitConfig) -> dict:
+    """The fit's plate rule (:func:`plate_box`) as keyword arguments: ``thin`` and ``plate``."""
+    return {"thin": cfg.clutter_thin_m, "plate": (cfg.clutter_plate_ratio, cfg.clutter_plate_min_m)}
+
+
 def plate_box(model: ObjectModel, thin: float, plate: tuple[float, float] = (0.0, 0.0)
               ) -> tuple[np.ndarray, np.ndarray] | None:
     """``(to_box, size)`` where the model is a plate, else None: its oriented box (model frame →
@@ -152,7 +157,7 @@ def cluster_coverage(density_field, centre: np.ndarray, extent: np.ndarray,
             continue
         left = ~covered
         covered[left] = explained_by(P[left], m, T, cfg.clutter_gap_m)
-        box = plate_box(m, cfg.clutter_thin_m, (cfg.clutter_plate_ratio, cfg.clutter_plate_min_m))
+        box = plate_box(m, **plate_rule(cfg))
         if box is not None:   # a plate explains its blur: the matter over its outline, at any height
             left = ~covered
             covered[left] = over_outline((P[left] - T[:3, 3]) @ T[:3, :3], box)
@@ -163,8 +168,7 @@ def clutter_beside(density_field, model: ObjectModel, T: np.ndarray, neighbours:
                    cfg: FitConfig, floor_z: float | None) -> float:
     """The clutter of ``model`` at ``T`` without the matter that ``neighbours`` ((model, pose) of
     accepted parts beside it) explain: the mean occupancy over the other clutter points (0 if none)."""
-    P = clutter_points(model, cfg.clutter_margin_m, cfg.clutter_gap_m, thin=cfg.clutter_thin_m,
-                       plate=(cfg.clutter_plate_ratio, cfg.clutter_plate_min_m)).astype(float)
+    P = clutter_points(model, cfg.clutter_margin_m, cfg.clutter_gap_m, **plate_rule(cfg)).astype(float)
     P = P @ T[:3, :3].T + T[:3, 3]
     keep = P[:, 2] > floor_z if floor_z is not None else np.ones(len(P), bool)
     for m, Tn in neighbours:
@@ -186,8 +190,7 @@ def clutter(density_field, models: list[ObjectModel], model_index: np.ndarray, p
         return np.zeros(0)
     bl = beta_length(cfg)
     out = np.zeros(H)
-    pts = [clutter_points(m, cfg.clutter_margin_m, cfg.clutter_gap_m, thin=cfg.clutter_thin_m,
-                       plate=(cfg.clutter_plate_ratio, cfg.clutter_plate_min_m)) for m in models]
+    pts = [clutter_points(m, cfg.clutter_margin_m, cfg.clutter_gap_m, **plate_rule(cfg)) for m in models]
     dev = density_field.device
     per = max(1, chunk // max(len(p) for p in pts))
     for s in range(0, H, per):

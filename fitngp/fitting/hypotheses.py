@@ -58,6 +58,16 @@ def symmetric_distance_deg(symmetry, A: np.ndarray, B: np.ndarray) -> np.ndarray
 _SYMMETRIC: dict[tuple[int, str], np.ndarray] = {}
 
 
+def _spread(D: np.ndarray, spacing: float) -> list[int]:
+    """Indices kept greedily, in order, of items whose distance (``D``, deg) to every one kept before
+    is at least ``spacing``."""
+    keep: list[int] = []
+    for i in range(len(D)):
+        if not keep or D[i, keep].min() >= spacing:
+            keep.append(i)
+    return keep
+
+
 def symmetric_hypotheses(n: int, symmetry, probes: int = 4000) -> np.ndarray:
     """(H', 3, 3) the ``n`` super-Fibonacci rotations thinned for a model with ``symmetry``.
 
@@ -81,10 +91,7 @@ def symmetric_hypotheses(n: int, symmetry, probes: int = 4000) -> np.ndarray:
     to_probe = symmetric_distance_deg(symmetry, probe, R)
     chosen = R
     for spacing in np.arange(45.0, 0.0, -1.0):
-        keep: list[int] = []
-        for i in range(len(R)):
-            if not keep or D[i, keep].min() >= spacing:
-                keep.append(i)
+        keep = _spread(D, spacing)
         if to_probe[:, keep].min(1).max() <= plain + 1e-9:
             chosen = R[keep]
             break
@@ -121,12 +128,7 @@ def resting_hypotheses(model, yaw_sweep_m: float, min_probability: float) -> tup
     Rz = Rotation.from_euler("z", yaws[:, None]).as_matrix()
     R = np.einsum("yij,sjk->syik", Rz, np.stack([t[:3, :3] for t in T])).reshape(-1, 3, 3)
     # one of each pose up to the model's symmetry (a revolution solid's turns are one pose)
-    D = symmetric_distance_deg(model.symmetry, R, R)
-    keep: list[int] = []
-    for i in range(len(R)):
-        if not keep or D[i, keep].min() >= 0.5 * np.degrees(step):
-            keep.append(i)
-    R = R[keep]
+    R = R[_spread(symmetric_distance_deg(model.symmetry, R, R), 0.5 * np.degrees(step))]
     v = np.einsum("hij,nj->hni", R, np.asarray(model.mesh.vertices, float))
     lo, hi = v.min(1), v.max(1)
     o = np.stack([-(lo[:, 0] + hi[:, 0]) / 2, -(lo[:, 1] + hi[:, 1]) / 2, -lo[:, 2]], axis=1)

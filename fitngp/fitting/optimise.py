@@ -392,38 +392,40 @@ def fit_objects(density_field, catalogue, proposals: list, config: FitConfig | N
     R_of = [torch.as_tensor(symmetric_hypotheses(cfg.hypotheses, m.symmetry) if cfg.symmetric_hypotheses
                             else rotation_hypotheses(cfg.hypotheses), dtype=torch.float32, device=dev)
             for m in models]
-    def rest_of(k: int) -> tuple[np.ndarray, np.ndarray]:
-        # a large model's resting poses on the table, turned about the vertical (a group of its own)
-        return resting_hypotheses(models[k], cfg.resting_yaw_sweep_m, cfg.resting_min_probability)
-
-    Rs, ts, ms, gs, grs, ss = [], [], [], [], [], []
+    Rs: list[torch.Tensor] = []
+    ts: list[torch.Tensor] = []
+    ms: list[torch.Tensor] = []
+    gs: list[torch.Tensor] = []
+    grs: list[torch.Tensor] = []
+    ss: list[torch.Tensor] = []
     group = 0
     site0 = 0
+
+    def add(R: torch.Tensor, t: torch.Tensor, k: int, p: int, site: int) -> None:
+        # one group of hypotheses: rotations R (H, 3, 3) at translations t (H, 3) of model k
+        nonlocal group
+        H = int(R.shape[0])
+        Rs.append(R)
+        ts.append(t)
+        for out, v in ((ms, k), (gs, p), (grs, group), (ss, site)):
+            out.append(torch.full((H,), v, dtype=torch.int64, device=dev))
+        group += 1
+
     for p, prop in enumerate(proposals):
         starts = np.concatenate([centres[p][None], np.asarray(getattr(prop, "seeds", np.zeros((0, 3))),
                                                               float).reshape(-1, 3)])
         for k in plausible_models(models, prop):
-            H = int(R_of[k].shape[0])
-            for j in seeds_for(models[k], starts, extents[p], cfg):
-                Rs.append(R_of[k])
-                ts.append(torch.as_tensor(starts[j], dtype=torch.float32, device=dev).expand(H, 3))
-                ms.append(torch.full((H,), k, dtype=torch.int64, device=dev))
-                gs.append(torch.full((H,), p, dtype=torch.int64, device=dev))
-                grs.append(torch.full((H,), group, dtype=torch.int64, device=dev))
-                ss.append(torch.full((H,), site0 + j, dtype=torch.int64, device=dev))
-                group += 1
-                if table_z is not None and (models[k].diameter >= cfg.resting_min_diameter_m
-                                            or models[k].symmetry.continuous):
-                    Rr, o = rest_of(k)
-                    Hr = len(Rr)
-                    Rs.append(torch.as_tensor(Rr, dtype=torch.float32, device=dev))
-                    ts.append(torch.as_tensor(np.array([starts[j][0], starts[j][1], table_z]) + o,
-                                              dtype=torch.float32, device=dev))
-                    ms.append(torch.full((Hr,), k, dtype=torch.int64, device=dev))
-                    gs.append(torch.full((Hr,), p, dtype=torch.int64, device=dev))
-                    grs.append(torch.full((Hr,), group, dtype=torch.int64, device=dev))
-                    ss.append(torch.full((Hr,), site0 + j, dtype=torch.int64, device=dev))
-                    group += 1
+            mk = models[k]
+            resting = table_z is not None and (mk.diameter >= cfg.resting_min_diameter_m or mk.symmetry.continuous)
+            for j in seeds_for(mk, starts, extents[p], cfg):
+                add(R_of[k], torch.as_tensor(starts[j], dtype=torch.float32, device=dev).expand(len(R_of[k]), 3),
+                    k, p, site0 + j)
+                if resting:
+                    # a large model's resting poses on the table, turned about the vertical
+                    Rr, o = resting_hypotheses(mk, cfg.resting_yaw_sweep_m, cfg.resting_min_probability)
+                    add(torch.as_tensor(Rr, dtype=torch.float32, device=dev),
+                        torch.as_tensor(np.array([starts[j][0], starts[j][1], table_z]) + o, dtype=torch.float32,
+                                        device=dev), k, p, site0 + j)
         site0 += len(starts)
     too_small = [p for p, prop in enumerate(proposals) if not plausible_models(models, prop)]
     report["unexplained"] = [{"proposal": p, "centre_m": [float(v) for v in centres[p]],
@@ -471,7 +473,8 @@ def fit_objects(density_field, catalogue, proposals: list, config: FitConfig | N
         mine = [r for r in results if r.proposal == p]
         if vol <= 0 or not mine:
             continue
-        explained = sum(_grown_mm3(models[r.model_index], cfg) for r in mine)
+        explained = sum(models[r.model_index].volume_mm3 + cfg.volume_blur_m * 1e3 * models[r.model_index].area_mm2
+                        for r in mine)
         if vol > cfg.max_volume_ratio * explained + 30.0:
             withdrawn.append({"proposal": p, "centre_m": [float(v) for v in centres[p]],
                               "best_model": mine[0].model, "best_fitness": round(mine[0].fitness, 4),
@@ -551,11 +554,6 @@ def fit_objects(density_field, catalogue, proposals: list, config: FitConfig | N
     if progress:
         progress("fit", 1.0)
     return results
-
-
-def _grown_mm3(model, cfg: FitConfig) -> float:
-    """A model's volume grown by its surface area times ``cfg.volume_blur_m`` (the field's blur), mm³."""
-    return model.volume_mm3 + cfg.volume_blur_m * 1e3 * model.area_mm2
 
 
 def _withdraw_uncovered(density_field, results: list, proposals: list, centres: np.ndarray, extents: np.ndarray,
